@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-
 from edgebc.runtime.actions import Action
 from edgebc.runtime.imagespec import PATH_VALUE
 
@@ -42,7 +41,9 @@ class AugmentConfig:
         self.thickness_kernel = tuple(int(k) for k in self.thickness_kernel)  # a list after a JSON round trip
 
 
-def augment_batch(x: torch.Tensor, y: torch.Tensor, cfg: AugmentConfig, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+def augment_batch(
+    x: torch.Tensor, y: torch.Tensor, cfg: AugmentConfig, gen: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Return augmented copies of ``x`` (N x 1 x H x W, raw 0..255) and its labels ``y``."""
     if not cfg.enabled:
         return x, y

@@ -15,9 +15,8 @@ from pathlib import Path
 from typing import Callable
 
 import torch
-from torch import nn
-
 from edgebc.runtime.errors import EdgeBCError
+from torch import nn
 
 _BACKBONES: dict[str, Callable[..., nn.Module]] = {}
 
@@ -86,8 +85,13 @@ class EdgeCNN(nn.Module):
     mean = 0.0
     std = 1.0
 
-    def __init__(self, channels: tuple[int, ...] = (16, 24, 32, 48), out_features: int = 64, input_size: int | None = None,
-                 value_planes: bool = True):
+    def __init__(
+        self,
+        channels: tuple[int, ...] = (16, 24, 32, 48),
+        out_features: int = 64,
+        input_size: int | None = None,
+        value_planes: bool = True,
+    ):
         super().__init__()
         self.in_channels = 1
         self.input_size = input_size
@@ -108,8 +112,9 @@ class EdgeCNN(nn.Module):
 
 
 @register_backbone("edgecnn")
-def edgecnn(channels=(16, 24, 32, 48), out_features: int = 64, input_size: int | None = None,
-            value_planes: bool = True) -> nn.Module:
+def edgecnn(
+    channels=(16, 24, 32, 48), out_features: int = 64, input_size: int | None = None, value_planes: bool = True
+) -> nn.Module:
     return EdgeCNN(tuple(channels), out_features, input_size, value_planes)
 
 
@@ -163,8 +168,9 @@ def vit_b14(input_size: int = 224, num_layers: int = 12) -> nn.Module:
 
     if input_size % 14:
         raise EdgeBCError(f"vit_b14 needs an input size divisible by 14, got {input_size} (try 224 or 112)")
-    body = VisionTransformer(image_size=input_size, patch_size=14, num_layers=num_layers, num_heads=12,
-                             hidden_dim=768, mlp_dim=3072)
+    body = VisionTransformer(
+        image_size=input_size, patch_size=14, num_layers=num_layers, num_heads=12, hidden_dim=768, mlp_dim=3072
+    )
     body.heads = nn.Identity()
     return TorchvisionBackbone(body, 768, input_size)
 
@@ -186,7 +192,9 @@ def load_backbone_weights(backbone: nn.Module, path: str | os.PathLike) -> dict:
     try:
         sd = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise WeightsError(f"{path} is not a readable torch state dict ({type(e).__name__}); save one with torch.save(model.state_dict(), path)") from None
+        raise WeightsError(
+            f"{path} is not a readable torch state dict ({type(e).__name__}); save one with torch.save(model.state_dict(), path)"
+        ) from None
     for key in ("state_dict", "model"):
         if isinstance(sd, dict) and isinstance(sd.get(key), dict):
             sd = sd[key]
@@ -206,9 +214,15 @@ def load_backbone_weights(backbone: nn.Module, path: str | os.PathLike) -> dict:
     unexpected = sorted(set(sd) - set(own))
     bad_shape = sorted(k for k in set(own) & set(sd) if own[k].shape != sd[k].shape)
     if missing or unexpected or bad_shape:
-        parts = [f"{n} {what} (e.g. {ks[0]})" for n, what, ks in
-                 ((len(missing), "missing keys", missing), (len(unexpected), "unexpected keys", unexpected),
-                  (len(bad_shape), "keys of the wrong shape", bad_shape)) if ks]
+        parts = [
+            f"{n} {what} (e.g. {ks[0]})"
+            for n, what, ks in (
+                (len(missing), "missing keys", missing),
+                (len(unexpected), "unexpected keys", unexpected),
+                (len(bad_shape), "keys of the wrong shape", bad_shape),
+            )
+            if ks
+        ]
         raise WeightsError(f"{path} does not fit this backbone: {', '.join(parts)}")
     target.load_state_dict(sd, strict=True)
     return {"path": str(path), "ignored_keys": ignored}

@@ -9,7 +9,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import atomic_write_bytes
 from edgebc.runtime.errors import EdgeBCError
@@ -65,17 +64,23 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise CheckpointError(f"{path} is not a readable edgebc checkpoint ({type(e).__name__}); re-train or re-copy it") from None
+        raise CheckpointError(
+            f"{path} is not a readable edgebc checkpoint ({type(e).__name__}); re-train or re-copy it"
+        ) from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not an edgebc checkpoint (no format {FORMAT!r})")
     if payload.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{path}: checkpoint format_version {payload.get('format_version')} is not supported (expected {FORMAT_VERSION})")
+        raise CheckpointError(
+            f"{path}: checkpoint format_version {payload.get('format_version')} is not supported (expected {FORMAT_VERSION})"
+        )
     cfg = payload["model"]
     model = PolicyNet(**cfg)
     try:
         model.load_state_dict(payload["state_dict"])
     except RuntimeError as e:
-        raise CheckpointError(f"{path}: weights do not match the saved architecture ({str(e).splitlines()[0]})") from None
+        raise CheckpointError(
+            f"{path}: weights do not match the saved architecture ({str(e).splitlines()[0]})"
+        ) from None
     model.eval()
     meta = {k: v for k, v in payload.items() if k != "state_dict"}
     return Checkpoint(model=model, image_spec=ImageSpec.from_dict(payload["image_spec"]), meta=meta, path=path)

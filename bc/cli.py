@@ -24,17 +24,28 @@ def _train_parser() -> ArgumentParser:
     p.add_argument("dataset", help="dataset folder (from edge-collect) or a reference CSV file,fwd,left,right,stop")
     p.add_argument("--out", default="runs/latest", help="run folder to write (replaced atomically)")
     p.add_argument("--backbone", default=d.backbone, choices=backbone_names())
-    p.add_argument("--head", default=d.head, choices=HEADS, help="xgboost: trees on the trained backbone's frozen embeddings")
-    p.add_argument("--epochs", type=int, default=d.epochs, help="0 = no end-to-end training (frozen --weights/--init backbone)")
+    p.add_argument(
+        "--head", default=d.head, choices=HEADS, help="xgboost: trees on the trained backbone's frozen embeddings"
+    )
+    p.add_argument(
+        "--epochs", type=int, default=d.epochs, help="0 = no end-to-end training (frozen --weights/--init backbone)"
+    )
     p.add_argument("--batch-size", type=int, default=d.batch_size)
     p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate (one-cycle schedule, AdamW)")
     p.add_argument("--weight-decay", type=float, default=d.weight_decay)
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--threads", type=int, default=None, help="torch/xgboost threads (default: torch's)")
     p.add_argument("--patience", type=int, default=d.patience, help="early stopping: epochs without a better val loss")
-    p.add_argument("--split", default=d.split, choices=SPLITS, help="route: hold out whole episodes; random: stratified 75/15/10 frames")
+    p.add_argument(
+        "--split",
+        default=d.split,
+        choices=SPLITS,
+        help="route: hold out whole episodes; random: stratified 75/15/10 frames",
+    )
     p.add_argument("--input-size", type=int, default=None, help="reference backbones' input size (default 224)")
-    p.add_argument("--hidden", type=int, default=None, help="MLP head width (default: the backbone's; 64 edgecnn, 512 reference)")
+    p.add_argument(
+        "--hidden", type=int, default=None, help="MLP head width (default: the backbone's; 64 edgecnn, 512 reference)"
+    )
     p.add_argument("--dropout", type=float, default=d.dropout)
     p.add_argument("--weights", default=None, help="local backbone state dict (.pt); nothing is downloaded")
     p.add_argument("--init", default=None, help="start from this trained checkpoint (policy.pt or run folder)")
@@ -43,7 +54,12 @@ def _train_parser() -> ArgumentParser:
     p.add_argument("--focal-gamma", type=float, default=d.focal_gamma)
     p.add_argument("--class-weights", default=d.class_weights, choices=("none", "balanced"))
     p.add_argument("--no-augment", action="store_true", help="train on the frames as they are")
-    p.add_argument("--hflip", type=float, default=AugmentConfig().p_hflip, help="probability of a mirrored frame with left/right swapped")
+    p.add_argument(
+        "--hflip",
+        type=float,
+        default=AugmentConfig().p_hflip,
+        help="probability of a mirrored frame with left/right swapped",
+    )
     p.add_argument("--xgb-depth", type=int, default=d.xgb.max_depth)
     p.add_argument("--xgb-rounds", type=int, default=d.xgb.n_estimators)
     p.add_argument("--images-dir", default=None, help="image folder for a reference CSV (default: beside the CSV)")
@@ -52,7 +68,9 @@ def _train_parser() -> ArgumentParser:
 
 
 def _eval_parser() -> ArgumentParser:
-    p = ArgumentParser(prog="edge-train eval", description="Score a checkpoint on a dataset (all frames) with edge-train's metrics.")
+    p = ArgumentParser(
+        prog="edge-train eval", description="Score a checkpoint on a dataset (all frames) with edge-train's metrics."
+    )
     p.add_argument("checkpoint", help="policy.pt or a run folder")
     p.add_argument("dataset", help="dataset folder or reference CSV")
     p.add_argument("--out", default=None, help="write the metrics JSON here (default: print it)")

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
 from edgebc.runtime.atomic import atomic_write_bytes
 from edgebc.runtime.dataset import Dataset, load_dataset, read_labels
 from edgebc.runtime.errors import DatasetError
@@ -108,13 +107,17 @@ def make_split(ds: Dataset, kind: str = "route", seed: int = 0, val: float = 0.1
     groups = ds.episodes
     n_groups = len(set(groups.tolist()))
     if n_groups < 3:
-        raise DatasetError(f"{ds.root}: a route split needs at least 3 episodes, the dataset has {n_groups} (use --split random)")
+        raise DatasetError(
+            f"{ds.root}: a route split needs at least 3 episodes, the dataset has {n_groups} (use --split random)"
+        )
     rest, te = _group_holdout(idx, y, groups, test, seed)
     tr, va = _group_holdout(rest, y[rest], groups[rest], val / (1 - test), seed + 1)
     return Split(kind, seed, np.sort(tr), np.sort(va), np.sort(te))
 
 
-def _group_holdout(idx: np.ndarray, y: np.ndarray, groups: np.ndarray, frac: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+def _group_holdout(
+    idx: np.ndarray, y: np.ndarray, groups: np.ndarray, frac: float, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Hold out about ``frac`` of the frames as whole groups, class-stratified as far as groups allow."""
     from sklearn.model_selection import StratifiedGroupKFold
 

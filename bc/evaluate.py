@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from edgebc.runtime.errors import DatasetError
 
 from .checkpoint import Checkpoint, CheckpointError, load_checkpoint
@@ -39,14 +38,26 @@ def predict_proba(ckpt: Checkpoint, images: np.ndarray, *, batch_size: int = 512
     return torch.softmax(batched(model, X, idx, batch_size), 1).numpy()
 
 
-def evaluate_checkpoint(ckpt: str | os.PathLike | Checkpoint, dataset: str | os.PathLike, *,
-                        images_dir: str | os.PathLike | None = None, batch_size: int = 512, progress: bool = True) -> dict:
+def evaluate_checkpoint(
+    ckpt: str | os.PathLike | Checkpoint,
+    dataset: str | os.PathLike,
+    *,
+    images_dir: str | os.PathLike | None = None,
+    batch_size: int = 512,
+    progress: bool = True,
+) -> dict:
     """Metrics (accuracy, macro/weighted P/R/F1, per class, confusion) of ``ckpt`` on every frame of ``dataset``."""
     if not isinstance(ckpt, Checkpoint):
         ckpt = load_checkpoint(ckpt)
     ds = load_training_data(dataset, images_dir, progress=progress)
     probs = predict_proba(ckpt, ds.images, batch_size=batch_size)
     m = classification_metrics(ds.actions, probs.argmax(1))
-    return {**m, "checkpoint": str(ckpt.path), "head": ckpt.head, "backbone": ckpt.model.config["backbone"],
-            "dataset": str(Path(dataset)), "data_hash": ds.content_hash(),
-            "trained_on_same_data": ds.content_hash() == ckpt.meta.get("data_hash")}
+    return {
+        **m,
+        "checkpoint": str(ckpt.path),
+        "head": ckpt.head,
+        "backbone": ckpt.model.config["backbone"],
+        "dataset": str(Path(dataset)),
+        "data_hash": ds.content_hash(),
+        "trained_on_same_data": ds.content_hash() == ckpt.meta.get("data_hash"),
+    }

@@ -5,7 +5,6 @@ import os
 from pathlib import Path
 
 import numpy as np
-
 from edgebc.runtime.actions import ACTIONS, NUM_ACTIONS
 
 
@@ -21,9 +20,18 @@ def classification_metrics(y_true, y_pred) -> dict:
     for avg in ("macro", "weighted"):
         p, r, f, _ = precision_recall_fscore_support(y_true, y_pred, labels=labels, average=avg, zero_division=0)
         out[avg] = {"precision": float(p), "recall": float(r), "f1": float(f)}
-    report = classification_report(y_true, y_pred, labels=labels, target_names=list(ACTIONS), output_dict=True, zero_division=0)
-    out["per_class"] = {name: {"precision": report[name]["precision"], "recall": report[name]["recall"],
-                               "f1": report[name]["f1-score"], "support": int(report[name]["support"])} for name in ACTIONS}
+    report = classification_report(
+        y_true, y_pred, labels=labels, target_names=list(ACTIONS), output_dict=True, zero_division=0
+    )
+    out["per_class"] = {
+        name: {
+            "precision": report[name]["precision"],
+            "recall": report[name]["recall"],
+            "f1": report[name]["f1-score"],
+            "support": int(report[name]["support"]),
+        }
+        for name in ACTIONS
+    }
     out["confusion"] = confusion_matrix(y_true, y_pred, labels=labels).tolist()
     return out
 
@@ -33,7 +41,9 @@ def markdown_table(metrics_by_part: dict[str, dict]) -> str:
     lines = ["| split | n | accuracy | macro F1 | weighted F1 |", "|---|---:|---:|---:|---:|"]
     for part, m in metrics_by_part.items():
         if m:
-            lines.append(f"| {part} | {m['n']} | {m['accuracy']:.4f} | {m['macro']['f1']:.4f} | {m['weighted']['f1']:.4f} |")
+            lines.append(
+                f"| {part} | {m['n']} | {m['accuracy']:.4f} | {m['macro']['f1']:.4f} | {m['weighted']['f1']:.4f} |"
+            )
     return "\n".join(lines)
 
 
@@ -50,7 +60,15 @@ def plot_confusion(confusion, path: str | os.PathLike, title: str = "") -> Path:
     im = ax.imshow(norm, cmap="Blues", vmin=0, vmax=1)
     for i in range(cm.shape[0]):
         for j in range(cm.shape[1]):
-            ax.text(j, i, f"{norm[i, j]:.2f}", ha="center", va="center", color="white" if norm[i, j] > 0.5 else "black", fontsize=9)
+            ax.text(
+                j,
+                i,
+                f"{norm[i, j]:.2f}",
+                ha="center",
+                va="center",
+                color="white" if norm[i, j] > 0.5 else "black",
+                fontsize=9,
+            )
     ax.set_xticks(range(NUM_ACTIONS), ACTIONS)
     ax.set_yticks(range(NUM_ACTIONS), ACTIONS)
     ax.set_xlabel("predicted")
@@ -88,7 +106,6 @@ def _save(fig, path) -> Path:
     import io
 
     import matplotlib.pyplot as plt
-
     from edgebc.runtime.atomic import atomic_write_bytes
 
     buf = io.BytesIO()

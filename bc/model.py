@@ -8,9 +8,8 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from torch import nn
-
 from edgebc.runtime.actions import NUM_ACTIONS
+from torch import nn
 
 from .backbones import build_backbone
 
@@ -18,7 +17,9 @@ from .backbones import build_backbone
 class Preprocess(nn.Module):
     """raw 0..255 -> [0,1], optional resize to the backbone's size, channel replication, normalisation."""
 
-    def __init__(self, input_size: int | None, channels: int, mean: float | list[float] = 0.0, std: float | list[float] = 1.0):
+    def __init__(
+        self, input_size: int | None, channels: int, mean: float | list[float] = 0.0, std: float | list[float] = 1.0
+    ):
         super().__init__()
         self.input_size = input_size
         self.channels = channels
@@ -29,11 +30,17 @@ class Preprocess(nn.Module):
         self.register_buffer("shift", -mean / std)
 
     def describe(self) -> dict:
-        return {"input": "float32 N x 1 x H x W, raw pixel values 0..255", "inside_graph": True,
-                "steps": [*([f"bilinear resize to {self.input_size}x{self.input_size}"] if self.input_size else []),
-                          *([f"replicate to {self.channels} channels"] if self.channels > 1 else []),
-                          "x * scale + shift  (= (x/255 - mean) / std)"],
-                "scale": self.scale.flatten().tolist(), "shift": self.shift.flatten().tolist()}
+        return {
+            "input": "float32 N x 1 x H x W, raw pixel values 0..255",
+            "inside_graph": True,
+            "steps": [
+                *([f"bilinear resize to {self.input_size}x{self.input_size}"] if self.input_size else []),
+                *([f"replicate to {self.channels} channels"] if self.channels > 1 else []),
+                "x * scale + shift  (= (x/255 - mean) / std)",
+            ],
+            "scale": self.scale.flatten().tolist(),
+            "shift": self.shift.flatten().tolist(),
+        }
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.input_size is not None and x.shape[-1] != self.input_size:
@@ -46,8 +53,15 @@ class Preprocess(nn.Module):
 class PolicyNet(nn.Module):
     """raw path image -> logits over the four actions; ``embed`` gives the backbone features (for XGBoost)."""
 
-    def __init__(self, backbone: str = "edgecnn", backbone_kwargs: dict | None = None, hidden: int | None = None,
-                 dropout: float = 0.1, mean: float | list[float] | None = None, std: float | list[float] | None = None):
+    def __init__(
+        self,
+        backbone: str = "edgecnn",
+        backbone_kwargs: dict | None = None,
+        hidden: int | None = None,
+        dropout: float = 0.1,
+        mean: float | list[float] | None = None,
+        std: float | list[float] | None = None,
+    ):
         super().__init__()
         self.backbone = build_backbone(backbone, **(backbone_kwargs or {}))
         # None = the backbone's own choice (edgecnn: a 64-wide head and raw /255 scaling;
@@ -55,11 +69,19 @@ class PolicyNet(nn.Module):
         hidden = int(hidden if hidden is not None else getattr(self.backbone, "default_hidden", 512))
         mean = mean if mean is not None else getattr(self.backbone, "mean", 0.0)
         std = std if std is not None else getattr(self.backbone, "std", 1.0)
-        self.config = {"backbone": backbone, "backbone_kwargs": dict(backbone_kwargs or {}), "hidden": hidden,
-                       "dropout": dropout, "mean": mean, "std": std}
+        self.config = {
+            "backbone": backbone,
+            "backbone_kwargs": dict(backbone_kwargs or {}),
+            "hidden": hidden,
+            "dropout": dropout,
+            "mean": mean,
+            "std": std,
+        }
         self.pre = Preprocess(self.backbone.input_size, self.backbone.in_channels, mean, std)
         d = self.backbone.out_features
-        self.head = nn.Sequential(nn.Linear(d, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout), nn.Linear(hidden, NUM_ACTIONS))
+        self.head = nn.Sequential(
+            nn.Linear(d, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout), nn.Linear(hidden, NUM_ACTIONS)
+        )
 
     @property
     def embedding_dim(self) -> int:

@@ -19,7 +19,6 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-
 from edgebc.runtime.actions import ACTIONS, NUM_ACTIONS
 from edgebc.runtime.atomic import atomic_write_json, atomic_write_text, staged_dir
 from edgebc.runtime.cli import progress
@@ -93,7 +92,9 @@ class TrainConfig:
         if self.epochs < 0 or self.batch_size < 2 or self.lr <= 0:
             raise TrainError("need epochs >= 0, batch size >= 2 and a positive learning rate")
         if self.epochs == 0 and self.head == "mlp" and not self.init:
-            raise TrainError("--epochs 0 trains nothing with an MLP head: give --epochs, --init CKPT, or --head xgboost")
+            raise TrainError(
+                "--epochs 0 trains nothing with an MLP head: give --epochs, --init CKPT, or --head xgboost"
+            )
         if not (0 < self.val_frac < 1 and 0 < self.test_frac < 1 and self.val_frac + self.test_frac < 1):
             raise TrainError("val and test fractions must be in (0, 1) and sum to less than 1")
 
@@ -116,6 +117,7 @@ class RunResult:
 
 
 # --- losses: name -> (logits, targets, class weights | None, config) -> scalar ---
+
 
 def _ce(logits, y, w, cfg):
     return F.cross_entropy(logits, y, weight=w, label_smoothing=cfg.label_smoothing)
@@ -166,7 +168,7 @@ def batched(fn, images: torch.Tensor, idx: np.ndarray, batch_size: int) -> torch
     """Apply ``fn`` to uint8 frames ``images[idx]`` in batches of float N x 1 x H x W raw pixels."""
     outs = []
     for s in range(0, len(idx), batch_size):
-        xb = images[torch.as_tensor(idx[s:s + batch_size])].float().unsqueeze(1)
+        xb = images[torch.as_tensor(idx[s : s + batch_size])].float().unsqueeze(1)
         outs.append(fn(xb))
     return torch.cat(outs) if outs else torch.empty(0)
 
@@ -185,7 +187,11 @@ def _build_model(cfg: TrainConfig) -> tuple[PolicyNet, dict | None, str]:
     """The model, its pretrained-weights record (None = from scratch) and a log line saying which."""
     if cfg.init:
         ck = load_checkpoint(cfg.init)
-        return ck.model.train(), ck.meta.get("pretrained"), f"starting from checkpoint {ck.path} ({ck.model.config['backbone']})"
+        return (
+            ck.model.train(),
+            ck.meta.get("pretrained"),
+            f"starting from checkpoint {ck.path} ({ck.model.config['backbone']})",
+        )
     kwargs = dict(cfg.backbone_kwargs)
     if cfg.input_size is not None:
         if cfg.backbone == "edgecnn":
@@ -199,8 +205,16 @@ def _build_model(cfg: TrainConfig) -> tuple[PolicyNet, dict | None, str]:
     return model, None, f"backbone {cfg.backbone}: no --weights given, training from scratch (pretrained: null)"
 
 
-def _fit(model: PolicyNet, X: torch.Tensor, y: torch.Tensor, tr: np.ndarray, va: np.ndarray, cfg: TrainConfig,
-         gen: torch.Generator, log: _Log) -> tuple[list[dict], int]:
+def _fit(
+    model: PolicyNet,
+    X: torch.Tensor,
+    y: torch.Tensor,
+    tr: np.ndarray,
+    va: np.ndarray,
+    cfg: TrainConfig,
+    gen: torch.Generator,
+    log: _Log,
+) -> tuple[list[dict], int]:
     """Train end to end with early stopping on validation loss; leaves the best weights in ``model``."""
     loss_fn = LOSSES[cfg.loss]
     w = None
@@ -218,7 +232,7 @@ def _fit(model: PolicyNet, X: torch.Tensor, y: torch.Tensor, tr: np.ndarray, va:
         tot_loss, tot_ok, seen = 0.0, 0, 0
         bar = progress(range(steps), desc=f"epoch {epoch}/{cfg.epochs}")
         for s in bar:
-            bi = perm[s * cfg.batch_size:(s + 1) * cfg.batch_size]
+            bi = perm[s * cfg.batch_size : (s + 1) * cfg.batch_size]
             if len(bi) < 2:  # BatchNorm cannot train on one frame
                 continue
             xb, yb = augment_batch(X[bi].float().unsqueeze(1), y[bi], cfg.augment, gen)
@@ -237,9 +251,19 @@ def _fit(model: PolicyNet, X: torch.Tensor, y: torch.Tensor, tr: np.ndarray, va:
         lv = batched(model, X, va, cfg.eval_batch_size)
         val_loss = float(F.cross_entropy(lv, yv))
         val_acc = float((lv.argmax(1) == yv).float().mean())
-        rows.append({"epoch": epoch, "train_loss": tot_loss / max(seen, 1), "train_acc": tot_ok / max(seen, 1),
-                     "val_loss": val_loss, "val_acc": val_acc, "lr": sched.get_last_lr()[0]})
-        log(f"epoch {epoch}: train loss {rows[-1]['train_loss']:.4f} acc {rows[-1]['train_acc']:.4f} | val loss {val_loss:.4f} acc {val_acc:.4f}")
+        rows.append(
+            {
+                "epoch": epoch,
+                "train_loss": tot_loss / max(seen, 1),
+                "train_acc": tot_ok / max(seen, 1),
+                "val_loss": val_loss,
+                "val_acc": val_acc,
+                "lr": sched.get_last_lr()[0],
+            }
+        )
+        log(
+            f"epoch {epoch}: train loss {rows[-1]['train_loss']:.4f} acc {rows[-1]['train_acc']:.4f} | val loss {val_loss:.4f} acc {val_acc:.4f}"
+        )
         if val_loss < best - 1e-6:
             best, best_state, best_epoch, stale = val_loss, copy.deepcopy(model.state_dict()), epoch, 0
         else:
@@ -258,13 +282,28 @@ def _fit_xgb(emb: dict[str, np.ndarray], y: dict[str, np.ndarray], cfg: TrainCon
     import xgboost as xgb
 
     x = cfg.xgb
-    params = {"objective": "multi:softprob", "num_class": NUM_ACTIONS, "tree_method": "hist", "max_depth": x.max_depth,
-              "eta": x.learning_rate, "subsample": x.subsample, "min_child_weight": x.min_child_weight,
-              "eval_metric": "mlogloss", "nthread": threads, "seed": cfg.seed}
+    params = {
+        "objective": "multi:softprob",
+        "num_class": NUM_ACTIONS,
+        "tree_method": "hist",
+        "max_depth": x.max_depth,
+        "eta": x.learning_rate,
+        "subsample": x.subsample,
+        "min_child_weight": x.min_child_weight,
+        "eval_metric": "mlogloss",
+        "nthread": threads,
+        "seed": cfg.seed,
+    }
     dtr = xgb.DMatrix(emb["train"], label=y["train"])
     dva = xgb.DMatrix(emb["val"], label=y["val"])
-    booster = xgb.train(params, dtr, num_boost_round=x.n_estimators, evals=[(dva, "val")],
-                        early_stopping_rounds=x.early_stopping_rounds, verbose_eval=False)
+    booster = xgb.train(
+        params,
+        dtr,
+        num_boost_round=x.n_estimators,
+        evals=[(dva, "val")],
+        early_stopping_rounds=x.early_stopping_rounds,
+        verbose_eval=False,
+    )
     best = int(getattr(booster, "best_iteration", x.n_estimators - 1))
     booster = booster[: best + 1]  # keep only the trees up to the best round: smaller and faster to compile
     log(f"xgboost head: {best + 1} rounds of depth <= {x.max_depth} on {emb['train'].shape[1]}-d embeddings")
@@ -277,7 +316,9 @@ def xgb_predict(booster, emb: np.ndarray) -> np.ndarray:
     return booster.predict(xgb.DMatrix(emb)).reshape(len(emb), NUM_ACTIONS)
 
 
-def train(cfg: TrainConfig, dataset: str | os.PathLike, out_dir: str | os.PathLike, *, verbose: bool = True) -> RunResult:
+def train(
+    cfg: TrainConfig, dataset: str | os.PathLike, out_dir: str | os.PathLike, *, verbose: bool = True
+) -> RunResult:
     """Train a policy on ``dataset`` and write the run folder ``out_dir`` atomically (all or nothing).
 
     Sets torch's thread count and deterministic mode for the run and restores both afterwards.
@@ -305,8 +346,10 @@ def _train(cfg: TrainConfig, dataset, out_dir, verbose: bool) -> RunResult:
     ds = load_training_data(dataset, cfg.images_dir, progress=verbose)
     spec = _image_spec(ds)
     split = make_split(ds, cfg.split, cfg.seed, cfg.val_frac, cfg.test_frac)
-    log(f"dataset {dataset}: {len(ds)} frames {spec.height}x{spec.width}, classes {ds.class_counts()}; "
-        f"{cfg.split} split train/val/test = {len(split.train)}/{len(split.val)}/{len(split.test)}")
+    log(
+        f"dataset {dataset}: {len(ds)} frames {spec.height}x{spec.width}, classes {ds.class_counts()}; "
+        f"{cfg.split} split train/val/test = {len(split.train)}/{len(split.val)}/{len(split.test)}"
+    )
     if cfg.split == "route" and "episode" not in ds.context:
         log("note: the dataset has no episode column, so the route split holds out single frames")
     if len(set(ds.actions[split.train].tolist())) < 2:
@@ -330,31 +373,60 @@ def _train(cfg: TrainConfig, dataset, out_dir, verbose: bool) -> RunResult:
         booster = _fit_xgb(emb, yk, cfg, threads, log)
         mlp_metrics = metrics
         metrics = {k: classification_metrics(yk[k], xgb_predict(booster, emb[k]).argmax(1)) for k in parts}
-        metrics["mlp_head"] = {k: {"accuracy": m["accuracy"], "weighted_f1": m["weighted"]["f1"]} for k, m in mlp_metrics.items()}
+        metrics["mlp_head"] = {
+            k: {"accuracy": m["accuracy"], "weighted_f1": m["weighted"]["f1"]} for k, m in mlp_metrics.items()
+        }
 
     wall = time.perf_counter() - t0
-    summary = {"backbone": model.config["backbone"], "head": cfg.head, "pretrained": pretrained,
-               "params": count_params(model), "mflops": model_mflops(model, spec), "wall_time_s": round(wall, 2),
-               "data_hash": data_hash, "dataset": str(dataset), "frames": len(ds), "split": cfg.split,
-               "epochs_run": len(rows), "best_epoch": best_epoch, "threads": threads, "seed": cfg.seed,
-               "classes": list(ACTIONS), "torch": torch.__version__}
+    summary = {
+        "backbone": model.config["backbone"],
+        "head": cfg.head,
+        "pretrained": pretrained,
+        "params": count_params(model),
+        "mflops": model_mflops(model, spec),
+        "wall_time_s": round(wall, 2),
+        "data_hash": data_hash,
+        "dataset": str(dataset),
+        "frames": len(ds),
+        "split": cfg.split,
+        "epochs_run": len(rows),
+        "best_epoch": best_epoch,
+        "threads": threads,
+        "seed": cfg.seed,
+        "classes": list(ACTIONS),
+        "torch": torch.__version__,
+    }
     metrics = {**metrics, **summary}
-    log(f"test: accuracy {metrics['test']['accuracy']:.4f}, weighted F1 {metrics['test']['weighted']['f1']:.4f} ({wall:.1f}s)")
+    log(
+        f"test: accuracy {metrics['test']['accuracy']:.4f}, weighted F1 {metrics['test']['weighted']['f1']:.4f} ({wall:.1f}s)"
+    )
 
     out_dir = Path(out_dir)
     with staged_dir(out_dir) as tmp:
-        ckpt = save_checkpoint(tmp / "policy.pt", model, spec, head=cfg.head, train_config=cfg.to_dict(),
-                               data_hash=data_hash, pretrained=pretrained, params=summary["params"],
-                               mflops=summary["mflops"], split=cfg.split,
-                               test_metrics={"accuracy": metrics["test"]["accuracy"], "weighted_f1": metrics["test"]["weighted"]["f1"]})
+        ckpt = save_checkpoint(
+            tmp / "policy.pt",
+            model,
+            spec,
+            head=cfg.head,
+            train_config=cfg.to_dict(),
+            data_hash=data_hash,
+            pretrained=pretrained,
+            params=summary["params"],
+            mflops=summary["mflops"],
+            split=cfg.split,
+            test_metrics={"accuracy": metrics["test"]["accuracy"], "weighted_f1": metrics["test"]["weighted"]["f1"]},
+        )
         if booster is not None:
             booster.save_model(str(tmp / XGB_HEAD))
         atomic_write_json(tmp / "metrics.json", metrics)
         atomic_write_json(tmp / "config.json", cfg.to_dict())
         atomic_write_json(tmp / "split.json", split.to_dict(ds))
         _write_curve(rows, tmp)
-        plot_confusion(metrics["test"]["confusion"], tmp / "confusion.png",
-                       f"{summary['backbone']}+{cfg.head}, {cfg.split} split test (n={metrics['test']['n']})")
+        plot_confusion(
+            metrics["test"]["confusion"],
+            tmp / "confusion.png",
+            f"{summary['backbone']}+{cfg.head}, {cfg.split} split test (n={metrics['test']['n']})",
+        )
         table = markdown_table({k: metrics[k] for k in parts})
         atomic_write_text(tmp / "summary.md", table + "\n")
         atomic_write_text(tmp / "train.log", "\n".join(log.lines) + "\n")

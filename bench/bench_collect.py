@@ -10,8 +10,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.common import write_result
 from edgebc.simharness.collect import collect
+
+from bench.common import write_result
 
 
 def main(argv=None) -> int:

@@ -82,22 +82,26 @@ def time_tree_head(bundle: Path, frames: np.ndarray, n: int, warmup: int) -> dic
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="smoke run: fewer frames, smaller training")
-    ap.add_argument("--ckpt", default=None, help="run folder with policy.pt (mlp head); head.xgb.json beside it enables the hybrid")
+    ap.add_argument(
+        "--ckpt", default=None, help="run folder with policy.pt (mlp head); head.xgb.json beside it enables the hybrid"
+    )
     ap.add_argument("--frames", type=int, default=None, help="timed frames per case (default 2000, 300 with --quick)")
     args = ap.parse_args(argv)
     n = args.frames or (300 if args.quick else 2000)
     warmup = 50 if args.quick else 300
 
-    from synthpaths import make_arrays, write_dataset
-
     from edgebc.export import export_bundle
+    from synthpaths import make_arrays, write_dataset
 
     results, cases = {}, {}
     with tempfile.TemporaryDirectory(prefix="bench-runtime-") as tmp:
         tmp = Path(tmp)
         t0 = time.perf_counter()
         if args.ckpt:
-            mlp_run, xgb_run = Path(args.ckpt), Path(args.ckpt) if (Path(args.ckpt) / "head.xgb.json").exists() else None
+            mlp_run, xgb_run = (
+                Path(args.ckpt),
+                Path(args.ckpt) if (Path(args.ckpt) / "head.xgb.json").exists() else None,
+            )
         else:
             train_inline(tmp / "runs", 1000 if args.quick else 3000, 4 if args.quick else 8)
             mlp_run, xgb_run = tmp / "runs" / "mlp", tmp / "runs" / "xgb"
@@ -128,16 +132,31 @@ def main(argv=None) -> int:
 
     int8_1t = results.get("edgecnn_int8@1t", {}).get("act_ms", {}).get("p99")
     tree_p50 = tree.get("tl2cgen", {}).get("us", {}).get("p50")
-    out = {"quick": args.quick, "frames_per_case": n, "warmup": warmup, "ckpt": args.ckpt or "trained inline",
-           "setup_s": {"train_and_data": round(train_s, 1), "export": round(export_s, 1)},
-           "cases": results, "tree_head": tree, "bundle_bytes": sizes,
-           "targets": {"int8_p99_ms_1t": {"target": 1.0, "measured": int8_1t, "met": int8_1t is not None and int8_1t <= 1.0},
-                       "tree_head_us": {"target": 50.0, "measured_p50": tree_p50, "met": tree_p50 is not None and tree_p50 <= 50.0}}}
+    out = {
+        "quick": args.quick,
+        "frames_per_case": n,
+        "warmup": warmup,
+        "ckpt": args.ckpt or "trained inline",
+        "setup_s": {"train_and_data": round(train_s, 1), "export": round(export_s, 1)},
+        "cases": results,
+        "tree_head": tree,
+        "bundle_bytes": sizes,
+        "targets": {
+            "int8_p99_ms_1t": {"target": 1.0, "measured": int8_1t, "met": int8_1t is not None and int8_1t <= 1.0},
+            "tree_head_us": {
+                "target": 50.0,
+                "measured_p50": tree_p50,
+                "met": tree_p50 is not None and tree_p50 <= 50.0,
+            },
+        },
+    }
     print("| case | act p50 ms | act p99 ms | model p50 ms | python overhead p50 ms | engine |")
     print("|---|---:|---:|---:|---:|---|")
     for k, r in results.items():
-        print(f"| {k} | {r['act_ms']['p50']:.3f} | {r['act_ms']['p99']:.3f} | {r['model_ms']['p50']:.3f} | "
-              f"{r['python_overhead_ms_p50']:.3f} | {r['engine']} |")
+        print(
+            f"| {k} | {r['act_ms']['p50']:.3f} | {r['act_ms']['p99']:.3f} | {r['model_ms']['p50']:.3f} | "
+            f"{r['python_overhead_ms_p50']:.3f} | {r['engine']} |"
+        )
     for e, r in tree.items():
         print(f"tree head ({e}, {r['num_tree']} trees): p50 {r['us']['p50']:.1f} us, p99 {r['us']['p99']:.1f} us")
     write_result("runtime", out)

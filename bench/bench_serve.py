@@ -29,7 +29,6 @@ TARGET = {"concurrency": 8, "min_rps": 500.0, "max_p99_ms": 10.0}
 def _bodies(n: int = 64) -> list[bytes]:
     """PNG path images as a frontend would send them (tests/synthpaths: the simulator's look, cheaply)."""
     import cv2
-
     from synthpaths import make_arrays
 
     images, _ = make_arrays(n, seed=7)
@@ -67,10 +66,20 @@ def _summary(concurrency: int, count: int, latencies: list[float], errors: dict[
     def pct(q: float):
         return round(float(np.percentile(lat, q)), 3) if lat.size else None
 
-    return {"concurrency": concurrency, "requests": done, "ok": len(latencies), "errors": sum(errors.values()),
-            "error_kinds": errors, "seconds": round(wall, 3), "rps": round(len(latencies) / wall, 1) if wall else 0.0,
-            "p50_ms": pct(50), "p90_ms": pct(90), "p99_ms": pct(99), "max_ms": round(float(lat.max()), 3) if lat.size else None,
-            "time_capped": done < count}
+    return {
+        "concurrency": concurrency,
+        "requests": done,
+        "ok": len(latencies),
+        "errors": sum(errors.values()),
+        "error_kinds": errors,
+        "seconds": round(wall, 3),
+        "rps": round(len(latencies) / wall, 1) if wall else 0.0,
+        "p50_ms": pct(50),
+        "p90_ms": pct(90),
+        "p99_ms": pct(99),
+        "max_ms": round(float(lat.max()), 3) if lat.size else None,
+        "time_capped": done < count,
+    }
 
 
 async def _load_httpx(url: str, bodies: list[bytes], concurrency: int, count: int, max_seconds: float) -> dict:
@@ -112,8 +121,11 @@ async def _load_raw(url: str, bodies: list[bytes], concurrency: int, count: int,
     read. httpx costs about twice the server's CPU per request; on 2 shared cores that would measure
     the client. Every response is still checked (status 200, JSON with an action)."""
     host, port = url.removeprefix("http://").split(":")
-    reqs = [(f"POST /act HTTP/1.1\r\nHost: {host}\r\nContent-Type: image/png\r\n"
-             f"Content-Length: {len(b)}\r\n\r\n").encode() + b for b in bodies]
+    reqs = [
+        (f"POST /act HTTP/1.1\r\nHost: {host}\r\nContent-Type: image/png\r\nContent-Length: {len(b)}\r\n\r\n").encode()
+        + b
+        for b in bodies
+    ]
     latencies: list[float] = []
     errors: dict[str, int] = {}
     issued = 0
@@ -183,8 +195,11 @@ def _plot(levels: list[dict], path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m bench.bench_serve", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m bench.bench_serve",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     p.add_argument("--quick", action="store_true", help="smoke run: few requests per level")
     p.add_argument("--bundle", type=Path, default=None, help="bundle to serve (default: the torch-free toy bundle)")
     p.add_argument("--concurrency", type=int, nargs="+", default=[1, 8, 32])
@@ -192,8 +207,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-seconds", type=float, default=None, help="time cap per level (default 30, quick 5)")
     p.add_argument("--threads", type=int, default=1, help="edge-serve --threads (onnxruntime intra-op)")
     p.add_argument("--workers", type=int, default=2, help="edge-serve --workers (server processes; one per core)")
-    p.add_argument("--client", choices=sorted(CLIENTS), default="raw",
-                   help="load generator: bare asyncio keep-alive sockets (cheap) or httpx.AsyncClient")
+    p.add_argument(
+        "--client",
+        choices=sorted(CLIENTS),
+        default="raw",
+        help="load generator: bare asyncio keep-alive sockets (cheap) or httpx.AsyncClient",
+    )
     args = p.parse_args(argv)
     count = args.requests or (300 if args.quick else 3000)
     cap = args.max_seconds or (5.0 if args.quick else 30.0)
@@ -228,22 +247,43 @@ def main(argv: list[str] | None = None) -> int:
             stop_server(proc)
 
     at = next((lv for lv in levels if lv["concurrency"] == TARGET["concurrency"]), None)
-    meets = None if at is None else bool(at["errors"] == 0 and at["rps"] >= TARGET["min_rps"]
-                                         and at["p99_ms"] is not None and at["p99_ms"] <= TARGET["max_p99_ms"])
+    meets = (
+        None
+        if at is None
+        else bool(
+            at["errors"] == 0
+            and at["rps"] >= TARGET["min_rps"]
+            and at["p99_ms"] is not None
+            and at["p99_ms"] <= TARGET["max_p99_ms"]
+        )
+    )
     print("| concurrency | requests | errors | req/s | p50 ms | p99 ms | server CPU ms/req | client CPU ms/req |")
     print("|---:|---:|---:|---:|---:|---:|---:|---:|")
     for lv in levels:
-        print(f"| {lv['concurrency']} | {lv['requests']} | {lv['errors']} | {lv['rps']} | {lv['p50_ms']} | {lv['p99_ms']} "
-              f"| {lv['server_cpu_ms_per_request']} | {lv['client_cpu_ms_per_request']} |")
-    print(f"target at concurrency {TARGET['concurrency']} (>= {TARGET['min_rps']:g} req/s, p99 <= {TARGET['max_p99_ms']:g} ms, "
-          f"0 errors): {'met' if meets else 'NOT met' if meets is not None else 'not measured'}")
+        print(
+            f"| {lv['concurrency']} | {lv['requests']} | {lv['errors']} | {lv['rps']} | {lv['p50_ms']} | {lv['p99_ms']} "
+            f"| {lv['server_cpu_ms_per_request']} | {lv['client_cpu_ms_per_request']} |"
+        )
+    print(
+        f"target at concurrency {TARGET['concurrency']} (>= {TARGET['min_rps']:g} req/s, p99 <= {TARGET['max_p99_ms']:g} ms, "
+        f"0 errors): {'met' if meets else 'NOT met' if meets is not None else 'not measured'}"
+    )
     _plot(levels, RESULTS / "serve.png")
-    write_result("serve", {"quick": args.quick, "bundle": "toy (tests/toybundle.py)" if args.bundle is None else str(args.bundle),
-                           "body": "PNG 64x64 synthetic path images", "server": {"threads": args.threads, "workers": args.workers, **_uvicorn_impl()},
-                           "client": {"raw": "asyncio streams, keep-alive", "httpx": "httpx.AsyncClient, keep-alive"}[args.client], "levels": levels,
-                           "target": TARGET, "meets_target": meets,
-                           "plot": "bench/results/serve.png",
-                           "note": "load generator and server share the same cores; client cost is inside the latencies"})
+    write_result(
+        "serve",
+        {
+            "quick": args.quick,
+            "bundle": "toy (tests/toybundle.py)" if args.bundle is None else str(args.bundle),
+            "body": "PNG 64x64 synthetic path images",
+            "server": {"threads": args.threads, "workers": args.workers, **_uvicorn_impl()},
+            "client": {"raw": "asyncio streams, keep-alive", "httpx": "httpx.AsyncClient, keep-alive"}[args.client],
+            "levels": levels,
+            "target": TARGET,
+            "meets_target": meets,
+            "plot": "bench/results/serve.png",
+            "note": "load generator and server share the same cores; client cost is inside the latencies",
+        },
+    )
     return 0 if all(lv["errors"] == 0 for lv in levels) else 1
 
 

@@ -45,7 +45,6 @@ MODELS = {
 
 def make_checkpoint(root: Path, backbone: str, head: str, images: np.ndarray, actions: np.ndarray) -> Path:
     import torch
-
     from edgebc.bc.checkpoint import XGB_HEAD, save_checkpoint
     from edgebc.bc.model import PolicyNet
     from edgebc.runtime.imagespec import ImageSpec
@@ -67,10 +66,9 @@ def make_checkpoint(root: Path, backbone: str, head: str, images: np.ndarray, ac
 
 
 def run(args) -> dict:
-    from synthpaths import make_arrays, write_dataset
-
     from edgebc.export import export_bundle
     from edgebc.runtime.profiler import latency_stats, measure, sample_frames
+    from synthpaths import make_arrays, write_dataset
 
     frames, frames_source = sample_frames()
     names = [n for n in MODELS if not (args.quick and n == "vit_b14+mlp")]
@@ -92,50 +90,92 @@ def run(args) -> dict:
         n, secs = ((10, 0.0) if big else (300, 1.0)) if args.quick else ((60, 5.0) if big else (3000, 5.0))
         if backbone == "vit_b14":
             n = 20
-        print(f"[{name}] exported in {export_s:.0f} s; timing {n}+ frames / {secs:g}+ s at {args.threads} threads", flush=True)
-        raw = measure(work / "bundles" / name, frames, threads=args.threads, frames=n, min_seconds=secs,
-                      warmup=3 if big else 50)
-        total = (np.asarray(raw["samples_ns"]["preprocess"]) + np.asarray(raw["samples_ns"]["inference"])
-                 + np.asarray(raw["samples_ns"]["postprocess"])) / 1e6
+        print(
+            f"[{name}] exported in {export_s:.0f} s; timing {n}+ frames / {secs:g}+ s at {args.threads} threads",
+            flush=True,
+        )
+        raw = measure(
+            work / "bundles" / name, frames, threads=args.threads, frames=n, min_seconds=secs, warmup=3 if big else 50
+        )
+        total = (
+            np.asarray(raw["samples_ns"]["preprocess"])
+            + np.asarray(raw["samples_ns"]["inference"])
+            + np.asarray(raw["samples_ns"]["postprocess"])
+        ) / 1e6
         lat = latency_stats(total)
         loaded = [a for a in manifest["artifacts"] if a["role"] != "reference"]
         rows[name] = {
-            "backbone": backbone, "head": head, "precision": manifest["precision"], "kind": manifest["kind"],
+            "backbone": backbone,
+            "head": head,
+            "precision": manifest["precision"],
+            "kind": manifest["kind"],
             "input": "64x64 path image" + (", resized to 224x224 inside the graph" if big else ""),
-            "parameters": manifest["model"]["parameters"], "frames": lat["n"], "seconds": raw["seconds"],
-            "p50_ms": lat["p50"], "p99_ms": lat["p99"], "mean_ms": lat["mean"], "cov": lat["cov"],
-            "load_ms": raw["load_ms"], "first_inference_ms": raw["first_inference_ms"],
-            "peak_rss_mb": raw["memory_kb"]["end"]["VmHWM"] / 1024, "rss_after_import_mb": raw["memory_kb"]["after_import"]["VmRSS"] / 1024,
-            "disk_mb": sum(a["bytes"] for a in loaded) / 1e6, "artifacts": [a["path"] for a in loaded],
+            "parameters": manifest["model"]["parameters"],
+            "frames": lat["n"],
+            "seconds": raw["seconds"],
+            "p50_ms": lat["p50"],
+            "p99_ms": lat["p99"],
+            "mean_ms": lat["mean"],
+            "cov": lat["cov"],
+            "load_ms": raw["load_ms"],
+            "first_inference_ms": raw["first_inference_ms"],
+            "peak_rss_mb": raw["memory_kb"]["end"]["VmHWM"] / 1024,
+            "rss_after_import_mb": raw["memory_kb"]["after_import"]["VmRSS"] / 1024,
+            "disk_mb": sum(a["bytes"] for a in loaded) / 1e6,
+            "artifacts": [a["path"] for a in loaded],
             "parity_bundle_agreement": manifest["parity"]["checks"]["bundle"]["agreement"],
-            "export_s": export_s, "pid": raw["pid"],
+            "export_s": export_s,
+            "pid": raw["pid"],
         }
-        print(f"[{name}] p50 {lat['p50']:.3f} ms  p99 {lat['p99']:.3f} ms  peak RSS {rows[name]['peak_rss_mb']:.1f} MB  "
-              f"disk {rows[name]['disk_mb']:.3f} MB", flush=True)
+        print(
+            f"[{name}] p50 {lat['p50']:.3f} ms  p99 {lat['p99']:.3f} ms  peak RSS {rows[name]['peak_rss_mb']:.1f} MB  "
+            f"disk {rows[name]['disk_mb']:.3f} MB",
+            flush=True,
+        )
     if tmp is not None:
         tmp.cleanup()
     base = rows[BASELINE]
     for r in rows.values():
-        r["vs_resnet50"] = {"speedup_p50": base["p50_ms"] / r["p50_ms"], "speedup_p99": base["p99_ms"] / r["p99_ms"],
-                            "rss_ratio": r["peak_rss_mb"] / base["peak_rss_mb"], "disk_ratio": r["disk_mb"] / base["disk_mb"]}
+        r["vs_resnet50"] = {
+            "speedup_p50": base["p50_ms"] / r["p50_ms"],
+            "speedup_p99": base["p99_ms"] / r["p99_ms"],
+            "rss_ratio": r["peak_rss_mb"] / base["peak_rss_mb"],
+            "disk_ratio": r["disk_mb"] / base["disk_mb"],
+        }
     targets = {}
     e = rows.get("edgecnn-int8")
     if e is not None:  # absent only when --only left it out
         targets = {
-            "speedup_p50": {"value": e["vs_resnet50"]["speedup_p50"], "target": f">= {TARGETS['speedup_p50_min']:g}x",
-                            "pass": e["vs_resnet50"]["speedup_p50"] >= TARGETS["speedup_p50_min"]},
-            "peak_rss_mb": {"value": e["peak_rss_mb"], "target": f"<= {TARGETS['peak_rss_mb_max']:g} MB",
-                            "pass": e["peak_rss_mb"] <= TARGETS["peak_rss_mb_max"]},
-            "disk_mb": {"value": e["disk_mb"], "target": f"<= {TARGETS['disk_mb_max']:g} MB",
-                        "pass": e["disk_mb"] <= TARGETS["disk_mb_max"]},
+            "speedup_p50": {
+                "value": e["vs_resnet50"]["speedup_p50"],
+                "target": f">= {TARGETS['speedup_p50_min']:g}x",
+                "pass": e["vs_resnet50"]["speedup_p50"] >= TARGETS["speedup_p50_min"],
+            },
+            "peak_rss_mb": {
+                "value": e["peak_rss_mb"],
+                "target": f"<= {TARGETS['peak_rss_mb_max']:g} MB",
+                "pass": e["peak_rss_mb"] <= TARGETS["peak_rss_mb_max"],
+            },
+            "disk_mb": {
+                "value": e["disk_mb"],
+                "target": f"<= {TARGETS['disk_mb_max']:g} MB",
+                "pass": e["disk_mb"] <= TARGETS["disk_mb_max"],
+            },
         }
     import onnxruntime
 
-    return {"quick": args.quick, "threads": args.threads, "weights": "untrained (seeded init): timing and size only",
-            "inputs": frames_source, "onnxruntime": onnxruntime.__version__,
-            "method": "edgebc.runtime.profiler.measure: fresh subprocess per bundle, single stream, VmHWM peak RSS",
-            "models": rows, "targets_edgecnn_int8": targets, "paper_reference": PAPER,
-            "load_average_at_start": LOAD_AT_START}
+    return {
+        "quick": args.quick,
+        "threads": args.threads,
+        "weights": "untrained (seeded init): timing and size only",
+        "inputs": frames_source,
+        "onnxruntime": onnxruntime.__version__,
+        "method": "edgebc.runtime.profiler.measure: fresh subprocess per bundle, single stream, VmHWM peak RSS",
+        "models": rows,
+        "targets_edgecnn_int8": targets,
+        "paper_reference": PAPER,
+        "load_average_at_start": LOAD_AT_START,
+    }
 
 
 # The 1-min load average when the module starts: a busy host shows up in the result, not in a fixed caveat.
@@ -143,21 +183,40 @@ LOAD_AT_START = round(os.getloadavg()[0], 2)
 
 
 def markdown(res: dict) -> str:
-    out = [f"## Side by side at {res['threads']} threads ({res['weights']})", "",
-           "| model | precision | p50 ms | p99 ms | peak RSS MB | disk MB | p50 speedup vs ResNet50 | RSS vs ResNet50 | disk vs ResNet50 |",
-           "|---|---|---|---|---|---|---|---|---|"]
+    out = [
+        f"## Side by side at {res['threads']} threads ({res['weights']})",
+        "",
+        "| model | precision | p50 ms | p99 ms | peak RSS MB | disk MB | p50 speedup vs ResNet50 | RSS vs ResNet50 | disk vs ResNet50 |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for name, r in res["models"].items():
         v = r["vs_resnet50"]
-        out.append(f"| {name} | {r['precision']} | {r['p50_ms']:.3f} | {r['p99_ms']:.3f} | {r['peak_rss_mb']:.1f} | {r['disk_mb']:.3f} | "
-                   f"{v['speedup_p50']:.1f}x | {v['rss_ratio']:.2f} | {v['disk_ratio']:.4f} |")
+        out.append(
+            f"| {name} | {r['precision']} | {r['p50_ms']:.3f} | {r['p99_ms']:.3f} | {r['peak_rss_mb']:.1f} | {r['disk_mb']:.3f} | "
+            f"{v['speedup_p50']:.1f}x | {v['rss_ratio']:.2f} | {v['disk_ratio']:.4f} |"
+        )
     p = res["paper_reference"]
-    out.append(f"| *{p['model']}: the paper's figures, {p['host']}, not measured here* | fp32 | *{p['latency_ms_per_frame']} (per frame)* "
-               f"| – | *{p['ram_gb']} GB* | *{p['disk_mb']:g}* | – | – | – |")
-    out += ["", f"Paper's figures (for reference, not measured here): {p['model']} on {p['host']}: "
-            f"{p['latency_ms_per_frame']} ms/frame, {p['ram_gb']} GB RAM, {p['disk_mb']:g} MB on disk.", "",
-            "Targets for edgecnn int8: " + ("; ".join(f"{k} {t['value']:.3g} ({t['target']}) {'PASS' if t['pass'] else 'FAIL'}"
-                                                  for k, t in res["targets_edgecnn_int8"].items()) or "not run"),
-            "", f"1-min load average at the start of the run: {res['load_average_at_start']} on {os.cpu_count()} cores.", ""]
+    out.append(
+        f"| *{p['model']}: the paper's figures, {p['host']}, not measured here* | fp32 | *{p['latency_ms_per_frame']} (per frame)* "
+        f"| – | *{p['ram_gb']} GB* | *{p['disk_mb']:g}* | – | – | – |"
+    )
+    out += [
+        "",
+        f"Paper's figures (for reference, not measured here): {p['model']} on {p['host']}: "
+        f"{p['latency_ms_per_frame']} ms/frame, {p['ram_gb']} GB RAM, {p['disk_mb']:g} MB on disk.",
+        "",
+        "Targets for edgecnn int8: "
+        + (
+            "; ".join(
+                f"{k} {t['value']:.3g} ({t['target']}) {'PASS' if t['pass'] else 'FAIL'}"
+                for k, t in res["targets_edgecnn_int8"].items()
+            )
+            or "not run"
+        ),
+        "",
+        f"1-min load average at the start of the run: {res['load_average_at_start']} on {os.cpu_count()} cores.",
+        "",
+    ]
     return "\n".join(out)
 
 
@@ -170,9 +229,14 @@ def plot(res: dict, path: Path) -> None:
 
     names = list(res["models"])
     fig, axes = plt.subplots(1, 3, figsize=(13, 4), dpi=100)
-    for ax, (key, label, target, log) in zip(axes, [("p50_ms", "p50 latency (ms, log)", None, True),
-                                                    ("peak_rss_mb", "peak RSS of the policy process (MB)", TARGETS["peak_rss_mb_max"], False),
-                                                    ("disk_mb", "size on disk (MB, log)", TARGETS["disk_mb_max"], True)]):
+    for ax, (key, label, target, log) in zip(
+        axes,
+        [
+            ("p50_ms", "p50 latency (ms, log)", None, True),
+            ("peak_rss_mb", "peak RSS of the policy process (MB)", TARGETS["peak_rss_mb_max"], False),
+            ("disk_mb", "size on disk (MB, log)", TARGETS["disk_mb_max"], True),
+        ],
+    ):
         vals = [res["models"][n][key] for n in names]
         ax.barh(names, vals, color=["#228833" if n.startswith("edgecnn") else "#4477aa" for n in names])
         if log:
@@ -184,7 +248,10 @@ def plot(res: dict, path: Path) -> None:
         ax.invert_yaxis()
     for ax in axes[1:]:
         ax.set_yticklabels([])
-    fig.suptitle(f"edgebc side by side, {res['threads']} threads, untrained weights, load {res['load_average_at_start']:.2f} at start", fontsize=10)
+    fig.suptitle(
+        f"edgebc side by side, {res['threads']} threads, untrained weights, load {res['load_average_at_start']:.2f} at start",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

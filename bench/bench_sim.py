@@ -11,12 +11,11 @@ import argparse
 import time
 from collections import Counter
 
-import numpy as np
-
-from bench.common import write_result
 from edgebc.runtime.actions import Action
 from edgebc.simharness.env import DrivingEnv
 from edgebc.simharness.town import generate_town, t_junction
+
+from bench.common import write_result
 
 
 def drive_routes(env: DrivingEnv, routes: range) -> dict:
@@ -34,10 +33,18 @@ def drive_routes(env: DrivingEnv, routes: range) -> dict:
         ends[info["termination"]] += 1
         clean = info["termination"] == "goal" and not events
         bad += not clean
-        per_route.append({"route": k, "termination": info["termination"], "events": events, "length_m": info["route_length_m"]})
+        per_route.append(
+            {"route": k, "termination": info["termination"], "events": events, "length_m": info["route_length_m"]}
+        )
     wall = time.perf_counter() - t0
-    return {"steps": steps, "wall_s": wall, "terminations": dict(ends), "routes": len(routes), "failed": bad,
-            "failures": [r for r in per_route if r["termination"] != "goal" or r["events"]]}
+    return {
+        "steps": steps,
+        "wall_s": wall,
+        "terminations": dict(ends),
+        "routes": len(routes),
+        "failed": bad,
+        "failures": [r for r in per_route if r["termination"] != "goal" or r["events"]],
+    }
 
 
 def braking_distance(physics_hz: float) -> tuple[float, float]:
@@ -89,15 +96,24 @@ def main(argv=None) -> int:
         "expert_routes": total["routes"],
         "expert_clean_routes": total["routes"] - total["failed"],
         "expert_success": round(1 - total["failed"] / max(1, total["routes"]), 4),
-        "physics_rate_comparison": {f"{int(hz)}Hz": {"steps_per_s": round(rate[hz], 1),
-                                                      "brake_from_m_s": round(brake[hz][1], 3),
-                                                      "braking_distance_m": round(brake[hz][0], 3)} for hz in rate},
+        "physics_rate_comparison": {
+            f"{int(hz)}Hz": {
+                "steps_per_s": round(rate[hz], 1),
+                "brake_from_m_s": round(brake[hz][1], 3),
+                "braking_distance_m": round(brake[hz][0], 3),
+            }
+            for hz in rate
+        },
         "towns": runs,
     }
     print(f"expert + renderer: {result['steps_per_s_per_core']} control steps/s on one core (target 500)")
-    print(f"expert: {result['expert_clean_routes']}/{result['expert_routes']} routes clean (goal, no collision or infraction)")
+    print(
+        f"expert: {result['expert_clean_routes']}/{result['expert_routes']} routes clean (goal, no collision or infraction)"
+    )
     for k, v in result["physics_rate_comparison"].items():
-        print(f"  physics {k}: {v['steps_per_s']} steps/s, braking from {v['brake_from_m_s']} m/s in {v['braking_distance_m']} m")
+        print(
+            f"  physics {k}: {v['steps_per_s']} steps/s, braking from {v['brake_from_m_s']} m/s in {v['braking_distance_m']} m"
+        )
     write_result("sim", result)
     return 0
 

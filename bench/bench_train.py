@@ -27,10 +27,22 @@ def make_dataset(out: Path, frames: int, seed: int = 0) -> dict:
     """A dataset of about ``frames`` frames: edge-collect if present, else the synthetic stand-in."""
     t0 = time.perf_counter()
     if importlib.util.find_spec("edgebc.simharness.collect") is not None:
-        cmd = [str(Path(sys.executable).parent / "edge-collect"), "--out", str(out), "--frames", str(frames), "--seed", str(seed)]
+        cmd = [
+            str(Path(sys.executable).parent / "edge-collect"),
+            "--out",
+            str(out),
+            "--frames",
+            str(frames),
+            "--seed",
+            str(seed),
+        ]
         r = subprocess.run(cmd, capture_output=True, text=True)
         if r.returncode == 0:
-            return {"source": "edge-collect", "command": " ".join(cmd[1:]), "seconds": round(time.perf_counter() - t0, 1)}
+            return {
+                "source": "edge-collect",
+                "command": " ".join(cmd[1:]),
+                "seconds": round(time.perf_counter() - t0, 1),
+            }
         print(f"edge-collect failed ({r.stderr.strip().splitlines()[-1:]}); using synthetic data", file=sys.stderr)
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     from synthpaths import write_dataset
@@ -48,7 +60,6 @@ def augment_label_check(ds_path: Path, n: int = 2000) -> dict:
         return {"skipped": f"simharness not importable ({e})"}
     import numpy as np
     import torch
-
     from edgebc.bc.augment import AugmentConfig, augment_batch
     from edgebc.bc.data import load_training_data
     from edgebc.runtime.imagespec import ImageSpec
@@ -61,17 +72,31 @@ def augment_label_check(ds_path: Path, n: int = 2000) -> dict:
     xa, ya = augment_batch(x, y, AugmentConfig(), torch.Generator().manual_seed(0))
     before = np.array([label_from_image(im, r) for im in ds.images[idx]], dtype=object)
     after = np.array([label_from_image(im, r) for im in xa[:, 0].numpy().astype(np.uint8)], dtype=object)
-    return {"frames": len(idx), "dataset_labels_explained_by_image": float(np.mean(before == ds.actions[idx])),
-            "augmented_label_changed": float(np.mean(after != ya.numpy()))}
+    return {
+        "frames": len(idx),
+        "dataset_labels_explained_by_image": float(np.mean(before == ds.actions[idx])),
+        "augmented_label_changed": float(np.mean(after != ya.numpy())),
+    }
 
 
 def _summary(r, extra: dict | None = None) -> dict:
     m = r.metrics
-    return {"wall_time_s": m["wall_time_s"], "epochs_run": m["epochs_run"], "best_epoch": m["best_epoch"],
-            "params": m["params"], "mflops": m["mflops"], "pretrained": m["pretrained"], "split": m["split"],
-            "frames": m["frames"], "test_n": m["test"]["n"], "test_accuracy": round(m["test"]["accuracy"], 4),
-            "test_weighted_f1": round(m["test"]["weighted"]["f1"], 4), "test_macro_f1": round(m["test"]["macro"]["f1"], 4),
-            "val_weighted_f1": round(m["val"]["weighted"]["f1"], 4), **(extra or {})}
+    return {
+        "wall_time_s": m["wall_time_s"],
+        "epochs_run": m["epochs_run"],
+        "best_epoch": m["best_epoch"],
+        "params": m["params"],
+        "mflops": m["mflops"],
+        "pretrained": m["pretrained"],
+        "split": m["split"],
+        "frames": m["frames"],
+        "test_n": m["test"]["n"],
+        "test_accuracy": round(m["test"]["accuracy"], 4),
+        "test_weighted_f1": round(m["test"]["weighted"]["f1"], 4),
+        "test_macro_f1": round(m["test"]["macro"]["f1"], 4),
+        "val_weighted_f1": round(m["val"]["weighted"]["f1"], 4),
+        **(extra or {}),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -87,8 +112,15 @@ def main(argv: list[str] | None = None) -> int:
 
     frames = a.frames or (2000 if a.quick else 20000)
     epochs = 5 if a.quick else TrainConfig().epochs
-    result: dict = {"quick": a.quick, "threads": a.threads, "targets": {"wall_time_s": TARGET_WALL_S, "route_test_weighted_f1": TARGET_F1,
-                                                                         "paper_random_split_weighted_f1": PAPER_WEIGHTED_F1}}
+    result: dict = {
+        "quick": a.quick,
+        "threads": a.threads,
+        "targets": {
+            "wall_time_s": TARGET_WALL_S,
+            "route_test_weighted_f1": TARGET_F1,
+            "paper_random_split_weighted_f1": PAPER_WEIGHTED_F1,
+        },
+    }
     with tempfile.TemporaryDirectory(prefix="bench_train.") as tmp:
         tmp = Path(tmp)
         ds = Path(a.dataset) if a.dataset else tmp / "ds"
@@ -103,13 +135,21 @@ def main(argv: list[str] | None = None) -> int:
             result[f"edgecnn_mlp_{split}"] = _summary(r, {"epochs": epochs, "batch_size": cfg.batch_size})
         xcfg = TrainConfig(head="xgboost", init=str(runs["route"].checkpoint), epochs=0, threads=a.threads)
         r = train(xcfg, ds, tmp / "edgecnn_xgb_route")
-        result["edgecnn_xgboost_route"] = _summary(r, {"note": "XGBoost on the frozen embeddings of edgecnn_mlp_route (its wall time excludes that run)",
-                                                      "xgb_rounds_max": xcfg.xgb.n_estimators, "xgb_max_depth": xcfg.xgb.max_depth})
+        result["edgecnn_xgboost_route"] = _summary(
+            r,
+            {
+                "note": "XGBoost on the frozen embeddings of edgecnn_mlp_route (its wall time excludes that run)",
+                "xgb_rounds_max": xcfg.xgb.n_estimators,
+                "xgb_max_depth": xcfg.xgb.max_depth,
+            },
+        )
 
         route = result["edgecnn_mlp_route"]
-        result["verdict"] = {"wall_time_ok": route["wall_time_s"] < TARGET_WALL_S,
-                             "route_f1_ok": route["test_weighted_f1"] >= TARGET_F1,
-                             "random_f1_vs_paper": round(result["edgecnn_mlp_random"]["test_weighted_f1"] - PAPER_WEIGHTED_F1, 4)}
+        result["verdict"] = {
+            "wall_time_ok": route["wall_time_s"] < TARGET_WALL_S,
+            "route_f1_ok": route["test_weighted_f1"] >= TARGET_F1,
+            "random_f1_vs_paper": round(result["edgecnn_mlp_random"]["test_weighted_f1"] - PAPER_WEIGHTED_F1, 4),
+        }
 
         reference = {}
         if not (a.quick or a.no_reference):
@@ -125,17 +165,26 @@ def main(argv: list[str] | None = None) -> int:
                 for i in range(0, len(src), step):
                     w.add(src.images[i], int(src.actions[i]), episode=str(eps[i]))
             for name, size in (("mobilenet_v3_large", 64), ("resnet50", 64), ("vit_b14", 42)):
-                cfg = TrainConfig(backbone=name, input_size=size, epochs=2, batch_size=32, lr=1e-3, threads=a.threads, patience=2)
+                cfg = TrainConfig(
+                    backbone=name, input_size=size, epochs=2, batch_size=32, lr=1e-3, threads=a.threads, patience=2
+                )
                 r = train(cfg, small, tmp / name)
-                reference[name] = _summary(r, {"reduced": f"{r.metrics['frames']} frames, input {size} (paper: 224), "
-                                                          f"{cfg.epochs} epochs, from scratch: a cost/plumbing figure, not the paper's accuracy"})
+                reference[name] = _summary(
+                    r,
+                    {
+                        "reduced": f"{r.metrics['frames']} frames, input {size} (paper: 224), "
+                        f"{cfg.epochs} epochs, from scratch: a cost/plumbing figure, not the paper's accuracy"
+                    },
+                )
         result["reference_backbones"] = reference or {"skipped": "quick mode or --no-reference"}
 
     name = "train_quick" if a.quick else "train"
     write_result(name, result)
-    print(f"edgecnn route: {route['wall_time_s']}s, test weighted F1 {route['test_weighted_f1']} (target {TARGET_F1}); "
-          f"random: {result['edgecnn_mlp_random']['test_weighted_f1']} (paper {PAPER_WEIGHTED_F1}); "
-          f"xgboost head route: {result['edgecnn_xgboost_route']['test_weighted_f1']}")
+    print(
+        f"edgecnn route: {route['wall_time_s']}s, test weighted F1 {route['test_weighted_f1']} (target {TARGET_F1}); "
+        f"random: {result['edgecnn_mlp_random']['test_weighted_f1']} (paper {PAPER_WEIGHTED_F1}); "
+        f"xgboost head route: {result['edgecnn_xgboost_route']['test_weighted_f1']}"
+    )
     return 0
 
 

@@ -17,18 +17,40 @@ def summary(demo: Path) -> str:
     lat = p["timing"]["latency_ms"]
     size = next(v["value"] for v in p["verdicts"] if v["budget"] == "model_size_mb")
     rows = [
-        ("offline: held-out-route test accuracy", f"{m['test']['accuracy'] * 100:.2f} %  (weighted F1 {m['test']['weighted']['f1']:.4f}, {m['test']['n']} frames)"),
-        ("model", f"{m['backbone']} + {m['head']}, {m['params']:,} parameters, " + (f"pretrained from {m['pretrained']}" if m['pretrained'] else "trained from scratch")),
-        ("bundle latency p50 / p99", f"{lat['p50']:.3f} / {lat['p99']:.3f} ms  ({p['profile']['name']}, {p['emulation']['threads_used']} threads)"),
+        (
+            "offline: held-out-route test accuracy",
+            f"{m['test']['accuracy'] * 100:.2f} %  (weighted F1 {m['test']['weighted']['f1']:.4f}, {m['test']['n']} frames)",
+        ),
+        (
+            "model",
+            f"{m['backbone']} + {m['head']}, {m['params']:,} parameters, "
+            + (f"pretrained from {m['pretrained']}" if m["pretrained"] else "trained from scratch"),
+        ),
+        (
+            "bundle latency p50 / p99",
+            f"{lat['p50']:.3f} / {lat['p99']:.3f} ms  ({p['profile']['name']}, {p['emulation']['threads_used']} threads)",
+        ),
         ("policy process peak RSS / size", f"{p['memory']['peak_rss_mb']:.1f} MB / {size * 1000:.0f} kB"),
-        ("closed loop: success rate", f"{r['success_rate_pct']:.1f} %  over {r['episodes']} held-out routes, {r['km_driven']:.1f} km"),
-        ("closed loop: driving score / completion", f"{r['driving_score_mean']:.1f} / {r['completion_mean_pct']:.1f} %"),
-        ("closed loop: collisions / infractions", f"{r['collisions']} / {r['infractions']} (red light {r['red_lights']}, stop sign {r['stop_signs']})"),
+        (
+            "closed loop: success rate",
+            f"{r['success_rate_pct']:.1f} %  over {r['episodes']} held-out routes, {r['km_driven']:.1f} km",
+        ),
+        (
+            "closed loop: driving score / completion",
+            f"{r['driving_score_mean']:.1f} / {r['completion_mean_pct']:.1f} %",
+        ),
+        (
+            "closed loop: collisions / infractions",
+            f"{r['collisions']} / {r['infractions']} (red light {r['red_lights']}, stop sign {r['stop_signs']})",
+        ),
     ]
     w = max(len(k) for k, _ in rows)
     lines = [f"edgebc demo — outputs in {demo}/", ""]
     lines += [f"  {k:<{w}}  {v}" for k, v in rows]
-    lines += ["", f"  dataset {demo}/data  run {demo}/run  bundle {demo}/bundle  profile {demo}/profile  closed loop {demo}/closed-loop"]
+    lines += [
+        "",
+        f"  dataset {demo}/data  run {demo}/run  bundle {demo}/bundle  profile {demo}/profile  closed loop {demo}/closed-loop",
+    ]
     return "\n".join(lines)
 
 

@@ -7,6 +7,7 @@ renderer (``edgebc.simharness.render.PathRenderer``) on route-like geometry (``-
 the default), else the synthetic path images of tests/synthpaths.py (``--source synthetic``). The source is recorded inside the file and shown in
 every profile report. Not a benchmark (no ``bench_`` prefix): ``make bench`` does not run it.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -15,7 +16,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-
 from edgebc.runtime.atomic import atomic_write_bytes
 
 OUT = Path(__file__).resolve().parent.parent / "profiles" / "sample_frames.npz"
@@ -28,7 +28,11 @@ def frames_from_dataset(path: str, n: int, seed: int) -> tuple[np.ndarray, np.nd
     # Stratified by action so that every branch of the policy (including stop) is exercised.
     rng = np.random.default_rng(seed)
     idx = np.concatenate([rng.permutation(np.flatnonzero(ds.actions == a))[: n // 4] for a in range(4)])
-    return ds.images[idx], ds.actions[idx], f"edge-collect dataset {Path(path).name} ({len(ds)} frames, {len(idx)} sampled)"
+    return (
+        ds.images[idx],
+        ds.actions[idx],
+        f"edge-collect dataset {Path(path).name} ({len(ds)} frames, {len(idx)} sampled)",
+    )
 
 
 def frames_from_renderer(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, str]:
@@ -56,8 +60,11 @@ def frames_from_renderer(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, str
         stop = wps[int(rng.integers(2, 6))] if kind == 3 else None
         images.append(r.render(0.0, 0.0, float(rng.normal(0, 0.05)), wps, stop))
         actions.append(kind)
-    return (np.stack(images), np.asarray(actions, np.int64),
-            "edgebc.simharness.render.PathRenderer (camera view) on route-like geometry (straights, junction turns, stops)")
+    return (
+        np.stack(images),
+        np.asarray(actions, np.int64),
+        "edgebc.simharness.render.PathRenderer (camera view) on route-like geometry (straights, junction turns, stops)",
+    )
 
 
 def frames_synthetic(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, str]:
@@ -73,8 +80,12 @@ def main(argv=None) -> int:
     ap.add_argument("--dataset", help="edge-collect dataset folder to sample from")
     ap.add_argument("--n", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--source", choices=("renderer", "synthetic"), default="renderer",
-                    help="without --dataset: the simulator's renderer, or tests/synthpaths.py")
+    ap.add_argument(
+        "--source",
+        choices=("renderer", "synthetic"),
+        default="renderer",
+        help="without --dataset: the simulator's renderer, or tests/synthpaths.py",
+    )
     args = ap.parse_args(argv)
     ap_source = args.source
     if args.dataset:

@@ -23,12 +23,12 @@ from importlib import metadata
 from pathlib import Path
 
 import numpy as np
-
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import atomic_write_json, staged_dir
 from edgebc.runtime.manifest import FORMAT, FORMAT_VERSION, MANIFEST, artifact_entry, sha256_file
 
-from . import onnx_export, parity as par, quantize, trees
+from . import onnx_export, quantize, trees
+from . import parity as par
 from .errors import ExportError
 
 TOOLS = ("torch", "onnx", "onnxruntime", "xgboost", "treelite", "tl2cgen", "numpy", "edgebc")
@@ -65,16 +65,36 @@ def _frames_for(ck, spec, *, calib, calib_size, parity, parity_size, int8) -> tu
     if parity is not None:
         held = par.dataset_frames(parity, spec, parity_size, "parity")
     else:
-        held = (par.split_frames(ck.path.parent, ck.meta, spec, parity_size)
-                or (par.FrameSet(*par.sample(calib_set.images, calib_set.actions, parity_size), calib_set.source, "calibration")
-                    if calib_set is not None else None)
-                or par.probe_frames(spec, min(parity_size, 256)))
+        held = (
+            par.split_frames(ck.path.parent, ck.meta, spec, parity_size)
+            or (
+                par.FrameSet(
+                    *par.sample(calib_set.images, calib_set.actions, parity_size), calib_set.source, "calibration"
+                )
+                if calib_set is not None
+                else None
+            )
+            or par.probe_frames(spec, min(parity_size, 256))
+        )
     return calib_set, held
 
 
-def export_bundle(ckpt, out_dir, *, int8: bool = False, calib=None, calib_method: str = "minmax", calib_size: int = 300,
-                  parity=None, min_agreement: float = 0.99, compile_trees: bool = True, opset: int = 17,
-                  parity_size: int = 1000, name: str | None = None, on_step=None) -> dict:
+def export_bundle(
+    ckpt,
+    out_dir,
+    *,
+    int8: bool = False,
+    calib=None,
+    calib_method: str = "minmax",
+    calib_size: int = 300,
+    parity=None,
+    min_agreement: float = 0.99,
+    compile_trees: bool = True,
+    opset: int = 17,
+    parity_size: int = 1000,
+    name: str | None = None,
+    on_step=None,
+) -> dict:
     """Export the checkpoint ``ckpt`` (run folder or policy.pt) as a bundle folder ``out_dir``; returns the manifest.
 
     Raises ExportError (and leaves nothing at ``out_dir``) when any parity check agrees on fewer than
@@ -85,7 +105,9 @@ def export_bundle(ckpt, out_dir, *, int8: bool = False, calib=None, calib_method
 
     step = on_step or (lambda label: None)
     if calib_method not in quantize.CALIB_METHODS:
-        raise ExportError(f"unknown calibration method {calib_method!r} (choose from {', '.join(quantize.CALIB_METHODS)})")
+        raise ExportError(
+            f"unknown calibration method {calib_method!r} (choose from {', '.join(quantize.CALIB_METHODS)})"
+        )
     if not 0.0 <= min_agreement <= 1.0:
         raise ExportError(f"min_agreement must be within 0..1, got {min_agreement}")
     step("load checkpoint")
@@ -97,8 +119,9 @@ def export_bundle(ckpt, out_dir, *, int8: bool = False, calib=None, calib_method
     if hybrid and not ck.xgb_path.is_file():
         raise ExportError(f"{ck.path}: the checkpoint has an xgboost head but {ck.xgb_path} is missing")
     step("load frames")
-    calib_set, held = _frames_for(ck, spec, calib=calib, calib_size=calib_size, parity=parity,
-                                  parity_size=parity_size, int8=int8)
+    calib_set, held = _frames_for(
+        ck, spec, calib=calib, calib_size=calib_size, parity=parity, parity_size=parity_size, int8=int8
+    )
 
     stem, out_name = ("backbone", "embedding") if hybrid else ("policy", "probs")
     module = EmbeddingOutput(ck.model) if hybrid else ProbsOutput(ck.model)
@@ -113,49 +136,95 @@ def export_bundle(ckpt, out_dir, *, int8: bool = False, calib=None, calib_method
         quant = None
         if int8:
             step("quantise int8")
-            quant = quantize.quantize_int8(raw, tmp / f"{stem}.onnx", calib_set.images, method=calib_method,
-                                           input_name=onnx_export.INPUT_NAME)
+            quant = quantize.quantize_int8(
+                raw, tmp / f"{stem}.onnx", calib_set.images, method=calib_method, input_name=onnx_export.INPUT_NAME
+            )
         main_role = "backbone" if hybrid else "policy"
-        artifacts.append(artifact_entry(tmp, f"{stem}.onnx", main_role, "onnx", precision=precision,
-                                        graph=onnx_export.graph_facts(tmp / f"{stem}.onnx")))
+        artifacts.append(
+            artifact_entry(
+                tmp,
+                f"{stem}.onnx",
+                main_role,
+                "onnx",
+                precision=precision,
+                graph=onnx_export.graph_facts(tmp / f"{stem}.onnx"),
+            )
+        )
         if int8:
-            artifacts.append(artifact_entry(tmp, fp32_name, "reference", "onnx", precision="fp32",
-                                            graph=onnx_export.graph_facts(tmp / fp32_name)))
+            artifacts.append(
+                artifact_entry(
+                    tmp,
+                    fp32_name,
+                    "reference",
+                    "onnx",
+                    precision="fp32",
+                    graph=onnx_export.graph_facts(tmp / fp32_name),
+                )
+            )
         tree_info = None
         if hybrid:
             step("convert trees")
             tmodel = trees.convert_xgboost(ck.xgb_path, tmp / "head.treelite")
             shutil.copyfile(ck.xgb_path, tmp / "head.xgb.json")
-            tree_info = {"num_tree": int(tmodel.num_tree), "num_feature": int(tmodel.num_feature),
-                         "engines": ["tl2cgen", "gtil"], "compiled": False}
+            tree_info = {
+                "num_tree": int(tmodel.num_tree),
+                "num_feature": int(tmodel.num_feature),
+                "engines": ["tl2cgen", "gtil"],
+                "compiled": False,
+            }
             if tmodel.num_feature != ck.model.embedding_dim:
-                raise ExportError(f"{ck.xgb_path}: the XGBoost head reads {tmodel.num_feature} features, "
-                                  f"the backbone embeds {ck.model.embedding_dim}")
-            artifacts.append(artifact_entry(tmp, "head.treelite", "tree_head", "treelite",
-                                            treelite_version=tool_versions()["treelite"]))
+                raise ExportError(
+                    f"{ck.xgb_path}: the XGBoost head reads {tmodel.num_feature} features, "
+                    f"the backbone embeds {ck.model.embedding_dim}"
+                )
+            artifacts.append(
+                artifact_entry(
+                    tmp, "head.treelite", "tree_head", "treelite", treelite_version=tool_versions()["treelite"]
+                )
+            )
             if compile_trees and trees.compiler() is not None:
                 step("compile trees")
                 extra = trees.compile_lib(tmodel, tmp / "head.so")
                 artifacts.append(artifact_entry(tmp, "head.so", "tree_head_lib", "tl2cgen", **extra))
                 tree_info["compiled"] = True
             else:
-                tree_info["not_compiled_because"] = "--no-compile" if not compile_trees else "no C compiler (gcc) on the exporting host"
+                tree_info["not_compiled_because"] = (
+                    "--no-compile" if not compile_trees else "no C compiler (gcc) on the exporting host"
+                )
                 if compile_trees:
-                    warnings.warn("no gcc found: the bundle's tree head will be predicted with treelite.gtil", stacklevel=2)
+                    warnings.warn(
+                        "no gcc found: the bundle's tree head will be predicted with treelite.gtil", stacklevel=2
+                    )
             artifacts.append(artifact_entry(tmp, "head.xgb.json", "reference", "xgboost-json"))
 
         manifest = {
-            "format": FORMAT, "format_version": FORMAT_VERSION,
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
             "name": name or Path(out_dir).name,
-            "kind": "hybrid" if hybrid else "onnx", "precision": precision,
-            "classes": list(ACTIONS), "image_spec": spec.to_dict(),
-            "input": {"name": onnx_export.INPUT_NAME, "shape": [None, 1, spec.height, spec.width], "dtype": "float32",
-                      "layout": "NCHW", "encoding": "raw grayscale pixel values 0..255 (uint8 image cast to float32)"},
-            "output": {"name": "probs", "shape": [None, len(ACTIONS)], "meaning": "softmax probabilities in classes order"},
+            "kind": "hybrid" if hybrid else "onnx",
+            "precision": precision,
+            "classes": list(ACTIONS),
+            "image_spec": spec.to_dict(),
+            "input": {
+                "name": onnx_export.INPUT_NAME,
+                "shape": [None, 1, spec.height, spec.width],
+                "dtype": "float32",
+                "layout": "NCHW",
+                "encoding": "raw grayscale pixel values 0..255 (uint8 image cast to float32)",
+            },
+            "output": {
+                "name": "probs",
+                "shape": [None, len(ACTIONS)],
+                "meaning": "softmax probabilities in classes order",
+            },
             "preprocessing": ck.model.pre.describe(),
-            "model": {"backbone": ck.meta["model"]["backbone"], "head": ck.head, "config": ck.meta["model"],
-                      "embedding_dim": int(ck.model.embedding_dim),
-                      "parameters": int(sum(p.numel() for p in ck.model.parameters()))},
+            "model": {
+                "backbone": ck.meta["model"]["backbone"],
+                "head": ck.head,
+                "config": ck.meta["model"],
+                "embedding_dim": int(ck.model.embedding_dim),
+                "parameters": int(sum(p.numel() for p in ck.model.parameters())),
+            },
             "artifacts": artifacts,
             "quantization": quant,
             "parity": {},
@@ -163,34 +232,46 @@ def export_bundle(ckpt, out_dir, *, int8: bool = False, calib=None, calib_method
             "source": _source(ck),
         }
         if hybrid:
-            manifest["backbone_output"] = {"name": out_name, "shape": [None, int(ck.model.embedding_dim)],
-                                           "meaning": "backbone embedding fed to the tree head"}
+            manifest["backbone_output"] = {
+                "name": out_name,
+                "shape": [None, int(ck.model.embedding_dim)],
+                "meaning": "backbone embedding fed to the tree head",
+            }
             manifest["tree_head"] = tree_info
         atomic_write_json(tmp / MANIFEST, manifest)
 
         step("parity")
-        manifest["parity"] = _parity(ck, module, tmp, held, hybrid=hybrid, int8=int8, fp32_name=fp32_name,
-                                     min_agreement=min_agreement)
+        manifest["parity"] = _parity(
+            ck, module, tmp, held, hybrid=hybrid, int8=int8, fp32_name=fp32_name, min_agreement=min_agreement
+        )
         atomic_write_json(tmp / MANIFEST, manifest)
         if not manifest["parity"]["passed"]:
-            bad = ", ".join(f"{k} {manifest['parity']['checks'][k]['agreement']:.4f}" for k in manifest["parity"]["failed"])
-            raise ExportError(f"parity failed: argmax agreement below {min_agreement} for {bad} "
-                              f"on {len(held.images)} frames of {held.source}; nothing was written to {out_dir} "
-                              "(try another --calib-method or a larger --calib-size, or lower --min-agreement)")
+            bad = ", ".join(
+                f"{k} {manifest['parity']['checks'][k]['agreement']:.4f}" for k in manifest["parity"]["failed"]
+            )
+            raise ExportError(
+                f"parity failed: argmax agreement below {min_agreement} for {bad} "
+                f"on {len(held.images)} frames of {held.source}; nothing was written to {out_dir} "
+                "(try another --calib-method or a larger --calib-size, or lower --min-agreement)"
+            )
     return manifest
 
 
 def _source(ck) -> dict:
-    keep = {k: v for k, v in ck.meta.items()
-            if k not in ("format", "format_version", "classes", "model", "image_spec", "preprocessing")}
+    keep = {
+        k: v
+        for k, v in ck.meta.items()
+        if k not in ("format", "format_version", "classes", "model", "image_spec", "preprocessing")
+    }
     src = {"checkpoint": str(ck.path.resolve()), "sha256": sha256_file(ck.path), **keep}
     if ck.xgb_path is not None:
         src["xgboost_head"] = {"path": str(ck.xgb_path.resolve()), "sha256": sha256_file(ck.xgb_path)}
     return src
 
 
-def _parity(ck, module, bundle: Path, held: par.FrameSet, *, hybrid: bool, int8: bool, fp32_name: str,
-            min_agreement: float) -> dict:
+def _parity(
+    ck, module, bundle: Path, held: par.FrameSet, *, hybrid: bool, int8: bool, fp32_name: str, min_agreement: float
+) -> dict:
     """Every stage against its reference, and the loaded bundle end to end against torch."""
     from edgebc.runtime.policy import load
 
@@ -213,7 +294,9 @@ def _parity(ck, module, bundle: Path, held: par.FrameSet, *, hybrid: bool, int8:
         tmodel = treelite.Model.deserialize(str(bundle / "head.treelite"))
         checks["treelite_gtil"] = par.compare(ref, trees.predict_gtil(tmodel, emb), "xgboost on torch embeddings")
         if (bundle / "head.so").exists():
-            checks["tl2cgen"] = par.compare(ref, trees.predict_lib(bundle / "head.so", emb), "xgboost on torch embeddings")
+            checks["tl2cgen"] = par.compare(
+                ref, trees.predict_lib(bundle / "head.so", emb), "xgboost on torch embeddings"
+            )
         emb32 = onnx_export.run_onnx(bundle / fp32_name, x)
         checks["onnx_fp32"] = par.compare(ref, trees.predict_xgboost(xgb_json, emb32), "torch+xgboost")
         checks["onnx_fp32"]["max_abs_embedding_diff"] = float(np.abs(emb32 - emb).max())
@@ -221,10 +304,18 @@ def _parity(ck, module, bundle: Path, held: par.FrameSet, *, hybrid: bool, int8:
             emb8 = onnx_export.run_onnx(bundle / "backbone.onnx", x)
             checks["onnx_int8"] = par.compare(ref, trees.predict_xgboost(xgb_json, emb8), "torch+xgboost")
         reference = "torch+xgboost"
-    checks["bundle"] = par.compare(ref, shipped, reference) | {"engine": getattr(policy.backend, "engine", "onnxruntime")}
+    checks["bundle"] = par.compare(ref, shipped, reference) | {
+        "engine": getattr(policy.backend, "engine", "onnxruntime")
+    }
     failed = [k for k, c in checks.items() if c["agreement"] < min_agreement]
-    out = {"set": held.describe(), "reference": reference, "min_agreement": min_agreement, "checks": checks,
-           "passed": not failed, "failed": failed}
+    out = {
+        "set": held.describe(),
+        "reference": reference,
+        "min_agreement": min_agreement,
+        "checks": checks,
+        "passed": not failed,
+        "failed": failed,
+    }
     if held.actions is not None:
         out["accuracy"] = {reference: par.accuracy(ref, held.actions), "bundle": par.accuracy(shipped, held.actions)}
     out["set"]["sha256"] = hashlib.sha256(np.ascontiguousarray(x).tobytes()).hexdigest()

@@ -19,15 +19,32 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--out", required=True, help="bundle folder to write (replaced atomically if it exists)")
     p.add_argument("--name", default=None, help="bundle name in the manifest (default: the folder name)")
     p.add_argument("--int8", action="store_true", help="static int8 quantisation (QDQ, per-channel) of the ONNX graph")
-    p.add_argument("--calib", default=None, metavar="DATASET", help="calibration dataset for --int8 (default: the run's saved split)")
-    p.add_argument("--calib-method", choices=CALIB_METHODS, default="minmax", help="how activation ranges are calibrated")
+    p.add_argument(
+        "--calib",
+        default=None,
+        metavar="DATASET",
+        help="calibration dataset for --int8 (default: the run's saved split)",
+    )
+    p.add_argument(
+        "--calib-method", choices=CALIB_METHODS, default="minmax", help="how activation ranges are calibrated"
+    )
     p.add_argument("--calib-size", type=int, default=300, help="calibration frames drawn from --calib")
-    p.add_argument("--parity", default=None, metavar="DATASET",
-                   help="held-out dataset for the parity check (default: the run's test split, else the calibration set)")
+    p.add_argument(
+        "--parity",
+        default=None,
+        metavar="DATASET",
+        help="held-out dataset for the parity check (default: the run's test split, else the calibration set)",
+    )
     p.add_argument("--parity-size", type=int, default=1000, help="at most this many parity frames")
-    p.add_argument("--min-agreement", type=float, default=0.99, help="fail when any stage agrees on fewer frames than this")
+    p.add_argument(
+        "--min-agreement", type=float, default=0.99, help="fail when any stage agrees on fewer frames than this"
+    )
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (>= 17)")
-    p.add_argument("--no-compile", action="store_true", help="hybrid: ship the Treelite checkpoint only (runtime uses treelite.gtil)")
+    p.add_argument(
+        "--no-compile",
+        action="store_true",
+        help="hybrid: ship the Treelite checkpoint only (runtime uses treelite.gtil)",
+    )
     p.add_argument("--json", action="store_true", help="print the manifest as JSON instead of the summary table")
     return p
 
@@ -45,10 +62,21 @@ def _main(argv: Sequence[str] | None) -> int:
             started.append(label)
             bar.set_postfix_str(label)
 
-        m = export_bundle(args.ckpt, args.out, int8=args.int8, calib=args.calib, calib_method=args.calib_method,
-                          calib_size=args.calib_size, parity=args.parity, parity_size=args.parity_size,
-                          min_agreement=args.min_agreement, compile_trees=not args.no_compile, opset=args.opset,
-                          name=args.name, on_step=on_step)
+        m = export_bundle(
+            args.ckpt,
+            args.out,
+            int8=args.int8,
+            calib=args.calib,
+            calib_method=args.calib_method,
+            calib_size=args.calib_size,
+            parity=args.parity,
+            parity_size=args.parity_size,
+            min_agreement=args.min_agreement,
+            compile_trees=not args.no_compile,
+            opset=args.opset,
+            name=args.name,
+            on_step=on_step,
+        )
     if args.json:
         json.dump(m, sys.stdout, indent=2)
         print()
@@ -60,12 +88,22 @@ def _main(argv: Sequence[str] | None) -> int:
 def summary(m: dict, out) -> str:
     """A short table for people: what was written and how well it agrees."""
     par = m["parity"]
-    lines = [f"wrote {out}: kind {m['kind']}, {m['precision']}, input {m['image_spec']['height']}x{m['image_spec']['width']}",
-             "", "| artifact | role | bytes |", "|---|---|---:|"]
+    lines = [
+        f"wrote {out}: kind {m['kind']}, {m['precision']}, input {m['image_spec']['height']}x{m['image_spec']['width']}",
+        "",
+        "| artifact | role | bytes |",
+        "|---|---|---:|",
+    ]
     lines += [f"| {a['path']} | {a['role']} | {a['bytes']:,} |" for a in m["artifacts"]]
-    lines += ["", f"parity on {par['set']['frames']} frames ({par['set']['kind']}: {par['set']['source']})",
-              "| check | vs | agreement | max abs prob diff |", "|---|---|---:|---:|"]
-    lines += [f"| {k} | {c['vs']} | {c['agreement']:.4f} | {c['max_abs_prob_diff']:.2e} |" for k, c in par["checks"].items()]
+    lines += [
+        "",
+        f"parity on {par['set']['frames']} frames ({par['set']['kind']}: {par['set']['source']})",
+        "| check | vs | agreement | max abs prob diff |",
+        "|---|---|---:|---:|",
+    ]
+    lines += [
+        f"| {k} | {c['vs']} | {c['agreement']:.4f} | {c['max_abs_prob_diff']:.2e} |" for k, c in par["checks"].items()
+    ]
     if "accuracy" in par:
         lines.append("accuracy: " + ", ".join(f"{k} {v:.4f}" for k, v in par["accuracy"].items()))
     return "\n".join(lines)

@@ -33,9 +33,17 @@ def export_onnx(module, shape: tuple[int, int], path: Path, *, output_name: str,
             warnings.filterwarnings("ignore", category=DeprecationWarning)  # "legacy TorchScript-based exporter"
             # The input size is fixed by the image spec, so shape-dependent Python branches trace correctly.
             warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
-            torch.onnx.export(module.eval(), (example,), str(path), input_names=[INPUT_NAME], output_names=[output_name],
-                              dynamic_axes={INPUT_NAME: {0: "N"}, output_name: {0: "N"}}, opset_version=opset,
-                              do_constant_folding=True, dynamo=False)
+            torch.onnx.export(
+                module.eval(),
+                (example,),
+                str(path),
+                input_names=[INPUT_NAME],
+                output_names=[output_name],
+                dynamic_axes={INPUT_NAME: {0: "N"}, output_name: {0: "N"}},
+                opset_version=opset,
+                do_constant_folding=True,
+                dynamo=False,
+            )
     finally:
         torch.backends.mha.set_fastpath_enabled(fastpath)
     onnx.checker.check_model(str(path), full_check=True)
@@ -65,7 +73,9 @@ def run_onnx(path: Path, images: np.ndarray, batch: int = 64, threads: int | Non
 
     sess = make_session(path, threads)
     name = sess.get_inputs()[0].name
-    out = [sess.run(None, {name: images[i:i + batch, None].astype(np.float32)})[0] for i in range(0, len(images), batch)]
+    out = [
+        sess.run(None, {name: images[i : i + batch, None].astype(np.float32)})[0] for i in range(0, len(images), batch)
+    ]
     return np.concatenate(out)
 
 
@@ -77,5 +87,8 @@ def graph_facts(path: Path) -> dict:
 
     m = onnx.load(str(path), load_external_data=False)
     ops = collections.Counter(n.op_type for n in m.graph.node)
-    return {"opset": next((o.version for o in m.opset_import if o.domain in ("", "ai.onnx")), None),
-            "nodes": sum(ops.values()), "ops": dict(sorted(ops.items()))}
+    return {
+        "opset": next((o.version for o in m.opset_import if o.domain in ("", "ai.onnx")), None),
+        "nodes": sum(ops.values()),
+        "ops": dict(sorted(ops.items())),
+    }

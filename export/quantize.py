@@ -45,14 +45,22 @@ def _method(name: str):
     return table[name]
 
 
-def quantize_int8(src: Path, dst: Path, images: np.ndarray, *, method: str = "minmax", input_name: str = "image") -> dict:
+def quantize_int8(
+    src: Path, dst: Path, images: np.ndarray, *, method: str = "minmax", input_name: str = "image"
+) -> dict:
     """Quantise the fp32 graph ``src`` into ``dst``; returns the settings for the manifest.
 
     Softmax stays in float: quantising the probabilities would only round them, the decision
     is made before it.
     """
     import onnx
-    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quant_pre_process, quantize_static
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        QuantFormat,
+        QuantType,
+        quant_pre_process,
+        quantize_static,
+    )
 
     calibrate_method = _method(method)
     if len(images) == 0:
@@ -68,9 +76,24 @@ def quantize_int8(src: Path, dst: Path, images: np.ndarray, *, method: str = "mi
         quant_pre_process(str(src), str(pre), skip_symbolic_shape=False)
         softmax = [n.name for n in onnx.load(str(pre)).graph.node if n.op_type == "Softmax"]
         logging.getLogger().setLevel(max(logging.getLogger().level, logging.WARNING))
-        quantize_static(str(pre), str(dst), Reader(input_name, images), quant_format=QuantFormat.QDQ,
-                        per_channel=True, activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
-                        calibrate_method=calibrate_method, nodes_to_exclude=softmax)
+        quantize_static(
+            str(pre),
+            str(dst),
+            Reader(input_name, images),
+            quant_format=QuantFormat.QDQ,
+            per_channel=True,
+            activation_type=QuantType.QInt8,
+            weight_type=QuantType.QInt8,
+            calibrate_method=calibrate_method,
+            nodes_to_exclude=softmax,
+        )
     onnx.checker.check_model(str(dst))
-    return {"method": "static", "format": "QDQ", "per_channel": True, "activations": "int8", "weights": "int8",
-            "calibration": {"method": method, "frames": int(len(images))}, "kept_float": softmax}
+    return {
+        "method": "static",
+        "format": "QDQ",
+        "per_channel": True,
+        "activations": "int8",
+        "weights": "int8",
+        "calibration": {"method": method, "frames": int(len(images))},
+        "kept_float": softmax,
+    }

@@ -17,11 +17,15 @@ def convert_xgboost(xgb_json: Path, dst: Path):
     import treelite
 
     if not Path(xgb_json).is_file():
-        raise ExportError(f"the checkpoint has an xgboost head but {xgb_json} is missing; re-train or copy it beside policy.pt")
+        raise ExportError(
+            f"the checkpoint has an xgboost head but {xgb_json} is missing; re-train or copy it beside policy.pt"
+        )
     try:
         model = treelite.frontend.load_xgboost_model(str(xgb_json))
     except treelite.TreeliteError as e:
-        raise ExportError(f"{xgb_json}: Treelite cannot read this XGBoost model ({str(e).splitlines()[0][:200]})") from None
+        raise ExportError(
+            f"{xgb_json}: Treelite cannot read this XGBoost model ({str(e).splitlines()[0][:200]})"
+        ) from None
     model.serialize(str(dst))
     return model
 
@@ -53,7 +57,9 @@ def compile_lib(model, dst: Path, *, threads: int | None = None) -> dict:
 def predict_gtil(model, emb: np.ndarray, nthread: int = -1) -> np.ndarray:
     import treelite
 
-    return treelite.gtil.predict(model, np.ascontiguousarray(emb, dtype=np.float32), nthread=nthread).reshape(len(emb), -1)
+    return treelite.gtil.predict(model, np.ascontiguousarray(emb, dtype=np.float32), nthread=nthread).reshape(
+        len(emb), -1
+    )
 
 
 def predict_lib(lib: Path, emb: np.ndarray) -> np.ndarray:

@@ -52,7 +52,9 @@ def _one_line(e: BaseException) -> str:
     return " ".join(msg.split())
 
 
-def progress(iterable: Iterable | None = None, *, desc: str = "", total: int | None = None, disable: bool | None = None, **kw):
+def progress(
+    iterable: Iterable | None = None, *, desc: str = "", total: int | None = None, disable: bool | None = None, **kw
+):
     """A tqdm progress bar on stderr (hidden when stderr is not a terminal unless EDGEBC_PROGRESS=1)."""
     import os
 

@@ -160,9 +160,13 @@ def read_labels(path: str | os.PathLike) -> tuple[Path, list[str], np.ndarray, d
                 try:
                     onehot = [float(row[c]) for c in LABEL_COLUMNS]
                 except (TypeError, ValueError):
-                    raise DatasetError(f"{csv_path}:{lineno}: label columns must be 0/1, got {[row.get(c) for c in LABEL_COLUMNS]}") from None
+                    raise DatasetError(
+                        f"{csv_path}:{lineno}: label columns must be 0/1, got {[row.get(c) for c in LABEL_COLUMNS]}"
+                    ) from None
                 if sorted(onehot) != [0.0] * (NUM_ACTIONS - 1) + [1.0]:
-                    raise DatasetError(f"{csv_path}:{lineno}: label {onehot} is not one-hot over {','.join(LABEL_COLUMNS)}")
+                    raise DatasetError(
+                        f"{csv_path}:{lineno}: label {onehot} is not one-hot over {','.join(LABEL_COLUMNS)}"
+                    )
                 files.append(row["file"])
                 actions.append(int(np.argmax(onehot)))
                 for c in ctx_cols:
@@ -174,7 +178,9 @@ def read_labels(path: str | os.PathLike) -> tuple[Path, list[str], np.ndarray, d
     return csv_path, files, np.asarray(actions, dtype=np.int64), {c: np.asarray(v) for c, v in ctx.items()}
 
 
-def load_dataset(path: str | os.PathLike, images_dir: str | os.PathLike | None = None, *, progress: bool = True) -> Dataset:
+def load_dataset(
+    path: str | os.PathLike, images_dir: str | os.PathLike | None = None, *, progress: bool = True
+) -> Dataset:
     """Load a dataset folder or reference CSV and decode every image once into memory.
 
     Images must all share one size and be grayscale (3-channel PNGs are converted).

@@ -115,20 +115,30 @@ class DeviceProfile:
         if est is not None and base is not None and mode.clock_ghz != base.clock_ghz:
             # Per-core speed scales about linearly with clock on the same core; memory-bound work scales less.
             est = dataclasses.replace(
-                est, relative_speed=est.relative_speed * mode.clock_ghz / base.clock_ghz,
-                source=f"{est.source}; scaled by clock {mode.clock_ghz:g}/{base.clock_ghz:g} GHz for power mode {mode.name}")
-        return dataclasses.replace(self, name=f"{self.name}:{mode.name}", threads=min(self.threads, mode.cores),
-                                   speed_estimate=est,
-                                   power_modes=[dataclasses.replace(m, default=m is mode) for m in self.power_modes])
+                est,
+                relative_speed=est.relative_speed * mode.clock_ghz / base.clock_ghz,
+                source=f"{est.source}; scaled by clock {mode.clock_ghz:g}/{base.clock_ghz:g} GHz for power mode {mode.name}",
+            )
+        return dataclasses.replace(
+            self,
+            name=f"{self.name}:{mode.name}",
+            threads=min(self.threads, mode.cores),
+            speed_estimate=est,
+            power_modes=[dataclasses.replace(m, default=m is mode) for m in self.power_modes],
+        )
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
-        d["budget"] |= {"control_period_ms": self.budget.control_period_ms,
-                        "latency_p99_ms": self.budget.latency_p99_ms, "derivation": self.budget.derivation()}
+        d["budget"] |= {
+            "control_period_ms": self.budget.control_period_ms,
+            "latency_p99_ms": self.budget.latency_p99_ms,
+            "derivation": self.budget.derivation(),
+        }
         return d
 
 
 # ---- loading and validation -------------------------------------------------------------------
+
 
 def profile_names() -> list[str]:
     """Names of the profiles packaged with edgebc."""
@@ -150,8 +160,10 @@ def load_profile(name_or_path: str | os.PathLike) -> DeviceProfile:
     else:
         res = resources.files(PROFILE_PACKAGE) / f"{text}.toml"
         if not res.is_file():
-            raise ProfileError(f"unknown device profile {text!r} (packaged: {', '.join(profile_names())}; "
-                               "or pass the path to a .toml file)")
+            raise ProfileError(
+                f"unknown device profile {text!r} (packaged: {', '.join(profile_names())}; "
+                "or pass the path to a .toml file)"
+            )
         data, where = res.read_bytes(), f"{PROFILE_PACKAGE}/{text}.toml"
     prof = parse_profile(data, where)
     return prof.with_power_mode(mode) if mode else prof
@@ -166,14 +178,18 @@ def parse_profile(data: bytes | str, where: str = "<profile>") -> DeviceProfile:
     # The TOML keeps the runtime knobs in a [runtime] table; flatten it into the dataclass.
     for k in ("threads", "source_path"):
         if k in raw:
-            raise ProfileError(f"{where}: unknown key {k!r}" + (" (it belongs in the [runtime] table)" if k == "threads" else ""))
+            raise ProfileError(
+                f"{where}: unknown key {k!r}" + (" (it belongs in the [runtime] table)" if k == "threads" else "")
+            )
     rt = raw.pop("runtime", None)
     if not isinstance(rt, dict) or "threads" not in rt:
         raise ProfileError(f"{where}: missing field runtime.threads (add a [runtime] table with threads = N)")
     rt = dict(rt)
     raw["threads"] = _coerce(int, rt.pop("threads"), where, "runtime.threads")
     if rt:
-        raise ProfileError(f"{where}: unknown key(s) {', '.join('runtime.' + k for k in sorted(rt))} (allowed: runtime.threads)")
+        raise ProfileError(
+            f"{where}: unknown key(s) {', '.join('runtime.' + k for k in sorted(rt))} (allowed: runtime.threads)"
+        )
     prof = _build(DeviceProfile, raw, where, "")
     prof = dataclasses.replace(prof, source_path=where)
     _check_values(prof, where)
@@ -187,8 +203,10 @@ def _build(cls, raw, where: str, prefix: str):
     fields = {f.name: f for f in dataclasses.fields(cls) if f.name != "source_path"}
     unknown = sorted(set(raw) - set(fields))
     if unknown:
-        raise ProfileError(f"{where}: unknown key(s) {', '.join(prefix + k for k in unknown)} "
-                           f"(allowed in this table: {', '.join(sorted(fields))})")
+        raise ProfileError(
+            f"{where}: unknown key(s) {', '.join(prefix + k for k in unknown)} "
+            f"(allowed in this table: {', '.join(sorted(fields))})"
+        )
     kwargs = {}
     for name, f in fields.items():
         key = prefix + name
@@ -227,8 +245,10 @@ def _check_values(p: DeviceProfile, where: str) -> None:
 
     need(p.threads >= 1, f"runtime.threads must be >= 1, got {p.threads}")
     need(p.threads <= p.hardware.cores, f"runtime.threads ({p.threads}) exceeds hardware.cores ({p.hardware.cores})")
-    need(p.hardware.cores >= 1 and p.hardware.clock_ghz > 0 and p.hardware.ram_gb > 0,
-         "hardware.cores, clock_ghz and ram_gb must be positive")
+    need(
+        p.hardware.cores >= 1 and p.hardware.clock_ghz > 0 and p.hardware.ram_gb > 0,
+        "hardware.cores, clock_ghz and ram_gb must be positive",
+    )
     b = p.budget
     need(b.control_rate_hz > 0, f"budget.control_rate_hz must be > 0, got {b.control_rate_hz}")
     need(0 < b.latency_share <= 1, f"budget.latency_share must be in (0, 1], got {b.latency_share}")
@@ -240,5 +260,7 @@ def _check_values(p: DeviceProfile, where: str) -> None:
             need(1 <= m.cores <= p.hardware.cores, f"power mode {m.name}: cores must be 1..{p.hardware.cores}")
     if p.speed_estimate is not None:
         need(p.speed_estimate.relative_speed > 0, "speed_estimate.relative_speed must be > 0")
-        need(p.speed_estimate.confidence in ("rough", "measured-on-device"),
-             "speed_estimate.confidence must be 'rough' or 'measured-on-device'")
+        need(
+            p.speed_estimate.confidence in ("rough", "measured-on-device"),
+            "speed_estimate.confidence must be 'rough' or 'measured-on-device'",
+        )

@@ -35,7 +35,12 @@ class ImageSpec:
         return (self.height, self.width)
 
     def to_dict(self) -> dict:
-        return asdict(self) | {"dtype": "uint8", "background": BACKGROUND, "path_value": PATH_VALUE, "stop_value": STOP_VALUE}
+        return asdict(self) | {
+            "dtype": "uint8",
+            "background": BACKGROUND,
+            "path_value": PATH_VALUE,
+            "stop_value": STOP_VALUE,
+        }
 
     @classmethod
     def from_dict(cls, d: dict) -> "ImageSpec":

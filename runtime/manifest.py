@@ -69,7 +69,9 @@ def read_manifest(bundle_dir: str | os.PathLike, *, verify: bool = True) -> dict
             if not p.is_file():
                 raise BundleError(f"{mpath}: artifact {a['path']} ({a['role']}) is missing; re-export the bundle")
             if p.stat().st_size != a["bytes"] or sha256_file(p) != a["sha256"]:
-                raise BundleError(f"{p}: sha256 does not match the manifest (tampered or truncated); re-export the bundle")
+                raise BundleError(
+                    f"{p}: sha256 does not match the manifest (tampered or truncated); re-export the bundle"
+                )
     return m
 
 
@@ -82,8 +84,10 @@ def validate_manifest(m: dict, where: str = MANIFEST) -> None:
     if m["format"] != FORMAT:
         raise BundleError(f"{where}: format is {m['format']!r}, expected {FORMAT!r}")
     if m["format_version"] != FORMAT_VERSION:
-        raise BundleError(f"{where}: format_version {m['format_version']!r} is not supported "
-                          f"(this edgebc reads version {FORMAT_VERSION}); re-export with this edgebc")
+        raise BundleError(
+            f"{where}: format_version {m['format_version']!r} is not supported "
+            f"(this edgebc reads version {FORMAT_VERSION}); re-export with this edgebc"
+        )
     if m["kind"] not in KINDS:
         raise BundleError(f"{where}: unknown kind {m['kind']!r} (expected one of {', '.join(KINDS)})")
     if list(m["classes"]) != list(ACTIONS):

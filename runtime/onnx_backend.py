@@ -25,7 +25,9 @@ def make_session(path: Path, threads: int | None):
     try:
         return ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])
     except Exception as e:  # onnxruntime raises its own Fail/InvalidProtobuf types
-        raise BundleError(f"{path}: onnxruntime cannot load this model ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
+        raise BundleError(
+            f"{path}: onnxruntime cannot load this model ({type(e).__name__}: {str(e).splitlines()[0][:200]})"
+        ) from None
 
 
 class OnnxBackend:

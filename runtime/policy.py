@@ -105,7 +105,9 @@ class Policy:
         """N x H x W uint8 -> N x 4 float32 probabilities (no Decision objects)."""
         images = np.asarray(images)
         if images.dtype != np.uint8 or images.ndim != 3 or images.shape[1:] != self.spec.shape:
-            raise InputError(f"expected N x {self.spec.height} x {self.spec.width} uint8, got {images.shape} {images.dtype}")
+            raise InputError(
+                f"expected N x {self.spec.height} x {self.spec.width} uint8, got {images.shape} {images.dtype}"
+            )
         return self.backend.predict_proba(images[:, None].astype(np.float32))
 
 

@@ -143,12 +143,16 @@ def _worker(spec_path: str) -> int:
         mem["end"] = _proc_status_kb()
         cpu_s = (cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)
         result |= {
-            "frames": n, "seconds": wall_ns / 1e9,
-            "stopped_by": "max_frames" if n >= n_max and (n < n_min or wall_ns < min_s * 1e9) else
-                          ("min_seconds" if n > n_min else "frames"),
+            "frames": n,
+            "seconds": wall_ns / 1e9,
+            "stopped_by": "max_frames"
+            if n >= n_max and (n < n_min or wall_ns < min_s * 1e9)
+            else ("min_seconds" if n > n_min else "frames"),
             "resized_input": bool(resize),
             # The policy process must stay torch-free and must not drag in the training or simulator stages.
-            "heavy_modules_loaded": sorted(m for m in ("torch", "edgebc.bc", "edgebc.simharness", "matplotlib") if m in sys.modules),
+            "heavy_modules_loaded": sorted(
+                m for m in ("torch", "edgebc.bc", "edgebc.simharness", "matplotlib") if m in sys.modules
+            ),
             "cpu": {"process_cpu_s": cpu_s, "wall_s": wall_ns / 1e9, "utilisation": cpu_s / (wall_ns / 1e9)},
             "memory_kb": mem,
             "samples_ns": {"preprocess": pre, "inference": inf, "postprocess": post},
@@ -164,9 +168,18 @@ def _worker(spec_path: str) -> int:
     return rc
 
 
-def measure(bundle: str | os.PathLike, images: np.ndarray, *, threads: int | None = None, frames: int = 1000,
-            min_seconds: float = 2.0, warmup: int = 50, max_frames: int = 50_000, cpus: Sequence[int] | None = None,
-            timeout: float = 900.0) -> dict:
+def measure(
+    bundle: str | os.PathLike,
+    images: np.ndarray,
+    *,
+    threads: int | None = None,
+    frames: int = 1000,
+    min_seconds: float = 2.0,
+    warmup: int = 50,
+    max_frames: int = 50_000,
+    cpus: Sequence[int] | None = None,
+    timeout: float = 900.0,
+) -> dict:
     """Run one measurement in a fresh subprocess and return its raw result.
 
     ``images``: N x H x W uint8 path images (cycled; at most MAX_UNIQUE_FRAMES are sent).
@@ -182,19 +195,33 @@ def measure(bundle: str | os.PathLike, images: np.ndarray, *, threads: int | Non
     with tempfile.TemporaryDirectory(prefix="edge-profile-") as tmp:
         tmp = Path(tmp)
         np.save(tmp / "frames.npy", images)
-        spec = {"bundle": str(Path(bundle).resolve()), "frames": str(tmp / "frames.npy"), "result": str(tmp / "result.json"),
-                "threads": threads, "frames_min": int(frames), "min_seconds": float(min_seconds), "warmup": int(warmup),
-                "max_frames": int(max(max_frames, 1)), "cpus": list(cpus) if cpus else None}
+        spec = {
+            "bundle": str(Path(bundle).resolve()),
+            "frames": str(tmp / "frames.npy"),
+            "result": str(tmp / "result.json"),
+            "threads": threads,
+            "frames_min": int(frames),
+            "min_seconds": float(min_seconds),
+            "warmup": int(warmup),
+            "max_frames": int(max(max_frames, 1)),
+            "cpus": list(cpus) if cpus else None,
+        }
         (tmp / "spec.json").write_text(json.dumps(spec))
         env = dict(os.environ)
         if threads:
             env["OMP_NUM_THREADS"] = str(threads)  # nothing else in the process may spawn more threads than the cap
-        cmd = [sys.executable, "-c", "import sys; from edgebc.runtime.profiler import _worker; sys.exit(_worker(sys.argv[1]))",
-               str(tmp / "spec.json")]
+        cmd = [
+            sys.executable,
+            "-c",
+            "import sys; from edgebc.runtime.profiler import _worker; sys.exit(_worker(sys.argv[1]))",
+            str(tmp / "spec.json"),
+        ]
         try:
             proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
         except subprocess.TimeoutExpired:
-            raise ProfileError(f"measuring {bundle} took longer than {timeout:g} s; use fewer --frames or --min-seconds") from None
+            raise ProfileError(
+                f"measuring {bundle} took longer than {timeout:g} s; use fewer --frames or --min-seconds"
+            ) from None
         rpath = tmp / "result.json"
         if not rpath.exists():
             tail = (proc.stderr.strip().splitlines() or ["no output"])[-1]
@@ -210,6 +237,7 @@ def measure(bundle: str | os.PathLike, images: np.ndarray, *, threads: int | Non
 
 
 # ---- inputs --------------------------------------------------------------------------------
+
 
 def sample_frames() -> tuple[np.ndarray, str]:
     """The path images shipped with edgebc (``edgebc.profiles/sample_frames.npz``) and where they came from."""
@@ -235,23 +263,35 @@ def load_frames(images: str | os.PathLike | None) -> tuple[np.ndarray, str]:
 
 # ---- the report ----------------------------------------------------------------------------
 
+
 def _bundle_facts(bundle_dir: Path, manifest: dict) -> dict:
     loaded = [a for a in manifest["artifacts"] if a["role"] != "reference"]
     total = sum(p.stat().st_size for p in bundle_dir.rglob("*") if p.is_file())
-    return {"path": str(bundle_dir), "name": manifest.get("name", bundle_dir.name), "kind": manifest["kind"],
-            "precision": manifest.get("precision", "fp32"), "image_spec": manifest["image_spec"],
-            "artifacts": [{k: a[k] for k in ("path", "role", "format", "bytes")} for a in manifest["artifacts"]],
-            "size_loaded_bytes": sum(a["bytes"] for a in loaded), "size_bundle_bytes": total}
+    return {
+        "path": str(bundle_dir),
+        "name": manifest.get("name", bundle_dir.name),
+        "kind": manifest["kind"],
+        "precision": manifest.get("precision", "fp32"),
+        "image_spec": manifest["image_spec"],
+        "artifacts": [{k: a[k] for k in ("path", "role", "format", "bytes")} for a in manifest["artifacts"]],
+        "size_loaded_bytes": sum(a["bytes"] for a in loaded),
+        "size_bundle_bytes": total,
+    }
 
 
 def _host_facts() -> dict:
     import psutil
 
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
-    return {"machine": platform.machine(), "cpu": _cpu_model(), "cpus_available": len(cpus),
-            "ram_gb": round(psutil.virtual_memory().total / 2**30, 1),
-            "loadavg_1m": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
-            "python": platform.python_version(), "system": platform.platform(terse=True)}
+    return {
+        "machine": platform.machine(),
+        "cpu": _cpu_model(),
+        "cpus_available": len(cpus),
+        "ram_gb": round(psutil.virtual_memory().total / 2**30, 1),
+        "loadavg_1m": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
+        "python": platform.python_version(),
+        "system": platform.platform(terse=True),
+    }
 
 
 def _cpu_model() -> str:
@@ -270,9 +310,17 @@ def _arch_family(machine: str) -> str:
     return "aarch64" if m in ("aarch64", "arm64") else "x86_64" if m in ("x86_64", "amd64") else m
 
 
-def profile_bundle(bundle: str | os.PathLike, profile: DeviceProfile | str, *, images: str | os.PathLike | None = None,
-                   frames_array: np.ndarray | None = None, frames: int = 1000, min_seconds: float = 2.0, warmup: int = 50,
-                   max_frames: int = 50_000) -> dict:
+def profile_bundle(
+    bundle: str | os.PathLike,
+    profile: DeviceProfile | str,
+    *,
+    images: str | os.PathLike | None = None,
+    frames_array: np.ndarray | None = None,
+    frames: int = 1000,
+    min_seconds: float = 2.0,
+    warmup: int = 50,
+    max_frames: int = 50_000,
+) -> dict:
     """Measure ``bundle`` under ``profile`` (a DeviceProfile or a name/path) and judge it against the budgets."""
     prof = profile if isinstance(profile, DeviceProfile) else load_profile(profile)
     bundle_dir = Path(bundle)
@@ -287,8 +335,16 @@ def profile_bundle(bundle: str | os.PathLike, profile: DeviceProfile | str, *, i
     # Pin to as many cores as the device has when the host has more, so thread pools cannot spread wider.
     cores = prof.default_mode.cores if prof.default_mode else prof.hardware.cores
     pin = avail[:cores] if len(avail) > cores else None
-    raw = measure(bundle_dir, imgs, threads=threads, frames=frames, min_seconds=min_seconds, warmup=warmup,
-                  max_frames=max_frames, cpus=pin)
+    raw = measure(
+        bundle_dir,
+        imgs,
+        threads=threads,
+        frames=frames,
+        min_seconds=min_seconds,
+        warmup=warmup,
+        max_frames=max_frames,
+        cpus=pin,
+    )
 
     samples = {k: (np.asarray(v, dtype=np.float64) / 1e6) for k, v in raw["samples_ns"].items()}
     total = samples["preprocess"] + samples["inference"] + samples["postprocess"]
@@ -305,82 +361,172 @@ def profile_bundle(bundle: str | os.PathLike, profile: DeviceProfile | str, *, i
     est = None
     if prof.speed_estimate is not None:
         f = prof.speed_estimate.relative_speed
-        est = {"relative_speed": f, "p50_ms": lat["p50"] / f, "p99_ms": lat["p99"] / f, "mean_ms": lat["mean"] / f,
-               "reference": prof.speed_estimate.reference, "source": prof.speed_estimate.source,
-               "confidence": prof.speed_estimate.confidence,
-               "note": f"ESTIMATE: host latency x 1/{f:g}; assumes this host runs at the reference's per-core speed "
-                       f"({prof.speed_estimate.reference}) and that the model scales like the benchmark the factor comes from"}
+        est = {
+            "relative_speed": f,
+            "p50_ms": lat["p50"] / f,
+            "p99_ms": lat["p99"] / f,
+            "mean_ms": lat["mean"] / f,
+            "reference": prof.speed_estimate.reference,
+            "source": prof.speed_estimate.source,
+            "confidence": prof.speed_estimate.confidence,
+            "note": f"ESTIMATE: host latency x 1/{f:g}; assumes this host runs at the reference's per-core speed "
+            f"({prof.speed_estimate.reference}) and that the model scales like the benchmark the factor comes from",
+        }
     b = prof.budget
-    lat_value, lat_basis = (est["p99_ms"], f"estimated for {prof.name} (host p99 x 1/{est['relative_speed']:g})") if est else \
-        (lat["p99"], "measured on this host" + ("" if emul["same_arch"] else f" ({host['machine']}, not {prof.hardware.arch}; no speed estimate)"))
+    lat_value, lat_basis = (
+        (est["p99_ms"], f"estimated for {prof.name} (host p99 x 1/{est['relative_speed']:g})")
+        if est
+        else (
+            lat["p99"],
+            "measured on this host"
+            + ("" if emul["same_arch"] else f" ({host['machine']}, not {prof.hardware.arch}; no speed estimate)"),
+        )
+    )
     verdicts = [
         _verdict("latency_p99_ms", lat_value, b.latency_p99_ms, "ms", lat_basis, b.derivation()),
-        _verdict("memory_peak_rss_mb", peak_mb, b.memory_mb, "MB",
-                 f"measured on this host: VmHWM of the policy process (pid {raw['pid']})", "peak RSS of the whole policy process"),
-        _verdict("model_size_mb", facts["size_loaded_bytes"] / 1e6, b.model_size_mb, "MB",
-                 "exact: bytes of the artifacts the runtime loads", "size on disk"),
+        _verdict(
+            "memory_peak_rss_mb",
+            peak_mb,
+            b.memory_mb,
+            "MB",
+            f"measured on this host: VmHWM of the policy process (pid {raw['pid']})",
+            "peak RSS of the whole policy process",
+        ),
+        _verdict(
+            "model_size_mb",
+            facts["size_loaded_bytes"] / 1e6,
+            b.model_size_mb,
+            "MB",
+            "exact: bytes of the artifacts the runtime loads",
+            "size on disk",
+        ),
     ]
     warnings = _warnings(lat, raw, host, emul)
     return {
-        "format": REPORT_FORMAT, "format_version": REPORT_VERSION, "tool": "edge-profile",
+        "format": REPORT_FORMAT,
+        "format_version": REPORT_VERSION,
+        "tool": "edge-profile",
         "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "bundle": facts, "profile": prof.to_dict(), "host": host | {"onnxruntime": raw["onnxruntime"]},
+        "bundle": facts,
+        "profile": prof.to_dict(),
+        "host": host | {"onnxruntime": raw["onnxruntime"]},
         "emulation": emul,
-        "inputs": {"source": source, "unique_frames": int(min(len(imgs), MAX_UNIQUE_FRAMES)),
-                   "shape": list(np.asarray(imgs).shape[1:]), "resized_to_bundle": raw["resized_input"]},
-        "run": {"warmup": warmup, "frames_requested": frames, "min_seconds": min_seconds, "max_frames": max_frames,
-                "frames": raw["frames"], "seconds": raw["seconds"], "stopped_by": raw["stopped_by"],
-                "percentile_method": "numpy.percentile 'linear'", "timer": "time.perf_counter_ns",
-                "units": "latency ms; memory MB = 2**20 bytes (VmHWM kB / 1024); size MB = 10**6 bytes"},
-        "timing": {"import_ms": raw["import_ms"], "load_ms": raw["load_ms"], "first_inference_ms": raw["first_inference_ms"],
-                   "latency_ms": lat, "stages_ms": stages, "throughput_fps": lat["fps"], "cpu": raw["cpu"]
-                   | {"utilisation_per_thread": raw["cpu"]["utilisation"] / threads}},
-        "memory": {"pid": raw["pid"], "profiler_pid": os.getpid(), "source": "VmHWM from /proc/<pid>/status of the fresh policy process",
-                   "peak_rss_mb": peak_mb, "rss_after_import_mb": mem["after_import"]["VmRSS"] / 1024,
-                   "rss_after_load_mb": mem["after_load"]["VmRSS"] / 1024, "rss_end_mb": mem["end"]["VmRSS"] / 1024,
-                   "peak_before_load_mb": mem["after_import"]["VmHWM"] / 1024, "raw_kb": mem,
-                   "heavy_modules_loaded": raw["heavy_modules_loaded"]},
-        "estimate": est, "verdicts": verdicts, "pass": all(v["pass"] for v in verdicts), "warnings": warnings,
+        "inputs": {
+            "source": source,
+            "unique_frames": int(min(len(imgs), MAX_UNIQUE_FRAMES)),
+            "shape": list(np.asarray(imgs).shape[1:]),
+            "resized_to_bundle": raw["resized_input"],
+        },
+        "run": {
+            "warmup": warmup,
+            "frames_requested": frames,
+            "min_seconds": min_seconds,
+            "max_frames": max_frames,
+            "frames": raw["frames"],
+            "seconds": raw["seconds"],
+            "stopped_by": raw["stopped_by"],
+            "percentile_method": "numpy.percentile 'linear'",
+            "timer": "time.perf_counter_ns",
+            "units": "latency ms; memory MB = 2**20 bytes (VmHWM kB / 1024); size MB = 10**6 bytes",
+        },
+        "timing": {
+            "import_ms": raw["import_ms"],
+            "load_ms": raw["load_ms"],
+            "first_inference_ms": raw["first_inference_ms"],
+            "latency_ms": lat,
+            "stages_ms": stages,
+            "throughput_fps": lat["fps"],
+            "cpu": raw["cpu"] | {"utilisation_per_thread": raw["cpu"]["utilisation"] / threads},
+        },
+        "memory": {
+            "pid": raw["pid"],
+            "profiler_pid": os.getpid(),
+            "source": "VmHWM from /proc/<pid>/status of the fresh policy process",
+            "peak_rss_mb": peak_mb,
+            "rss_after_import_mb": mem["after_import"]["VmRSS"] / 1024,
+            "rss_after_load_mb": mem["after_load"]["VmRSS"] / 1024,
+            "rss_end_mb": mem["end"]["VmRSS"] / 1024,
+            "peak_before_load_mb": mem["after_import"]["VmHWM"] / 1024,
+            "raw_kb": mem,
+            "heavy_modules_loaded": raw["heavy_modules_loaded"],
+        },
+        "estimate": est,
+        "verdicts": verdicts,
+        "pass": all(v["pass"] for v in verdicts),
+        "warnings": warnings,
         "samples_ms": {"total": total.tolist(), **{k: samples[k].tolist() for k in STAGES}},
     }
 
 
 def _verdict(name: str, value: float, limit: float, unit: str, basis: str, what: str) -> dict:
-    return {"budget": name, "what": what, "value": value, "limit": limit, "unit": unit, "pass": bool(value <= limit),
-            "margin": limit - value, "margin_pct": 100.0 * (limit - value) / limit, "basis": basis}
+    return {
+        "budget": name,
+        "what": what,
+        "value": value,
+        "limit": limit,
+        "unit": unit,
+        "pass": bool(value <= limit),
+        "margin": limit - value,
+        "margin_pct": 100.0 * (limit - value) / limit,
+        "basis": basis,
+    }
 
 
 def _emulation(prof: DeviceProfile, host: dict, threads: int, pin, raw: dict) -> dict:
     same_arch = _arch_family(host["machine"]) == _arch_family(prof.hardware.arch)
-    emulated = [f"intra-op threads capped at {threads}" + (f" (profile asks {prof.threads}; this host offers {host['cpus_available']})"
-                                                            if threads < prof.threads else " (the profile's value)")]
+    emulated = [
+        f"intra-op threads capped at {threads}"
+        + (
+            f" (profile asks {prof.threads}; this host offers {host['cpus_available']})"
+            if threads < prof.threads
+            else " (the profile's value)"
+        )
+    ]
     if pin:
         emulated.append(f"pinned to {len(pin)} cores {pin} (the device's core count)")
     emulated.append("memory measured against the device budget (same runtime, same model)")
     not_emulated = []
     if not same_arch:
-        not_emulated.append(f"CPU: ran on {host['machine']} ({host['cpu']}), not {prof.hardware.arch} ({prof.hardware.cpu})")
+        not_emulated.append(
+            f"CPU: ran on {host['machine']} ({host['cpu']}), not {prof.hardware.arch} ({prof.hardware.cpu})"
+        )
         not_emulated.append("memory: native libraries differ in size across architectures; RSS is this host's")
     elif prof.name.split(":")[0] != "cpu-2core":
-        not_emulated.append(f"CPU speed: this host ({host['cpu']}) is not the device's {prof.hardware.cpu} at {prof.hardware.clock_ghz:g} GHz")
+        not_emulated.append(
+            f"CPU speed: this host ({host['cpu']}) is not the device's {prof.hardware.cpu} at {prof.hardware.clock_ghz:g} GHz"
+        )
     not_emulated.append("thermal throttling, power mode clocks and other processes on the device")
     if prof.speed_estimate is not None:
         lat = f"latency scaled by the profile's speed estimate {prof.speed_estimate.relative_speed:g} (an estimate, {prof.speed_estimate.confidence})"
     else:
         lat = "latency as measured on this host (no scaling)"
-    summary = (f"ran on this {host['machine']} host ({host['cpu']}, {host['cpus_available']} cores) with {threads} "
-               f"thread{'s' if threads != 1 else ''}; {lat}")
-    return {"summary": summary, "same_arch": same_arch, "threads_requested": prof.threads, "threads_used": threads,
-            "cpus_pinned": pin, "cpus_seen_by_policy": raw.get("cpus"), "emulated": emulated, "not_emulated": not_emulated}
+    summary = (
+        f"ran on this {host['machine']} host ({host['cpu']}, {host['cpus_available']} cores) with {threads} "
+        f"thread{'s' if threads != 1 else ''}; {lat}"
+    )
+    return {
+        "summary": summary,
+        "same_arch": same_arch,
+        "threads_requested": prof.threads,
+        "threads_used": threads,
+        "cpus_pinned": pin,
+        "cpus_seen_by_policy": raw.get("cpus"),
+        "emulated": emulated,
+        "not_emulated": not_emulated,
+    }
 
 
 def _warnings(lat: dict, raw: dict, host: dict, emul: dict) -> list[str]:
     w = []
     if lat["cov"] > NOISY_COV:
-        w.append(f"noisy run: coefficient of variation {lat['cov']:.2f} > {NOISY_COV} - latency figures are not trustworthy; "
-                 "rerun on a quiet machine or with more --min-seconds")
+        w.append(
+            f"noisy run: coefficient of variation {lat['cov']:.2f} > {NOISY_COV} - latency figures are not trustworthy; "
+            "rerun on a quiet machine or with more --min-seconds"
+        )
     if raw["seconds"] < SHORT_SECONDS:
-        w.append(f"short run: {raw['seconds']:.2f} s of timed frames (< {SHORT_SECONDS:g} s); use --min-seconds >= {SHORT_SECONDS:g}")
+        w.append(
+            f"short run: {raw['seconds']:.2f} s of timed frames (< {SHORT_SECONDS:g} s); use --min-seconds >= {SHORT_SECONDS:g}"
+        )
     if lat["n"] < 100:
         w.append(f"only {lat['n']} frames: p99 needs >= 100 frames to mean anything, p99.9 >= 1000")
     elif lat["n"] < 1000:
@@ -388,59 +534,105 @@ def _warnings(lat: dict, raw: dict, host: dict, emul: dict) -> list[str]:
     if raw["stopped_by"] == "max_frames":
         w.append(f"stopped at --max-frames ({raw['frames']}) before --min-seconds elapsed")
     if host.get("loadavg_1m") is not None and host["loadavg_1m"] > 0.5 * host["cpus_available"]:
-        w.append(f"the host was busy (1-min load average {host['loadavg_1m']} on {host['cpus_available']} cores): "
-                 "other processes compete for the cores")
+        w.append(
+            f"the host was busy (1-min load average {host['loadavg_1m']} on {host['cpus_available']} cores): "
+            "other processes compete for the cores"
+        )
     if raw["resized_input"]:
         w.append("the input frames were resized to the bundle's image size: the resize is timed as preprocessing")
     if emul["threads_used"] < emul["threads_requested"]:
-        w.append(f"the profile asks for {emul['threads_requested']} threads but only {emul['threads_used']} cores are available here")
+        w.append(
+            f"the profile asks for {emul['threads_requested']} threads but only {emul['threads_used']} cores are available here"
+        )
     return w
 
 
 # ---- rendering -----------------------------------------------------------------------------
 
+
 def summary_table(report: dict) -> str:
     """The people-facing table (Markdown, readable in a terminal too)."""
     lat, st, t, m = report["timing"]["latency_ms"], report["timing"]["stages_ms"], report["timing"], report["memory"]
     est = report["estimate"]
-    rows = [("load", f"{t['load_ms']:.1f} ms"), ("first inference", f"{t['first_inference_ms']:.2f} ms"),
-            ("frames timed", f"{lat['n']} in {report['run']['seconds']:.2f} s (warm-up {report['run']['warmup']})"),
-            ("latency mean ± std", f"{lat['mean']:.4f} ± {lat['std']:.4f} ms (CoV {lat['cov']:.2f})"),
-            ("latency min / max", f"{lat['min']:.4f} / {lat['max']:.4f} ms"),
-            ("p50 / p90 / p95", f"{lat['p50']:.4f} / {lat['p90']:.4f} / {lat['p95']:.4f} ms"),
-            ("p99 / p99.9", f"{lat['p99']:.4f} / {lat['p99_9']:.4f} ms"),
-            ("throughput", f"{lat['fps']:.0f} FPS (single stream)"),
-            ("stages (mean)", " / ".join(f"{k} {st[k]['mean']:.4f}" for k in STAGES) + " ms"),
-            ("CPU utilisation", f"{100 * t['cpu']['utilisation']:.0f}% of one core"),
-            ("peak RSS (policy process)", f"{m['peak_rss_mb']:.1f} MB (pid {m['pid']}, VmHWM)"),
-            ("size on disk (loaded)", f"{report['bundle']['size_loaded_bytes'] / 1e6:.3f} MB")]
+    rows = [
+        ("load", f"{t['load_ms']:.1f} ms"),
+        ("first inference", f"{t['first_inference_ms']:.2f} ms"),
+        ("frames timed", f"{lat['n']} in {report['run']['seconds']:.2f} s (warm-up {report['run']['warmup']})"),
+        ("latency mean ± std", f"{lat['mean']:.4f} ± {lat['std']:.4f} ms (CoV {lat['cov']:.2f})"),
+        ("latency min / max", f"{lat['min']:.4f} / {lat['max']:.4f} ms"),
+        ("p50 / p90 / p95", f"{lat['p50']:.4f} / {lat['p90']:.4f} / {lat['p95']:.4f} ms"),
+        ("p99 / p99.9", f"{lat['p99']:.4f} / {lat['p99_9']:.4f} ms"),
+        ("throughput", f"{lat['fps']:.0f} FPS (single stream)"),
+        ("stages (mean)", " / ".join(f"{k} {st[k]['mean']:.4f}" for k in STAGES) + " ms"),
+        ("CPU utilisation", f"{100 * t['cpu']['utilisation']:.0f}% of one core"),
+        ("peak RSS (policy process)", f"{m['peak_rss_mb']:.1f} MB (pid {m['pid']}, VmHWM)"),
+        ("size on disk (loaded)", f"{report['bundle']['size_loaded_bytes'] / 1e6:.3f} MB"),
+    ]
     if est:
-        rows.append((f"ESTIMATED on {report['profile']['name']}", f"p50 {est['p50_ms']:.3f} ms, p99 {est['p99_ms']:.3f} ms "
-                     f"(host x 1/{est['relative_speed']:g}; {est['confidence']} estimate)"))
-    out = ["| measure | value |", "|---|---|", *(f"| {a} | {b} |" for a, b in rows), "",
-           "| budget | value | limit | margin | verdict | basis |", "|---|---|---|---|---|---|"]
+        rows.append(
+            (
+                f"ESTIMATED on {report['profile']['name']}",
+                f"p50 {est['p50_ms']:.3f} ms, p99 {est['p99_ms']:.3f} ms "
+                f"(host x 1/{est['relative_speed']:g}; {est['confidence']} estimate)",
+            )
+        )
+    out = [
+        "| measure | value |",
+        "|---|---|",
+        *(f"| {a} | {b} |" for a, b in rows),
+        "",
+        "| budget | value | limit | margin | verdict | basis |",
+        "|---|---|---|---|---|---|",
+    ]
     for v in report["verdicts"]:
-        out.append(f"| {v['budget']} | {v['value']:.3f} {v['unit']} | {v['limit']:g} {v['unit']} | "
-                   f"{v['margin']:+.3f} {v['unit']} ({v['margin_pct']:+.0f}%) | {'PASS' if v['pass'] else 'FAIL'} | {v['basis']} |")
+        out.append(
+            f"| {v['budget']} | {v['value']:.3f} {v['unit']} | {v['limit']:g} {v['unit']} | "
+            f"{v['margin']:+.3f} {v['unit']} ({v['margin_pct']:+.0f}%) | {'PASS' if v['pass'] else 'FAIL'} | {v['basis']} |"
+        )
     return "\n".join(out)
 
 
 def render_markdown(report: dict) -> str:
     p, b, e = report["profile"], report["bundle"], report["emulation"]
-    lines = [f"# edge-profile: {b['name']} on {p['name']}", "",
-             f"Bundle `{b['path']}` ({b['kind']}, {b['precision']}), profile **{p['name']}** — {p['description']}", "",
-             f"**Verdict: {'PASS' if report['pass'] else 'FAIL'}**", "", summary_table(report), "",
-             "## What was and was not emulated", "", f"{e['summary']}.", "",
-             *(f"- emulated: {x}" for x in e["emulated"]), *(f"- not emulated: {x}" for x in e["not_emulated"]), ""]
+    lines = [
+        f"# edge-profile: {b['name']} on {p['name']}",
+        "",
+        f"Bundle `{b['path']}` ({b['kind']}, {b['precision']}), profile **{p['name']}** — {p['description']}",
+        "",
+        f"**Verdict: {'PASS' if report['pass'] else 'FAIL'}**",
+        "",
+        summary_table(report),
+        "",
+        "## What was and was not emulated",
+        "",
+        f"{e['summary']}.",
+        "",
+        *(f"- emulated: {x}" for x in e["emulated"]),
+        *(f"- not emulated: {x}" for x in e["not_emulated"]),
+        "",
+    ]
     if report["estimate"]:
-        lines += [f"Latency on the device is an estimate, not a measurement: {report['estimate']['note']}. "
-                  f"Source: {report['estimate']['source']}.", ""]
-    lines += ["## Budgets", "", f"- latency: {p['budget']['derivation']}", f"- memory: {p['budget']['memory_mb']:g} MB peak RSS",
-              f"- size: {p['budget']['model_size_mb']:g} MB on disk", f"- why: {p['budget']['rationale']}", ""]
+        lines += [
+            f"Latency on the device is an estimate, not a measurement: {report['estimate']['note']}. "
+            f"Source: {report['estimate']['source']}.",
+            "",
+        ]
+    lines += [
+        "## Budgets",
+        "",
+        f"- latency: {p['budget']['derivation']}",
+        f"- memory: {p['budget']['memory_mb']:g} MB peak RSS",
+        f"- size: {p['budget']['model_size_mb']:g} MB on disk",
+        f"- why: {p['budget']['rationale']}",
+        "",
+    ]
     if report["warnings"]:
         lines += ["## Warnings", "", *(f"- {w}" for w in report["warnings"]), ""]
-    lines += [f"Inputs: {report['inputs']['source']} ({report['inputs']['unique_frames']} distinct frames, cycled). "
-              f"Host: {report['host']['cpu']}, onnxruntime {report['host']['onnxruntime']}. Raw samples in profile.json.", ""]
+    lines += [
+        f"Inputs: {report['inputs']['source']} ({report['inputs']['unique_frames']} distinct frames, cycled). "
+        f"Host: {report['host']['cpu']}, onnxruntime {report['host']['onnxruntime']}. Raw samples in profile.json.",
+        "",
+    ]
     return "\n".join(lines)
 
 
@@ -463,7 +655,9 @@ def plot_histogram(report: dict, path: Path) -> None:
     limit = report["profile"]["budget"]["latency_p99_ms"]
     host_limit = limit * est["relative_speed"] if est else limit
     if host_limit <= hi * 10:
-        ax.axvline(host_limit, color="k", label=f"p99 budget{' (scaled to this host)' if est else ''} {host_limit:.3f} ms")
+        ax.axvline(
+            host_limit, color="k", label=f"p99 budget{' (scaled to this host)' if est else ''} {host_limit:.3f} ms"
+        )
     ax.set_yscale("log")
     ax.set_xlabel("latency per frame on this host (ms, log scale)")
     ax.set_ylabel("frames")
@@ -485,6 +679,7 @@ def write_report(report: dict, out_dir: str | os.PathLike) -> Path:
 
 # ---- CLI -----------------------------------------------------------------------------------
 
+
 def _positive(kind):
     def parse(s: str):
         v = kind(s)
@@ -499,13 +694,28 @@ def _positive(kind):
 def _main(argv: Sequence[str] | None) -> int:
     ap = ArgumentParser(prog="edge-profile", description=__doc__.split("\n\n")[0])
     ap.add_argument("bundle", nargs="?", help="exported bundle folder (made by edge-export)")
-    ap.add_argument("--profile", default="cpu-2core",
-                    help="device profile: a packaged name (NAME or NAME:POWER_MODE, see --list) or a .toml path")
-    ap.add_argument("--images", help="dataset folder or labels CSV whose path images are the inputs; None = the sample frames packaged with edgebc")
+    ap.add_argument(
+        "--profile",
+        default="cpu-2core",
+        help="device profile: a packaged name (NAME or NAME:POWER_MODE, see --list) or a .toml path",
+    )
+    ap.add_argument(
+        "--images",
+        help="dataset folder or labels CSV whose path images are the inputs; None = the sample frames packaged with edgebc",
+    )
     ap.add_argument("--frames", type=_positive(int), default=1000, help="timed frames (at least)")
-    ap.add_argument("--min-seconds", type=_positive(float), default=2.0, help="timed duration (at least); the longer of the two wins")
-    ap.add_argument("--warmup", type=_positive(int), default=50, help="untimed warm-up frames after the first inference")
-    ap.add_argument("--max-frames", type=_positive(int), default=50_000, help="hard cap on timed frames (keeps profile.json small)")
+    ap.add_argument(
+        "--min-seconds",
+        type=_positive(float),
+        default=2.0,
+        help="timed duration (at least); the longer of the two wins",
+    )
+    ap.add_argument(
+        "--warmup", type=_positive(int), default=50, help="untimed warm-up frames after the first inference"
+    )
+    ap.add_argument(
+        "--max-frames", type=_positive(int), default=50_000, help="hard cap on timed frames (keeps profile.json small)"
+    )
     ap.add_argument("--out", help="output folder; None = ./profile-<bundle>-<profile>")
     ap.add_argument("--strict", action="store_true", help="exit 1 when any budget verdict fails")
     ap.add_argument("--list", action="store_true", help="list the packaged device profiles and exit")
@@ -515,16 +725,25 @@ def _main(argv: Sequence[str] | None) -> int:
             p = load_profile(n)
             modes = ", ".join(m.name for m in p.power_modes) or "-"
             est = f"speed estimate {p.speed_estimate.relative_speed:g}" if p.speed_estimate else "no speed estimate"
-            print(f"{n:17s} {p.threads} threads; {p.budget.derivation()}; {p.budget.memory_mb:g} MB; "
-                  f"{p.budget.model_size_mb:g} MB on disk; power modes: {modes}; {est}\n{'':17s} {p.description}")
+            print(
+                f"{n:17s} {p.threads} threads; {p.budget.derivation()}; {p.budget.memory_mb:g} MB; "
+                f"{p.budget.model_size_mb:g} MB on disk; power modes: {modes}; {est}\n{'':17s} {p.description}"
+            )
         return 0
     if not args.bundle:
         ap.error("the bundle argument is required")
     prof = load_profile(args.profile)
     if not Path(args.bundle).exists():
         raise BundleError(f"bundle not found: {args.bundle}")
-    report = profile_bundle(args.bundle, prof, images=args.images, frames=max(1, args.frames),
-                            min_seconds=args.min_seconds, warmup=args.warmup, max_frames=max(1, args.max_frames))
+    report = profile_bundle(
+        args.bundle,
+        prof,
+        images=args.images,
+        frames=max(1, args.frames),
+        min_seconds=args.min_seconds,
+        warmup=args.warmup,
+        max_frames=max(1, args.max_frames),
+    )
     out = Path(args.out or f"profile-{report['bundle']['name']}-{prof.name.replace(':', '-')}")
     write_report(report, out)
     print(f"{report['bundle']['name']} on {prof.name}: {report['emulation']['summary']}")

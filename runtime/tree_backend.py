@@ -83,7 +83,9 @@ def _load_treelite(path: Path):
     try:
         return treelite.Model.deserialize(str(path))
     except Exception as e:  # treelite raises TreeliteError or a bare RuntimeError on bad bytes
-        raise BundleError(f"{path}: Treelite cannot read this tree head ({type(e).__name__}); re-export the bundle") from None
+        raise BundleError(
+            f"{path}: Treelite cannot read this tree head ({type(e).__name__}); re-export the bundle"
+        ) from None
 
 
 register_backend("hybrid")(HybridBackend)

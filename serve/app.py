@@ -10,6 +10,7 @@ The policy is loaded through ``edgebc.runtime.load`` (no torch). Every refusal i
     curl -s -H 'Content-Type: application/json' -d '{"image_b64": "..."}' localhost:8000/act
     curl -s --data-binary @frame.png -H 'Content-Type: image/png' 'localhost:8000/demonstrations?action=left&session_id=op1'
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -27,6 +28,9 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Sequence
 
+from edgebc.runtime.actions import ACTIONS, action_id
+from edgebc.runtime.cli import ArgumentParser, run_cli
+from edgebc.runtime.errors import EdgeBCError
 from fastapi import Depends, FastAPI, Header, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse
@@ -34,10 +38,6 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, Field, TypeAdapter, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
-
-from edgebc.runtime.actions import ACTIONS, action_id
-from edgebc.runtime.cli import ArgumentParser, run_cli
-from edgebc.runtime.errors import EdgeBCError
 
 from .decode import BODY_TYPES, JSON_TYPE, RAW_TYPE, ImageDecoder, RequestError, media_type
 from .metrics import Metrics
@@ -48,7 +48,7 @@ log = logging.getLogger("edgebc.serve")
 DEFAULT_MAX_BODY = 2_000_000
 DEFAULT_MAX_PIXELS = 2048 * 2048
 INLINE_MAX_MS = 2.0  # policies quicker than this decide on the event loop (see create_app) ...
-INLINE_MAX_BODY = 64_000  # ... for bodies up to this size (a 64x64 frame is ~1-6 kB; big images to resize go to the thread)
+INLINE_MAX_BODY = 64_000
 TOKEN_ENV = "EDGEBC_API_TOKEN"
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
 
@@ -109,9 +109,17 @@ _ERRORS = {s: {"model": ErrorBody} for s in (400, 401, 404, 413, 415, 422)}
 
 def _body_doc(model: type[BaseModel]) -> dict:
     binary = {"schema": {"type": "string", "format": "binary"}}
-    return {"requestBody": {"required": True, "content": {
-        "image/png": binary, "image/jpeg": binary, RAW_TYPE: binary,
-        JSON_TYPE: {"schema": model.model_json_schema(ref_template="#/components/schemas/{model}")}}}}
+    return {
+        "requestBody": {
+            "required": True,
+            "content": {
+                "image/png": binary,
+                "image/jpeg": binary,
+                RAW_TYPE: binary,
+                JSON_TYPE: {"schema": model.model_json_schema(ref_template="#/components/schemas/{model}")},
+            },
+        }
+    }
 
 
 # ------------------------------------------------------------------------- middleware
@@ -175,12 +183,27 @@ async def read_body(request: Request, limit: int) -> bytes:
 
 
 _ACT_PARAMS = [
-    {"name": "resize", "in": "query", "required": False, "description": "resize an image of another size instead of refusing it",
-     "schema": {"type": "boolean", "default": False}},
-    {"name": "shape", "in": "query", "required": False, "description": "raw bodies: HxW or HxWxC",
-     "schema": {"type": "string", "examples": ["64x64"]}},
-    {"name": "x-image-shape", "in": "header", "required": False, "description": "raw bodies: HxW or HxWxC",
-     "schema": {"type": "string"}},
+    {
+        "name": "resize",
+        "in": "query",
+        "required": False,
+        "description": "resize an image of another size instead of refusing it",
+        "schema": {"type": "boolean", "default": False},
+    },
+    {
+        "name": "shape",
+        "in": "query",
+        "required": False,
+        "description": "raw bodies: HxW or HxWxC",
+        "schema": {"type": "string", "examples": ["64x64"]},
+    },
+    {
+        "name": "x-image-shape",
+        "in": "header",
+        "required": False,
+        "description": "raw bodies: HxW or HxWxC",
+        "schema": {"type": "string"},
+    },
 ]
 _BOOL = TypeAdapter(bool)  # pydantic's parsing, as FastAPI's Query(bool) does it
 
@@ -200,8 +223,11 @@ def query_flag(request: Request, name: str) -> bool:
 def _content_type(request: Request) -> str:
     mtype = media_type(request.headers.get("content-type"))
     if mtype not in BODY_TYPES:
-        raise RequestError(415, "unsupported_media_type",
-                           f"content type {mtype or '(none)'!r} is not accepted; send one of {', '.join(BODY_TYPES)}")
+        raise RequestError(
+            415,
+            "unsupported_media_type",
+            f"content type {mtype or '(none)'!r} is not accepted; send one of {', '.join(BODY_TYPES)}",
+        )
     return mtype
 
 
@@ -217,9 +243,16 @@ def _parse_json(model: type[BaseModel], body: bytes) -> BaseModel:
         raise RequestError(422, "invalid_request", "JSON body does not match the schema", errors=errs) from None
 
 
-def create_app(bundle: str | os.PathLike, *, token: str | None = None, record_dir: str | os.PathLike | None = None,
-               threads: int | None = None, max_body_bytes: int = DEFAULT_MAX_BODY, cors_origins: Sequence[str] = (),
-               max_image_pixels: int = DEFAULT_MAX_PIXELS) -> FastAPI:
+def create_app(
+    bundle: str | os.PathLike,
+    *,
+    token: str | None = None,
+    record_dir: str | os.PathLike | None = None,
+    threads: int | None = None,
+    max_body_bytes: int = DEFAULT_MAX_BODY,
+    cors_origins: Sequence[str] = (),
+    max_image_pixels: int = DEFAULT_MAX_PIXELS,
+) -> FastAPI:
     """The FastAPI app serving ``bundle``; loads it now, so a bad bundle fails here (BundleError), not on a request.
 
     ``threads`` is onnxruntime's intra-op thread count, default 1: concurrency comes from requests,
@@ -237,8 +270,11 @@ def create_app(bundle: str | os.PathLike, *, token: str | None = None, record_di
     if max_body_bytes < 1:
         raise ValueError(f"max_body_bytes must be >= 1, got {max_body_bytes}")
     policy = load(bundle, threads=threads or 1)
-    recorder = DemoRecorder(record_dir, meta={"image_spec": policy.manifest["image_spec"], "bundle": policy.name}) \
-        if record_dir is not None else None
+    recorder = (
+        DemoRecorder(record_dir, meta={"image_spec": policy.manifest["image_spec"], "bundle": policy.name})
+        if record_dir is not None
+        else None
+    )
     decoder = ImageDecoder(policy.spec.shape, max_image_pixels)
     infer_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="edgebc-infer")
     inline = policy.median_act_ms(frames=5) < INLINE_MAX_MS  # a few ms at start-up
@@ -252,8 +288,9 @@ def create_app(bundle: str | os.PathLike, *, token: str | None = None, record_di
         infer_pool.shutdown(wait=True)
         io_pool.shutdown(wait=True)
 
-    app = FastAPI(title="edgebc serve", version="1", description=__doc__, lifespan=lifespan,
-                  responses={404: {"model": ErrorBody}})
+    app = FastAPI(
+        title="edgebc serve", version="1", description=__doc__, lifespan=lifespan, responses={404: {"model": ErrorBody}}
+    )
     app.state.policy, app.state.recorder, app.state.metrics = policy, recorder, metrics
 
     bearer = HTTPBearer(auto_error=False, description="the server's --token / EDGEBC_API_TOKEN")
@@ -284,8 +321,13 @@ def create_app(bundle: str | os.PathLike, *, token: str | None = None, record_di
     # -- errors: one JSON shape for every refusal ---------------------------------------
     def error_response(request: Request, status: int, code: str, message: str, **extra) -> JSONResponse:
         metrics.error(getattr(request.scope.get("route"), "path", "unmatched"), code)
-        body = {"error": code, "message": message, "status": status,
-                "request_id": request.scope.get("state", {}).get("request_id"), **extra}
+        body = {
+            "error": code,
+            "message": message,
+            "status": status,
+            "request_id": request.scope.get("state", {}).get("request_id"),
+            **extra,
+        }
         headers = {"WWW-Authenticate": "Bearer"} if status == 401 else None
         return JSONResponse(body, status_code=status, headers=headers)
 
@@ -309,9 +351,14 @@ def create_app(bundle: str | os.PathLike, *, token: str | None = None, record_di
         return error_response(request, 500, "internal_error", f"{type(e).__name__}: the server failed; see its log")
 
     # -- routes -------------------------------------------------------------------------
-    @app.post("/act", response_model=ActResponse, dependencies=guarded, responses=_ERRORS,
-              openapi_extra={**_body_doc(ActJSON), "parameters": _ACT_PARAMS},
-              summary="The policy's action for one path image")
+    @app.post(
+        "/act",
+        response_model=ActResponse,
+        dependencies=guarded,
+        responses=_ERRORS,
+        openapi_extra={**_body_doc(ActJSON), "parameters": _ACT_PARAMS},
+        summary="The policy's action for one path image",
+    )
     async def act(request: Request):
         # The parameters in _ACT_PARAMS are read here rather than declared as Query()/Header() arguments:
         # FastAPI's per-request parameter solving was ~0.09 ms of the ~0.45 ms an /act took (bench_serve).
@@ -327,16 +374,25 @@ def create_app(bundle: str | os.PathLike, *, token: str | None = None, record_di
         metrics.observe_inference(d.latency_ms / 1e3)
         return {**d.to_dict(), "model": policy.name, "request_id": request.state.request_id}
 
-    @app.post("/demonstrations", response_model=DemoResponse, status_code=201, dependencies=guarded, responses=_ERRORS,
-              openapi_extra=_body_doc(DemoJSON), summary="Record the human's action for one path image")
-    async def demonstrations(request: Request,
-                             action: str | None = Query(None, description="image bodies: the human's action"),
-                             session_id: str | None = Query(None, pattern=ID_PATTERN),
-                             episode_id: str | None = Query(None, pattern=ID_PATTERN),
-                             step: int | None = Query(None, ge=0, le=10**9),
-                             resize: bool = Query(False),
-                             shape: str | None = Query(None, description="raw bodies: HxW or HxWxC"),
-                             x_image_shape: str | None = Header(None)):
+    @app.post(
+        "/demonstrations",
+        response_model=DemoResponse,
+        status_code=201,
+        dependencies=guarded,
+        responses=_ERRORS,
+        openapi_extra=_body_doc(DemoJSON),
+        summary="Record the human's action for one path image",
+    )
+    async def demonstrations(
+        request: Request,
+        action: str | None = Query(None, description="image bodies: the human's action"),
+        session_id: str | None = Query(None, pattern=ID_PATTERN),
+        episode_id: str | None = Query(None, pattern=ID_PATTERN),
+        step: int | None = Query(None, ge=0, le=10**9),
+        resize: bool = Query(False),
+        shape: str | None = Query(None, description="raw bodies: HxW or HxWxC"),
+        x_image_shape: str | None = Header(None),
+    ):
         if recorder is None:
             raise RequestError(404, "recording_disabled", "recording is off: start edge-serve with --record-dir DIR")
         mtype = _content_type(request)
@@ -344,19 +400,29 @@ def create_app(bundle: str | os.PathLike, *, token: str | None = None, record_di
 
         def record():
             image, req = decode(body, mtype, x_image_shape or shape, resize, DemoJSON)
-            fields = req.model_dump() if req is not None else \
-                {"action": action, "session_id": session_id, "episode_id": episode_id, "step": step}
+            fields = (
+                req.model_dump()
+                if req is not None
+                else {"action": action, "session_id": session_id, "episode_id": episode_id, "step": step}
+            )
             if fields["action"] is None:
                 raise RequestError(422, "missing_action", "the human's action is required (?action=left, or in JSON)")
             try:
                 aid = action_id(fields["action"])
             except ValueError as e:
                 raise RequestError(422, "unknown_action", str(e), expected=list(ACTIONS)) from None
-            name = recorder.add(image, aid, session_id=fields["session_id"], episode_id=fields["episode_id"],
-                                step=fields["step"])
+            name = recorder.add(
+                image, aid, session_id=fields["session_id"], episode_id=fields["episode_id"], step=fields["step"]
+            )
             episode = "-".join(p for p in (fields["session_id"], fields["episode_id"]) if p) or "teleop"
-            return {"file": name, "action": ACTIONS[aid], "action_id": aid, "episode": episode,
-                    "frames": recorder.frames, "request_id": request.state.request_id}
+            return {
+                "file": name,
+                "action": ACTIONS[aid],
+                "action_id": aid,
+                "episode": episode,
+                "frames": recorder.frames,
+                "request_id": request.state.request_id,
+            }
 
         return await asyncio.get_running_loop().run_in_executor(io_pool, record)
 
@@ -375,9 +441,13 @@ def create_app(bundle: str | os.PathLike, *, token: str | None = None, record_di
     if cors_origins:
         from fastapi.middleware.cors import CORSMiddleware
 
-        app.add_middleware(CORSMiddleware, allow_origins=list(cors_origins), allow_methods=["GET", "POST"],
-                           allow_headers=["Authorization", "Content-Type", "X-Image-Shape", "X-Request-ID"],
-                           expose_headers=["X-Request-ID"])
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=list(cors_origins),
+            allow_methods=["GET", "POST"],
+            allow_headers=["Authorization", "Content-Type", "X-Image-Shape", "X-Request-ID"],
+            expose_headers=["X-Request-ID"],
+        )
     app.add_middleware(RequestMetrics, metrics=metrics)
 
     return app
@@ -385,24 +455,48 @@ def create_app(bundle: str | os.PathLike, *, token: str | None = None, record_di
 
 # --------------------------------------------------------------------------------- CLI
 def build_parser() -> ArgumentParser:
-    p = ArgumentParser(prog="edge-serve", description="Serve a bundle over HTTP: /act, /demonstrations, /metrics, /docs.")
+    p = ArgumentParser(
+        prog="edge-serve", description="Serve a bundle over HTTP: /act, /demonstrations, /metrics, /docs."
+    )
     p.add_argument("bundle", type=Path, help="bundle folder written by edge-export")
     p.add_argument("--host", default="127.0.0.1", help="address to bind; loopback unless you mean to expose it")
     p.add_argument("--port", type=int, default=8000, help="TCP port to listen on")
-    p.add_argument("--token", default=None,
-                   help=f"require 'Authorization: Bearer TOKEN' on /act and /demonstrations; falls back to ${TOKEN_ENV} "
-                        "(prefer the variable: a flag shows in ps)")
-    p.add_argument("--record-dir", type=Path, default=None, help="enable /demonstrations, appending to this dataset folder")
+    p.add_argument(
+        "--token",
+        default=None,
+        help=f"require 'Authorization: Bearer TOKEN' on /act and /demonstrations; falls back to ${TOKEN_ENV} "
+        "(prefer the variable: a flag shows in ps)",
+    )
+    p.add_argument(
+        "--record-dir", type=Path, default=None, help="enable /demonstrations, appending to this dataset folder"
+    )
     p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
-    p.add_argument("--workers", type=int, default=1,
-                   help="server processes sharing the port (one per core to use them all; /metrics then counts "
-                        "the requests of the worker that answers it)")
-    p.add_argument("--max-body-bytes", type=int, default=DEFAULT_MAX_BODY, help="largest request body accepted (413 above)")
-    p.add_argument("--max-image-pixels", type=int, default=DEFAULT_MAX_PIXELS,
-                   help="largest image (height*width) decoded at all, e.g. for ?resize=true (413 above)")
-    p.add_argument("--cors-origin", action="append", default=[], metavar="ORIGIN",
-                   help="allow browser frontends from this origin (repeatable), e.g. http://localhost:3000")
-    p.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"], help="uvicorn log level")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="server processes sharing the port (one per core to use them all; /metrics then counts "
+        "the requests of the worker that answers it)",
+    )
+    p.add_argument(
+        "--max-body-bytes", type=int, default=DEFAULT_MAX_BODY, help="largest request body accepted (413 above)"
+    )
+    p.add_argument(
+        "--max-image-pixels",
+        type=int,
+        default=DEFAULT_MAX_PIXELS,
+        help="largest image (height*width) decoded at all, e.g. for ?resize=true (413 above)",
+    )
+    p.add_argument(
+        "--cors-origin",
+        action="append",
+        default=[],
+        metavar="ORIGIN",
+        help="allow browser frontends from this origin (repeatable), e.g. http://localhost:3000",
+    )
+    p.add_argument(
+        "--log-level", default="warning", choices=["debug", "info", "warning", "error"], help="uvicorn log level"
+    )
     p.add_argument("--access-log", action="store_true", help="log every request (costs throughput)")
     return p
 
@@ -416,16 +510,34 @@ def _main(argv: Sequence[str] | None) -> int:
     if min(args.threads, args.workers, args.max_body_bytes, args.max_image_pixels) < 1:
         raise EdgeBCError("--threads, --workers, --max-body-bytes and --max-image-pixels must be >= 1")
     token = args.token or os.environ.get(TOKEN_ENV) or None
-    config = {"bundle": str(args.bundle), "token": token, "threads": args.threads,
-              "record_dir": str(args.record_dir) if args.record_dir else None, "max_body_bytes": args.max_body_bytes,
-              "cors_origins": list(args.cors_origin), "max_image_pixels": args.max_image_pixels}
+    config = {
+        "bundle": str(args.bundle),
+        "token": token,
+        "threads": args.threads,
+        "record_dir": str(args.record_dir) if args.record_dir else None,
+        "max_body_bytes": args.max_body_bytes,
+        "cors_origins": list(args.cors_origin),
+        "max_image_pixels": args.max_image_pixels,
+    }
     app = create_app(**config)  # a bad bundle fails here, before binding
     if args.host not in ("127.0.0.1", "localhost", "::1") and token is None:
-        print(f"edge-serve: warning: binding {args.host} without a token; anyone who can reach it can drive",
-              file=sys.stderr)
-    print(f"edge-serve: {app.state.policy!r} on http://{args.host}:{args.port} (docs at /docs)", file=sys.stderr, flush=True)
-    options = dict(host=args.host, port=args.port, log_level=args.log_level, access_log=args.access_log,
-                   server_header=False, timeout_graceful_shutdown=5)
+        print(
+            f"edge-serve: warning: binding {args.host} without a token; anyone who can reach it can drive",
+            file=sys.stderr,
+        )
+    print(
+        f"edge-serve: {app.state.policy!r} on http://{args.host}:{args.port} (docs at /docs)",
+        file=sys.stderr,
+        flush=True,
+    )
+    options = dict(
+        host=args.host,
+        port=args.port,
+        log_level=args.log_level,
+        access_log=args.access_log,
+        server_header=False,
+        timeout_graceful_shutdown=5,
+    )
     if args.workers == 1:
         uvicorn.run(app, **options)
     else:

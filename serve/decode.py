@@ -12,7 +12,6 @@ import re
 import struct
 
 import numpy as np
-
 from edgebc.runtime.errors import EdgeBCError
 from edgebc.runtime.imagespec import as_gray
 
@@ -63,7 +62,9 @@ def image_header_size(data: bytes, mtype: str) -> tuple[int, int]:
         with Image.open(io.BytesIO(data), formats=[want]) as im:
             w, h = im.size
     except Image.DecompressionBombError:  # Pillow's own guard, far above ours: a header claiming ~180+ Mpx
-        raise RequestError(413, "image_too_large", "image header declares an absurd size (decompression bomb)") from None
+        raise RequestError(
+            413, "image_too_large", "image header declares an absurd size (decompression bomb)"
+        ) from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError):
         raise RequestError(400, "not_an_image", f"body is not a readable {want} image") from None
     return h, w
@@ -83,22 +84,33 @@ class ImageDecoder:
         if (h, w) == self.shape:
             return
         if h * w > self.max_image_pixels:
-            raise RequestError(413, "image_too_large",
-                               f"image is {h}x{w} = {h * w} pixels, the limit is {self.max_image_pixels}",
-                               expected_shape=list(self.shape))
+            raise RequestError(
+                413,
+                "image_too_large",
+                f"image is {h}x{w} = {h * w} pixels, the limit is {self.max_image_pixels}",
+                expected_shape=list(self.shape),
+            )
         if not resize:
-            raise RequestError(422, "wrong_size",
-                               f"image is {h}x{w}, the policy expects {self.shape[0]}x{self.shape[1]} "
-                               "(send that size, or add ?resize=true)", expected_shape=list(self.shape))
+            raise RequestError(
+                422,
+                "wrong_size",
+                f"image is {h}x{w}, the policy expects {self.shape[0]}x{self.shape[1]} "
+                "(send that size, or add ?resize=true)",
+                expected_shape=list(self.shape),
+            )
 
     def _finish(self, img: np.ndarray, resize: bool, bgr: bool) -> np.ndarray:
         if img.dtype != np.uint8:
-            raise RequestError(422, "wrong_dtype", f"image must be 8-bit, got {img.dtype}",
-                               expected_shape=list(self.shape))
+            raise RequestError(
+                422, "wrong_dtype", f"image must be 8-bit, got {img.dtype}", expected_shape=list(self.shape)
+            )
         if img.ndim == 3 and img.shape[2] not in (1, 3):
-            raise RequestError(422, "wrong_channels",
-                               f"image has {img.shape[2]} channels; send grayscale (1) or RGB (3), no alpha",
-                               expected_shape=list(self.shape))
+            raise RequestError(
+                422,
+                "wrong_channels",
+                f"image has {img.shape[2]} channels; send grayscale (1) or RGB (3), no alpha",
+                expected_shape=list(self.shape),
+            )
         if bgr and img.ndim == 3 and img.shape[2] == 3:
             import cv2
 
@@ -124,13 +136,15 @@ class ImageDecoder:
         if not data:
             raise RequestError(400, "empty_body", "request body is empty; send the image")
         if not shape_text:
-            raise RequestError(400, "missing_shape",
-                               "raw pixels need their shape: an X-Image-Shape header or ?shape=HxW (e.g. 64x64)")
+            raise RequestError(
+                400, "missing_shape", "raw pixels need their shape: an X-Image-Shape header or ?shape=HxW (e.g. 64x64)"
+            )
         shape = parse_shape(shape_text)
         need = int(np.prod(shape))
         if len(data) != need:
-            raise RequestError(400, "truncated_body",
-                               f"body has {len(data)} bytes, shape {'x'.join(map(str, shape))} needs {need}")
+            raise RequestError(
+                400, "truncated_body", f"body has {len(data)} bytes, shape {'x'.join(map(str, shape))} needs {need}"
+            )
         return self._finish(np.frombuffer(data, np.uint8).reshape(shape), resize, bgr=False)
 
     def base64(self, text: str, shape_text: str | None, *, resize: bool = False) -> np.ndarray:

@@ -65,22 +65,35 @@ class Metrics:
             inference, inference_sum = list(self._inference), self._inference_sum
         out = ["# HELP edgebc_http_requests_total HTTP requests by method, route and status.",
                "# TYPE edgebc_http_requests_total counter"]
-        out += [f"edgebc_http_requests_total{_labels(method=m, route=r, status=str(s))} {n}" for (m, r, s), n in requests]
-        out += ["# HELP edgebc_http_errors_total Refused or failed requests by route and error code.",
-                "# TYPE edgebc_http_errors_total counter"]
+        out += [
+            f"edgebc_http_requests_total{_labels(method=m, route=r, status=str(s))} {n}" for (m, r, s), n in requests
+        ]
+        out += [
+            "# HELP edgebc_http_errors_total Refused or failed requests by route and error code.",
+            "# TYPE edgebc_http_errors_total counter",
+        ]
         out += [f"edgebc_http_errors_total{_labels(route=r, code=c)} {n}" for (r, c), n in errors]
-        out += ["# HELP edgebc_http_request_duration_seconds Time from request start to response end.",
-                "# TYPE edgebc_http_request_duration_seconds histogram"]
+        out += [
+            "# HELP edgebc_http_request_duration_seconds Time from request start to response end.",
+            "# TYPE edgebc_http_request_duration_seconds histogram",
+        ]
         for route, h in hist.items():
             out += _histogram("edgebc_http_request_duration_seconds", h, sums[route], route=route)
-        out += ["# HELP edgebc_inference_duration_seconds Time in Policy.act (decode excluded).",
-                "# TYPE edgebc_inference_duration_seconds histogram"]
+        out += [
+            "# HELP edgebc_inference_duration_seconds Time in Policy.act (decode excluded).",
+            "# TYPE edgebc_inference_duration_seconds histogram",
+        ]
         out += _histogram("edgebc_inference_duration_seconds", inference, inference_sum)
-        out += ["# HELP edgebc_model_info The bundle being served.", "# TYPE edgebc_model_info gauge",
-                f"edgebc_model_info{_labels(**self.info)} 1"]
-        out += ["# HELP edgebc_process_start_time_seconds Start time of the server since the epoch.",
-                "# TYPE edgebc_process_start_time_seconds gauge",
-                f"edgebc_process_start_time_seconds {self.started:.3f}"]
+        out += [
+            "# HELP edgebc_model_info The bundle being served.",
+            "# TYPE edgebc_model_info gauge",
+            f"edgebc_model_info{_labels(**self.info)} 1",
+        ]
+        out += [
+            "# HELP edgebc_process_start_time_seconds Start time of the server since the epoch.",
+            "# TYPE edgebc_process_start_time_seconds gauge",
+            f"edgebc_process_start_time_seconds {self.started:.3f}",
+        ]
         return "\n".join(out) + "\n"
 
 

@@ -26,7 +26,6 @@ import uuid
 from pathlib import Path
 
 import numpy as np
-
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import atomic_write_bytes, atomic_write_json
 from edgebc.runtime.dataset import COLUMNS, FORMAT, FORMAT_VERSION, encode_png, format_row
@@ -61,13 +60,23 @@ class DemoRecorder:
         if meta_path.exists() and spec is not None:
             old = json.loads(meta_path.read_text()).get("image_spec") or spec
             if (old.get("height"), old.get("width")) != (spec.get("height"), spec.get("width")):
-                raise DatasetError(f"{meta_path}: recorded at {old.get('height')}x{old.get('width')}, this policy takes "
-                                   f"{spec.get('height')}x{spec.get('width')}; one dataset holds one image size, "
-                                   "use another --record-dir")
+                raise DatasetError(
+                    f"{meta_path}: recorded at {old.get('height')}x{old.get('width')}, this policy takes "
+                    f"{spec.get('height')}x{spec.get('width')}; one dataset holds one image size, "
+                    "use another --record-dir"
+                )
         if not meta_path.exists():
-            atomic_write_json(meta_path, {"format": FORMAT, "version": FORMAT_VERSION, "source": "edge-serve /demonstrations",
-                                          "classes": list(ACTIONS), **(meta or {}),
-                                          "note": "frames and class counts: count the rows of labels.csv"})
+            atomic_write_json(
+                meta_path,
+                {
+                    "format": FORMAT,
+                    "version": FORMAT_VERSION,
+                    "source": "edge-serve /demonstrations",
+                    "classes": list(ACTIONS),
+                    **(meta or {}),
+                    "note": "frames and class counts: count the rows of labels.csv",
+                },
+            )
         self.frames = self._count_rows()
 
     def _create_labels(self) -> None:
@@ -75,8 +84,10 @@ class DemoRecorder:
             with open(self.labels, newline="") as f:
                 first = f.readline()
             if first != HEADER:
-                raise DatasetError(f"{self.labels}: header is {first.strip()!r}, expected {HEADER.strip()!r}; "
-                                   "record into an empty folder or an edgebc dataset")
+                raise DatasetError(
+                    f"{self.labels}: header is {first.strip()!r}, expected {HEADER.strip()!r}; "
+                    "record into an empty folder or an edgebc dataset"
+                )
             return
         fd, tmp = tempfile.mkstemp(prefix=".labels.", suffix=".tmp", dir=self.root)
         try:
@@ -105,8 +116,16 @@ class DemoRecorder:
         with open(self.labels, newline="") as f:
             return max(0, sum(1 for _ in csv.reader(f)) - 1)
 
-    def add(self, image: np.ndarray, action_id: int, *, session_id: str | None = None,
-            episode_id: str | None = None, step: int | None = None, t: float | None = None) -> str:
+    def add(
+        self,
+        image: np.ndarray,
+        action_id: int,
+        *,
+        session_id: str | None = None,
+        episode_id: str | None = None,
+        step: int | None = None,
+        t: float | None = None,
+    ) -> str:
         """Store one frame and its label; returns the image's path relative to the record dir."""
         if not (valid_id(session_id) and valid_id(episode_id)):
             raise DatasetError(f"session/episode ids must match {ID_PATTERN}")

@@ -18,7 +18,6 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from edgebc.runtime.actions import ACTIONS, Action
 from edgebc.runtime.cli import ArgumentParser, progress, run_cli
 from edgebc.runtime.dataset import DatasetWriter
@@ -171,29 +170,54 @@ def collect(out: str, *, frames: int | None = None, routes: int | None = None, t
     town_seeds = list(town_seeds)
     if layout is not None:
         town_seeds = [int(layout.params.get("seed", town_seeds[0]))]
-    cfg = {"layout": layout.to_dict() if layout is not None else None, "scale": scale, "obstacles": obstacles,
-           "town_seeds": town_seeds, "image_spec": spec.to_dict(), "seed": seed, "dart_prob": dart_prob,
-           "max_repeats": max_repeats, "max_frames": frames if frames is not None else 10**9}
-    towns = [layout.params if layout is not None else generate_town(s, scale, obstacles=obstacles).params for s in town_seeds]
-    meta = {"source": "edge-collect", "collect_version": VERSION, "image_spec": spec.to_dict(), "seed": seed,
-            "town_seeds": town_seeds, "towns": towns, "dart_prob": dart_prob,
-            "max_repeats": max_repeats, "expert": _expert_params()}
+    cfg = {
+        "layout": layout.to_dict() if layout is not None else None,
+        "scale": scale,
+        "obstacles": obstacles,
+        "town_seeds": town_seeds,
+        "image_spec": spec.to_dict(),
+        "seed": seed,
+        "dart_prob": dart_prob,
+        "max_repeats": max_repeats,
+        "max_frames": frames if frames is not None else 10**9,
+    }
+    towns = [
+        layout.params if layout is not None else generate_town(s, scale, obstacles=obstacles).params for s in town_seeds
+    ]
+    meta = {
+        "source": "edge-collect",
+        "collect_version": VERSION,
+        "image_spec": spec.to_dict(),
+        "seed": seed,
+        "town_seeds": town_seeds,
+        "towns": towns,
+        "dart_prob": dart_prob,
+        "max_repeats": max_repeats,
+        "expert": _expert_params(),
+    }
     t0 = time.perf_counter()
     total = frames if frames is not None else routes
     episodes = Counter()
     events = Counter()
     n_frames = n_eps = 0
     with DatasetWriter(out, meta=meta) as w:
-        bar = progress(total=total, desc="collect", unit="frame" if frames else "route",
-                       disable=None if show_progress else True)
+        bar = progress(
+            total=total, desc="collect", unit="frame" if frames else "route", disable=None if show_progress else True
+        )
         pairs = _pairs(cfg, workers)
         try:
             for pair_eps in pairs:
                 for ep in pair_eps:
                     keep = len(ep.images) if frames is None else min(len(ep.images), frames - n_frames)
                     for i in range(keep):
-                        w.add(ep.images[i], ep.labels[i], episode=n_eps, route=2 * ep.pair + ep.direction,
-                              town_seed=ep.town_seed, **ep.context[i])
+                        w.add(
+                            ep.images[i],
+                            ep.labels[i],
+                            episode=n_eps,
+                            route=2 * ep.pair + ep.direction,
+                            town_seed=ep.town_seed,
+                            **ep.context[i],
+                        )
                     n_frames += keep
                     episodes[ep.termination] += 1
                     for e in ep.events:
@@ -208,8 +232,15 @@ def collect(out: str, *, frames: int | None = None, routes: int | None = None, t
         finally:
             pairs.close()  # stops the worker pool
             bar.close()
-        w.meta.update({"episodes": n_eps, "terminations": dict(episodes), "infractions": dict(events),
-                       "wall_s": round(time.perf_counter() - t0, 2), "workers": workers})
+        w.meta.update(
+            {
+                "episodes": n_eps,
+                "terminations": dict(episodes),
+                "infractions": dict(events),
+                "wall_s": round(time.perf_counter() - t0, 2),
+                "workers": workers,
+            }
+        )
         counts = dict(zip(ACTIONS, w.counts))
     return {**w.meta, "frames": n_frames, "class_counts": counts}
 
@@ -217,8 +248,11 @@ def collect(out: str, *, frames: int | None = None, routes: int | None = None, t
 def _expert_params() -> dict:
     from . import env, expert
 
-    return {"heading_threshold_deg": expert.HEADING_THRESHOLD_DEG, "lookahead_index": expert.LOOKAHEAD_INDEX,
-            "stop_window_m": env.STOP_WINDOW_M}
+    return {
+        "heading_threshold_deg": expert.HEADING_THRESHOLD_DEG,
+        "lookahead_index": expert.LOOKAHEAD_INDEX,
+        "stop_window_m": env.STOP_WINDOW_M,
+    }
 
 
 def balance_table(counts: dict[str, int]) -> str:
@@ -230,14 +264,21 @@ def balance_table(counts: dict[str, int]) -> str:
 
 def _main(argv=None) -> int:
     none = argparse.SUPPRESS  # no "(default: None)" in --help for options without a default
-    ap = ArgumentParser(prog="edge-collect", description="Drive the expert over routes and write a behavior-cloning "
-                        "dataset (images/, labels.csv, meta.json).")
+    ap = ArgumentParser(
+        prog="edge-collect",
+        description="Drive the expert over routes and write a behavior-cloning "
+        "dataset (images/, labels.csv, meta.json).",
+    )
     ap.add_argument("--out", required=True, default=none, help="dataset folder to write (replaced atomically)")
     g = ap.add_mutually_exclusive_group()
     g.add_argument("--frames", type=int, default=none, help="number of labelled frames (2000 unless --routes is given)")
     g.add_argument("--routes", type=int, default=none, help="number of routes (episodes) to drive, in A->B/B->A pairs")
-    ap.add_argument("--town-seed", default="0", help="town seed, range (0-9) or list (1,4,7); 0..999 are for collection")
-    ap.add_argument("--town-scale", default="small", choices=sorted(SCALES), help="small: ~200x200 m; town01: ~450x385 m")
+    ap.add_argument(
+        "--town-seed", default="0", help="town seed, range (0-9) or list (1,4,7); 0..999 are for collection"
+    )
+    ap.add_argument(
+        "--town-scale", default="small", choices=sorted(SCALES), help="small: ~200x200 m; town01: ~450x385 m"
+    )
     ap.add_argument("--layout", default=none, help="town layout JSON to drive in instead of a generated town")
     ap.add_argument("--obstacles", type=int, default=2, help="parked obstacles per generated town")
     ap.add_argument("--view", default="camera", choices=["camera", "bev"], help="path image view")
@@ -251,11 +292,25 @@ def _main(argv=None) -> int:
     seeds = parse_town_seeds(args.town_seed)
     layout = TownLayout.load(args.layout) if args.layout else None
     if layout is None and max(seeds) >= EVAL_TOWN_SEEDS_FROM:
-        print(f"edge-collect: warning: town seeds >= {EVAL_TOWN_SEEDS_FROM} are reserved for evaluation", file=sys.stderr)
+        print(
+            f"edge-collect: warning: town seeds >= {EVAL_TOWN_SEEDS_FROM} are reserved for evaluation", file=sys.stderr
+        )
     frames = args.frames if args.frames is not None or args.routes is not None else 2000
-    meta = collect(args.out, frames=frames, routes=args.routes, town_seeds=seeds, scale=args.town_scale, layout=layout,
-                   view=args.view, size=args.size, dart_prob=args.dart_prob, workers=args.workers, seed=args.seed,
-                   obstacles=args.obstacles, max_repeats=args.max_repeats)
+    meta = collect(
+        args.out,
+        frames=frames,
+        routes=args.routes,
+        town_seeds=seeds,
+        scale=args.town_scale,
+        layout=layout,
+        view=args.view,
+        size=args.size,
+        dart_prob=args.dart_prob,
+        workers=args.workers,
+        seed=args.seed,
+        obstacles=args.obstacles,
+        max_repeats=args.max_repeats,
+    )
     print(f"wrote {meta['frames']} frames from {meta['episodes']} routes to {args.out} in {meta['wall_s']} s")
     print(balance_table(meta["class_counts"]))
     ends = ", ".join(f"{k}: {v}" for k, v in sorted(meta["terminations"].items(), key=lambda kv: str(kv[0])))

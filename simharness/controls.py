@@ -38,4 +38,6 @@ def controls_for(action: int, speed: float, speed_limit: float, spec: ScooterSpe
     if a is Action.STOP:
         return ControlTarget(0.0, 0.0, spec.max_accel, spec.brake_decel)
     sign = 1.0 if a is Action.LEFT else -1.0
-    return ControlTarget(min(spec.turn_speed, vmax), sign * steer_angle_for(speed, spec), spec.max_accel, spec.coast_decel)
+    return ControlTarget(
+        min(spec.turn_speed, vmax), sign * steer_angle_for(speed, spec), spec.max_accel, spec.coast_decel
+    )

@@ -17,7 +17,6 @@ from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
-
 from edgebc.runtime.actions import NUM_ACTIONS
 from edgebc.runtime.imagespec import ImageSpec
 
@@ -286,8 +285,11 @@ class DrivingEnv(gym.Env):
     def _collisions(self) -> list[dict]:
         now = self.world.touching()
         x, y, _, _ = self.world.scooter.state()
-        events = [{"kind": "collision", "with": kind, "t": self.t, "x": x, "y": y}
-                  for body, kind in now.items() if body not in self._touching]
+        events = [
+            {"kind": "collision", "with": kind, "t": self.t, "x": x, "y": y}
+            for body, kind in now.items()
+            if body not in self._touching
+        ]
         self._touching = now
         return events
 
@@ -319,13 +321,22 @@ class DrivingEnv(gym.Env):
     def _info(self, events: list[dict]) -> dict:
         st, r = self.state, self.route
         return {
-            "t": self.t, "x": st.x, "y": st.y, "yaw": st.yaw, "speed": st.speed,
-            "progress_m": self.progress, "route_length_m": r.length_m,
+            "t": self.t,
+            "x": st.x,
+            "y": st.y,
+            "yaw": st.yaw,
+            "speed": st.speed,
+            "progress_m": self.progress,
+            "route_length_m": r.length_m,
             "completion": float(min(1.0, self.progress / max(r.length_m, 1e-9))),
-            "lateral_dev_m": abs(st.lateral), "off_road": not self.net.on_road(st.x, st.y),
-            "expert_action": self.expert.act(st), "applied_action": self._applied,
+            "lateral_dev_m": abs(st.lateral),
+            "off_road": not self.net.on_road(st.x, st.y),
+            "expert_action": self.expert.act(st),
+            "applied_action": self._applied,
             "stop": None if st.active_stop is None else st.active_stop.kind,
-            "events": events, "termination": self.termination, "time_limit_s": self._limit,
+            "events": events,
+            "termination": self.termination,
+            "time_limit_s": self._limit,
         }
 
     def expert_action(self) -> int:

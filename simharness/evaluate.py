@@ -12,6 +12,7 @@ run exactly. (The env applies a delayed action at the next physics substep, 1/12
 within one substep has the same effect: a sub-millisecond model's runs repeat exactly anyway.) ``--measured-latency`` applies each frame's own measured latency instead (realistic, but
 not reproducible run to run).
 """
+
 from __future__ import annotations
 
 import os
@@ -21,7 +22,6 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import atomic_write_json, atomic_write_text, staged_dir
 from edgebc.runtime.cli import ArgumentParser, progress, run_cli
@@ -46,11 +46,11 @@ class RunConfig:
     bundle: str | None = None
     expert: bool = False
     control_hz: float = 10.0
-    latency_ms: float = 0.0            # fixed delay before each action takes effect
-    latency_source: str = "none"       # median-measured | fixed | profile:NAME | measured-per-frame | none
-    per_frame_latency: bool = False    # use each frame's measured Decision.latency_ms instead
-    threads: int = 1                   # onnxruntime intra-op threads per worker
-    max_time_s: float | None = None    # None: the env's timeout scaled to the route length
+    latency_ms: float = 0.0  # fixed delay before each action takes effect
+    latency_source: str = "none"  # median-measured | fixed | profile:NAME | measured-per-frame | none
+    per_frame_latency: bool = False  # use each frame's measured Decision.latency_ms instead
+    threads: int = 1  # onnxruntime intra-op threads per worker
+    max_time_s: float | None = None  # None: the env's timeout scaled to the route length
     plots: bool = True
     video: bool = False
     suite: str = ""
@@ -61,6 +61,7 @@ class RunConfig:
 
 
 # ---- drivers: who picks the action ------------------------------------------------------------
+
 
 class ExpertDriver:
     """The harness's rule-based expert, reading the true state: the sanity check of the judge itself."""
@@ -97,6 +98,7 @@ def median_latency_ms(policy, frames: int = LATENCY_PROBE_FRAMES) -> float:
 
 
 # ---- one episode ------------------------------------------------------------------------------
+
 
 def env_kwargs(cfg: RunConfig) -> dict:
     from edgebc.runtime.imagespec import ImageSpec
@@ -151,23 +153,39 @@ def run_episode(case: RouteCase, cfg: RunConfig, driver, out_dir: Path | None = 
             video = None
         if cfg.plots and out_dir is not None:
             status = "success" if result.success else result.termination
-            report.plot_episode(out_dir / "maps" / f"{case.id}.png", env.town, route_xy, trace.path,
-                                _marked_events(result, trace),
-                                title=f"{case.id} ({driver.name}): {status}, completion {result.completion_pct:.0f}%, "
-                                      f"DS {result.driving_score:.1f}")
+            report.plot_episode(
+                out_dir / "maps" / f"{case.id}.png",
+                env.town,
+                route_xy,
+                trace.path,
+                _marked_events(result, trace),
+                title=f"{case.id} ({driver.name}): {status}, completion {result.completion_pct:.0f}%, "
+                f"DS {result.driving_score:.1f}",
+            )
     finally:
         if video is not None:
             video.close(keep=False)
         if own_env:
             env.close()
-    episode = {"id": case.id, "town_seed": case.town_seed, "route_index": case.route_index, "seed": case.seed,
-               "start": [round(float(v), 3) for v in route_xy[0]], "goal": [round(float(v), 3) for v in route_xy[-1]],
-               **result.to_dict()}
+    episode = {
+        "id": case.id,
+        "town_seed": case.town_seed,
+        "route_index": case.route_index,
+        "seed": case.seed,
+        "start": [round(float(v), 3) for v in route_xy[0]],
+        "goal": [round(float(v), 3) for v in route_xy[-1]],
+        **result.to_dict(),
+    }
     steps = result.steps
-    timing = {"id": case.id, "wall_s": round(loop_s, 4), "steps": steps,
-              "act_ms_mean": round(1e3 * act_s / max(steps, 1), 4), "env_ms_mean": round(1e3 * env_s / max(steps, 1), 4),
-              "env_parts_ms_mean": {k: round(v / max(steps, 1), 4) for k, v in parts_ms.items()},
-              "sim_time_s": result.time_s}
+    timing = {
+        "id": case.id,
+        "wall_s": round(loop_s, 4),
+        "steps": steps,
+        "act_ms_mean": round(1e3 * act_s / max(steps, 1), 4),
+        "env_ms_mean": round(1e3 * env_s / max(steps, 1), 4),
+        "env_parts_ms_mean": {k: round(v / max(steps, 1), 4) for k, v in parts_ms.items()},
+        "sim_time_s": result.time_s,
+    }
     return {"episode": episode, "timing": timing}
 
 
@@ -217,18 +235,24 @@ def _init_worker(cfg: RunConfig) -> None:
 
 
 def _run_in_worker(case: RouteCase, out_dir: str | None) -> dict:
-    return run_episode(case, _WORKER["cfg"], _WORKER["driver"], Path(out_dir) if out_dir else None,
-                       env=_WORKER["envs"].get(case))
+    return run_episode(
+        case, _WORKER["cfg"], _WORKER["driver"], Path(out_dir) if out_dir else None, env=_WORKER["envs"].get(case)
+    )
 
 
-def run_suite(suite: Suite, cfg: RunConfig, workers: int = 1, out_dir: Path | None = None,
-              show_progress: bool | None = None) -> dict:
+def run_suite(
+    suite: Suite, cfg: RunConfig, workers: int = 1, out_dir: Path | None = None, show_progress: bool | None = None
+) -> dict:
     """Run every case of ``suite`` (in ``workers`` processes) and return the results dict of results.json."""
     cases = list(suite.cases)
     workers = max(1, min(int(workers), len(cases)))
     outs: dict[str, dict] = {}
-    bar = progress(total=len(cases), desc=f"edge-run {suite.name}", unit="ep",
-                   disable=None if show_progress is None else not show_progress)
+    bar = progress(
+        total=len(cases),
+        desc=f"edge-run {suite.name}",
+        unit="ep",
+        disable=None if show_progress is None else not show_progress,
+    )
     t0 = time.perf_counter()
     try:
         if workers == 1:
@@ -243,8 +267,9 @@ def run_suite(suite: Suite, cfg: RunConfig, workers: int = 1, out_dir: Path | No
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor, as_completed
 
-            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                                     initargs=(cfg,)) as pool:
+            with ProcessPoolExecutor(
+                workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=(cfg,)
+            ) as pool:
                 futs = {pool.submit(_run_in_worker, c, str(out_dir) if out_dir else None): c.id for c in cases}
                 try:
                     for f in as_completed(futs):
@@ -266,20 +291,24 @@ def run_suite(suite: Suite, cfg: RunConfig, workers: int = 1, out_dir: Path | No
     busy = sum(t["wall_s"] for t in timings)
     sim = sum(t["sim_time_s"] for t in timings)
     return {
-        "format": "edgebc.closed_loop_results", "format_version": 1,
+        "format": "edgebc.closed_loop_results",
+        "format_version": 1,
         "config": cfg.to_dict() | {"workers": workers},
         "suite": suite.to_dict(),
         "aggregate": aggregate(results),
         "episodes": episodes,
         "timing": {
-            "wall_s": round(wall, 3), "workers": workers, "steps": steps,
+            "wall_s": round(wall, 3),
+            "workers": workers,
+            "steps": steps,
             "steps_per_s_per_worker": round(steps / busy, 2) if busy > 0 else None,
             "realtime_factor_per_worker": round(sim / busy, 2) if busy > 0 else None,
             "act_ms_mean": round(sum(t["act_ms_mean"] * t["steps"] for t in timings) / max(steps, 1), 4),
             "env_ms_mean": round(sum(t["env_ms_mean"] * t["steps"] for t in timings) / max(steps, 1), 4),
-            "env_parts_ms_mean": {k: round(sum(t["env_parts_ms_mean"].get(k, 0.0) * t["steps"] for t in timings)
-                                           / max(steps, 1), 4)
-                                  for k in sorted({k for t in timings for k in t["env_parts_ms_mean"]})},
+            "env_parts_ms_mean": {
+                k: round(sum(t["env_parts_ms_mean"].get(k, 0.0) * t["steps"] for t in timings) / max(steps, 1), 4)
+                for k in sorted({k for t in timings for k in t["env_parts_ms_mean"]})
+            },
             "per_episode": timings,
             "note": "wall-clock measurements; they vary run to run and are not part of the score",
         },
@@ -297,33 +326,66 @@ def evaluate(suite: Suite, cfg: RunConfig, out: str | os.PathLike, workers: int 
 
 # ---- CLI --------------------------------------------------------------------------------------
 
+
 def build_parser() -> ArgumentParser:
     from .town import SCALES
 
-    p = ArgumentParser(prog="edge-run", description="Drive an exported policy bundle (or the expert) through the "
-                       "town on a route suite and score it CARLA-Leaderboard style.")
+    p = ArgumentParser(
+        prog="edge-run",
+        description="Drive an exported policy bundle (or the expert) through the "
+        "town on a route suite and score it CARLA-Leaderboard style.",
+    )
     p.add_argument("bundle", nargs="?", help="bundle folder written by edge-export")
-    p.add_argument("--expert", action="store_true", help="drive the rule-based expert instead of a bundle (harness sanity check)")
+    p.add_argument(
+        "--expert", action="store_true", help="drive the rule-based expert instead of a bundle (harness sanity check)"
+    )
     g = p.add_argument_group("route suite")
     g.add_argument("--suite", metavar="FILE", help="a saved suite JSON (identical routes for every model)")
-    g.add_argument("--save-suite", metavar="FILE", help="write the suite (routes pinned by coordinates) to FILE; "
-                   "without BUNDLE/--expert only the suite is written")
-    g.add_argument("--town-seed", type=int, default=HELD_OUT_TOWN_SEED,
-                   help="first town seed of the default suite (edge-collect uses 0..999)")
+    g.add_argument(
+        "--save-suite",
+        metavar="FILE",
+        help="write the suite (routes pinned by coordinates) to FILE; "
+        "without BUNDLE/--expert only the suite is written",
+    )
+    g.add_argument(
+        "--town-seed",
+        type=int,
+        default=HELD_OUT_TOWN_SEED,
+        help="first town seed of the default suite (edge-collect uses 0..999)",
+    )
     g.add_argument("--routes", type=int, default=10, help="episodes in the default suite")
     g.add_argument("--routes-per-town", type=int, default=ROUTES_PER_TOWN, help="routes per town before the next seed")
     g.add_argument("--town", metavar="LAYOUT.json", help="drive a town layout file instead of generated towns")
-    g.add_argument("--town-scale", default=None, choices=sorted(SCALES), help="town generator scale (default: the generator's own)")
+    g.add_argument(
+        "--town-scale", default=None, choices=sorted(SCALES), help="town generator scale (default: the generator's own)"
+    )
     g = p.add_argument_group("control and latency")
-    g.add_argument("--control-hz", type=float, default=None, help="control rate (default: the --profile's rate, else 10)")
-    g.add_argument("--latency-ms", type=float, default=None, help="fixed in-loop latency per action "
-                   "(default: the bundle's median measured latency; 0 for --expert)")
-    g.add_argument("--profile", metavar="NAME", help="device profile: its p99 latency budget is the in-loop latency, "
-                   "its threads the runtime's, its control rate the loop's")
-    g.add_argument("--measured-latency", action="store_true", help="apply each frame's own measured latency "
-                   "(realistic, not reproducible)")
-    g.add_argument("--threads", type=int, default=None, help="onnxruntime threads per worker (default: 1, or the profile's)")
-    g.add_argument("--max-time-s", type=float, default=None, help="episode time limit (default: scaled to route length)")
+    g.add_argument(
+        "--control-hz", type=float, default=None, help="control rate (default: the --profile's rate, else 10)"
+    )
+    g.add_argument(
+        "--latency-ms",
+        type=float,
+        default=None,
+        help="fixed in-loop latency per action (default: the bundle's median measured latency; 0 for --expert)",
+    )
+    g.add_argument(
+        "--profile",
+        metavar="NAME",
+        help="device profile: its p99 latency budget is the in-loop latency, "
+        "its threads the runtime's, its control rate the loop's",
+    )
+    g.add_argument(
+        "--measured-latency",
+        action="store_true",
+        help="apply each frame's own measured latency (realistic, not reproducible)",
+    )
+    g.add_argument(
+        "--threads", type=int, default=None, help="onnxruntime threads per worker (default: 1, or the profile's)"
+    )
+    g.add_argument(
+        "--max-time-s", type=float, default=None, help="episode time limit (default: scaled to route length)"
+    )
     g = p.add_argument_group("execution and outputs")
     g.add_argument("--workers", type=int, default=min(4, os.cpu_count() or 1), help="parallel worker processes")
     g.add_argument("--out", metavar="DIR", help="output folder (default runs/edge-run-<name>)")
@@ -389,19 +451,34 @@ def _main(argv: Sequence[str] | None) -> int:
         latency, source = 0.0, "none (expert)"
 
     name = "expert" if a.expert else (policy.name or Path(a.bundle).name)
-    cfg = RunConfig(bundle=str(Path(a.bundle).resolve()) if a.bundle else None, expert=a.expert, control_hz=control_hz,
-                    latency_ms=float(latency), latency_source=source, per_frame_latency=a.measured_latency,
-                    threads=threads, max_time_s=a.max_time_s, plots=not a.no_plots, video=a.video,
-                    suite=a.suite or suite.name, image_spec=policy.spec.to_dict() if policy else {})
+    cfg = RunConfig(
+        bundle=str(Path(a.bundle).resolve()) if a.bundle else None,
+        expert=a.expert,
+        control_hz=control_hz,
+        latency_ms=float(latency),
+        latency_source=source,
+        per_frame_latency=a.measured_latency,
+        threads=threads,
+        max_time_s=a.max_time_s,
+        plots=not a.no_plots,
+        video=a.video,
+        suite=a.suite or suite.name,
+        image_spec=policy.spec.to_dict() if policy else {},
+    )
     out = Path(a.out or f"runs/edge-run-{name}")
     results = evaluate(suite, cfg, out, workers=a.workers)
     lat = "measured per frame" if a.measured_latency else f"{latency:g} ms ({source})"
     print(f"edge-run {name}: {len(suite)} episodes, latency {lat}, control {control_hz:g} Hz")
     print(report.summary_terminal(results))
     tm = results["timing"]
-    print(f"harness: {tm['steps_per_s_per_worker']} control steps/s per worker ({tm['realtime_factor_per_worker']}x real time), "
-          f"{tm['workers']} worker(s), {tm['wall_s']:.1f} s")
-    print(f"results: {out / 'results.json'}  summary: {out / 'summary.md'}" + (f"  maps: {out / 'maps'}" if cfg.plots else ""))
+    print(
+        f"harness: {tm['steps_per_s_per_worker']} control steps/s per worker ({tm['realtime_factor_per_worker']}x real time), "
+        f"{tm['workers']} worker(s), {tm['wall_s']:.1f} s"
+    )
+    print(
+        f"results: {out / 'results.json'}  summary: {out / 'summary.md'}"
+        + (f"  maps: {out / 'maps'}" if cfg.plots else "")
+    )
     return 0
 
 

@@ -58,7 +58,6 @@ class Expert:
 def label_from_image(image, renderer) -> int | None:
     """The expert's label recomputed from a path image alone (None if the path is out of view):
     the check that every label in a dataset is explained by its image."""
-    import numpy as np
 
     from edgebc.runtime.imagespec import STOP_VALUE
 

@@ -145,9 +145,17 @@ class TownLayout:
         try:
             return cls(
                 nodes=tuple(Node(int(n["id"]), float(n["x"]), float(n["y"])) for n in d["nodes"]),
-                roads=tuple(Road(int(r["id"]), int(r["start"]), int(r["end"]),
-                                 tuple((float(x), float(y)) for x, y in r["points"]),
-                                 float(r.get("width", 7.0)), float(r.get("speed_limit_kmh", 30.0))) for r in d["roads"]),
+                roads=tuple(
+                    Road(
+                        int(r["id"]),
+                        int(r["start"]),
+                        int(r["end"]),
+                        tuple((float(x), float(y)) for x, y in r["points"]),
+                        float(r.get("width", 7.0)),
+                        float(r.get("speed_limit_kmh", 30.0)),
+                    )
+                    for r in d["roads"]
+                ),
                 traffic_lights=tuple(TrafficLight(**{k: v for k, v in t.items()}) for t in d.get("traffic_lights", [])),
                 stop_signs=tuple(StopSign(**s) for s in d.get("stop_signs", [])),
                 obstacles=tuple(Obstacle(**o) for o in d.get("obstacles", [])),
@@ -158,7 +166,9 @@ class TownLayout:
         except SimError as e:
             raise SimError(f"{source}: {e}") from None
         except (KeyError, TypeError, ValueError) as e:
-            raise SimError(f"{source}: malformed layout ({type(e).__name__}: {e}); see edgebc.simharness.layout") from None
+            raise SimError(
+                f"{source}: malformed layout ({type(e).__name__}: {e}); see edgebc.simharness.layout"
+            ) from None
 
     def save(self, path: str | os.PathLike) -> Path:
         return atomic_write_json(path, self.to_dict())
@@ -203,7 +213,9 @@ def validate(layout: TownLayout) -> None:
             raise SimError(f"road {r.id} speed limit {r.speed_limit_kmh} km/h is outside 1..200")
         for (px, py), nid in ((r.points[0], r.start), (r.points[-1], r.end)):
             if math.hypot(px - nodes[nid].x, py - nodes[nid].y) > 0.5:
-                raise SimError(f"road {r.id}: its centreline must start/end at node {nid} ({nodes[nid].x}, {nodes[nid].y})")
+                raise SimError(
+                    f"road {r.id}: its centreline must start/end at node {nid} ({nodes[nid].x}, {nodes[nid].y})"
+                )
     for kind, items in (("traffic light", layout.traffic_lights), ("stop sign", layout.stop_signs)):
         for t in items:
             if t.road not in roads:

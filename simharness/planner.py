@@ -52,7 +52,9 @@ class Route:
 
     def point_at(self, s: np.ndarray | float) -> np.ndarray:
         s = np.clip(s, 0.0, self.length_m)
-        return np.stack([np.interp(s, self.s, self.waypoints[:, 0]), np.interp(s, self.s, self.waypoints[:, 1])], axis=-1)
+        return np.stack(
+            [np.interp(s, self.s, self.waypoints[:, 0]), np.interp(s, self.s, self.waypoints[:, 1])], axis=-1
+        )
 
     def heading_at(self, s: float) -> float:
         a, b = self.point_at(max(0.0, s - 0.5)), self.point_at(min(self.length_m, s + 0.5))
@@ -91,7 +93,9 @@ def plan_route(net: RoadNetwork, start_xy, goal_xy, start_heading: float | None 
         if path:
             break
     if not path:
-        raise SimError(f"no route from {tuple(np.round(start_xy, 1))} to {tuple(np.round(goal_xy, 1))}: the lanes are not connected")
+        raise SimError(
+            f"no route from {tuple(np.round(start_xy, 1))} to {tuple(np.round(goal_xy, 1))}: the lanes are not connected"
+        )
     pieces, limits = [], []
     for k, sid in enumerate(path):
         seg = net.segments[sid]
@@ -164,7 +168,7 @@ class LocalPlanner:
         searched in a window around the last one so that a route crossing itself does not jump."""
         r = self.route
         lo, hi = max(0, self._i - 5), min(len(r.s) - 1, self._i + 40)
-        a, b = r.waypoints[lo:hi], r.waypoints[lo + 1:hi + 1]
+        a, b = r.waypoints[lo:hi], r.waypoints[lo + 1 : hi + 1]
         if len(a) == 0:
             a, b = r.waypoints[-2:-1], r.waypoints[-1:]
             lo = len(r.s) - 2

@@ -55,14 +55,20 @@ def summary_markdown(results: Mapping) -> str:
              markdown_table(("metric", "value"), [(name, agg.get(k)) for name, k in AGGREGATE_ROWS]), ""]
     eps = results.get("episodes", [])
     if eps:
-        lines += [markdown_table([c for c, _ in EPISODE_COLUMNS], [[e.get(k) for _, k in EPISODE_COLUMNS] for e in eps]), ""]
+        lines += [
+            markdown_table([c for c, _ in EPISODE_COLUMNS], [[e.get(k) for _, k in EPISODE_COLUMNS] for e in eps]),
+            "",
+        ]
     timing = results.get("timing", {})
     if timing:
-        lines += [f"harness speed: {_fmt(timing.get('steps_per_s_per_worker'))} control steps/s per worker "
-                  f"({_fmt(timing.get('realtime_factor_per_worker'))}x real time), "
-                  f"policy {_fmt(timing.get('act_ms_mean'))} ms/step, env {_fmt(timing.get('env_ms_mean'))} ms/step"
-                  + "".join(f", {k} {_fmt(v)}" for k, v in (timing.get("env_parts_ms_mean") or {}).items())
-                  + " (measured, not part of the score)", ""]
+        lines += [
+            f"harness speed: {_fmt(timing.get('steps_per_s_per_worker'))} control steps/s per worker "
+            f"({_fmt(timing.get('realtime_factor_per_worker'))}x real time), "
+            f"policy {_fmt(timing.get('act_ms_mean'))} ms/step, env {_fmt(timing.get('env_ms_mean'))} ms/step"
+            + "".join(f", {k} {_fmt(v)}" for k, v in (timing.get("env_parts_ms_mean") or {}).items())
+            + " (measured, not part of the score)",
+            "",
+        ]
     return "\n".join(lines)
 
 
@@ -76,13 +82,17 @@ def summary_terminal(results: Mapping) -> str:
 
 # ---- maps -------------------------------------------------------------------------------------
 
+
 def _town_geometry(town) -> dict:
     """Roads (centreline, width), building and obstacle footprints (polygons), and where each traffic light and
     stop sign stands (on its road, just before the junction) from a ``TownLayout``."""
+
     def box(cx, cy, sx, sy, yaw):
         c, s = math.cos(yaw), math.sin(yaw)
-        return [(cx + dx * c - dy * s, cy + dx * s + dy * c)
-                for dx, dy in ((-sx / 2, -sy / 2), (sx / 2, -sy / 2), (sx / 2, sy / 2), (-sx / 2, sy / 2))]
+        return [
+            (cx + dx * c - dy * s, cy + dx * s + dy * c)
+            for dx, dy in ((-sx / 2, -sy / 2), (sx / 2, -sy / 2), (sx / 2, sy / 2), (-sx / 2, sy / 2))
+        ]
 
     roads = {r.id: r for r in town.roads}
     nodes = {n.id: n for n in town.nodes}
@@ -95,26 +105,32 @@ def _town_geometry(town) -> dict:
         back = r.width / 2 + 1.0
         return x0 + (x1 - x0) / d * back, y0 + (y1 - y0) / d * back
 
-    return {"roads": [([tuple(p) for p in r.points], float(r.width)) for r in town.roads],
-            "buildings": [box(b.x, b.y, b.sx, b.sy, b.yaw) for b in town.buildings],
-            "obstacles": [box(o.x, o.y, o.length, o.width, o.yaw) for o in town.obstacles],
-            "lights": [approach_point(t) for t in town.traffic_lights],
-            "stop_signs": [approach_point(t) for t in town.stop_signs]}
+    return {
+        "roads": [([tuple(p) for p in r.points], float(r.width)) for r in town.roads],
+        "buildings": [box(b.x, b.y, b.sx, b.sy, b.yaw) for b in town.buildings],
+        "obstacles": [box(o.x, o.y, o.length, o.width, o.yaw) for o in town.obstacles],
+        "lights": [approach_point(t) for t in town.traffic_lights],
+        "stop_signs": [approach_point(t) for t in town.stop_signs],
+    }
 
 
-def plot_episode(path: str | Path, town, route_xy: Sequence, driven_xy: Sequence, events: Sequence[Mapping] = (),
-                 title: str = "") -> Path:
+def plot_episode(
+    path: str | Path, town, route_xy: Sequence, driven_xy: Sequence, events: Sequence[Mapping] = (), title: str = ""
+) -> Path:
     """A top-down PNG: roads, buildings, obstacles, lights and stop signs, the route (dashed), the driven path,
     start/goal, and each counted infraction marked where it happened."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from edgebc.runtime.atomic import atomic_write_bytes
     from matplotlib.patches import Polygon
 
-    from edgebc.runtime.atomic import atomic_write_bytes
-
-    g = _town_geometry(town) if town is not None else {"roads": [], "buildings": [], "obstacles": [], "lights": [], "stop_signs": []}
+    g = (
+        _town_geometry(town)
+        if town is not None
+        else {"roads": [], "buildings": [], "obstacles": [], "lights": [], "stop_signs": []}
+    )
     fig, ax = plt.subplots(figsize=(6, 6), dpi=100)
     try:
         ax.set_facecolor("#e8e8e8")
@@ -143,8 +159,16 @@ def plot_episode(path: str | Path, town, route_xy: Sequence, driven_xy: Sequence
         for kind, (marker, colour) in EVENT_STYLE.items():
             ev = [e for e in events if e.get("kind") == kind]
             if ev:
-                ax.scatter([e.get("x", 0.0) for e in ev], [e.get("y", 0.0) for e in ev], s=80, marker=marker, c=colour,
-                           edgecolors="k", zorder=8, label=kind.replace("_", " "))
+                ax.scatter(
+                    [e.get("x", 0.0) for e in ev],
+                    [e.get("y", 0.0) for e in ev],
+                    s=80,
+                    marker=marker,
+                    c=colour,
+                    edgecolors="k",
+                    zorder=8,
+                    label=kind.replace("_", " "),
+                )
         # Frame the route and the drive (with 25 m of town around them), not the whole town: short routes stay legible.
         everything = [tuple(p) for p in r] + [tuple(p) for p in d] or [p for pts, _ in g["roads"] for p in pts]
         if everything:
@@ -180,6 +204,7 @@ def _scale_road_widths(fig, ax) -> None:
 
 
 # ---- video ------------------------------------------------------------------------------------
+
 
 class EpisodeVideo:
     """An MP4 of the path-image stream (scaled up) beside a live top-down map, drawn with OpenCV per frame."""
@@ -218,13 +243,14 @@ class EpisodeVideo:
 
         self.driven.append((x, y))
         frame = np.empty((self.size, 2 * self.size, 3), np.uint8)
-        frame[:, :self.size] = cv2.cvtColor(cv2.resize(obs, (self.size, self.size), interpolation=cv2.INTER_NEAREST),
-                                            cv2.COLOR_GRAY2BGR)
+        frame[:, : self.size] = cv2.cvtColor(
+            cv2.resize(obs, (self.size, self.size), interpolation=cv2.INTER_NEAREST), cv2.COLOR_GRAY2BGR
+        )
         m = self.bg.copy()
         if len(self.driven) > 1:
             cv2.polylines(m, [self._px(self.driven)], False, (0, 0, 0), 2)
         cv2.circle(m, tuple(int(v) for v in self._px([(x, y)])[0]), 4, (0, 0, 255), -1)
-        frame[:, self.size:] = m
+        frame[:, self.size :] = m
         if label:
             cv2.putText(frame, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 255, 0), 1, cv2.LINE_AA)
         self.writer.write(frame)

@@ -142,8 +142,16 @@ class RoadNetwork:
                     h0 = lin.points[-1] - lin.points[-2]
                     h1 = lout.points[1] - lout.points[0]
                     pts = _bezier(p0, h0 / np.linalg.norm(h0), p1, h1 / np.linalg.norm(h1))
-                    con = Segment(len(self.segments), "connector", pts, lout.road, n, n,
-                                  min(lin.speed_limit, lout.speed_limit), min(lin.lane_width, lout.lane_width))
+                    con = Segment(
+                        len(self.segments),
+                        "connector",
+                        pts,
+                        lout.road,
+                        n,
+                        n,
+                        min(lin.speed_limit, lout.speed_limit),
+                        min(lin.lane_width, lout.lane_width),
+                    )
                     self.segments.append(con)
                     g.add_edge(i, con.id, weight=con.length)
                     g.add_edge(con.id, o, weight=lout.length)
@@ -153,8 +161,17 @@ class RoadNetwork:
         for s in self.lanes:
             if s.stop_control is not None:
                 d = s.points[-1] - s.points[-2]
-                self.stop_lines.append(StopLine(float(s.points[-1][0]), float(s.points[-1][1]), math.atan2(d[1], d[0]),
-                                                s.lane_width / 2, s.stop_control[0], s.stop_control[1], s.id))
+                self.stop_lines.append(
+                    StopLine(
+                        float(s.points[-1][0]),
+                        float(s.points[-1][1]),
+                        math.atan2(d[1], d[0]),
+                        s.lane_width / 2,
+                        s.stop_control[0],
+                        s.stop_control[1],
+                        s.id,
+                    )
+                )
         # Flat arrays of road centreline pieces for the vectorised on-road test.
         a, b, hw = [], [], []
         for r in layout.roads:

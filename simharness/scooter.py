@@ -134,17 +134,28 @@ class Scooter:
         self.client = client
         self.spec = spec
         self.body = p.loadURDF(str(write_urdf(spec=spec)), [0, 0, spec.wheel_radius], physicsClientId=client)
-        names = {p.getJointInfo(self.body, j, physicsClientId=client)[1].decode(): j
-                 for j in range(p.getNumJoints(self.body, physicsClientId=client))}
+        names = {
+            p.getJointInfo(self.body, j, physicsClientId=client)[1].decode(): j
+            for j in range(p.getNumJoints(self.body, physicsClientId=client))
+        }
         self.steer_joint = names["steer"]
         self.front_joint = names["front_wheel"]
         self.rear_joints = [names["rear_left_wheel"], names["rear_right_wheel"]]
         for link in range(-1, p.getNumJoints(self.body, physicsClientId=client)):
-            p.changeDynamics(self.body, link, lateralFriction=1.0, rollingFriction=0.0, spinningFriction=0.0,
-                             linearDamping=0.0, angularDamping=0.0, physicsClientId=client)
+            p.changeDynamics(
+                self.body,
+                link,
+                lateralFriction=1.0,
+                rollingFriction=0.0,
+                spinningFriction=0.0,
+                linearDamping=0.0,
+                angularDamping=0.0,
+                physicsClientId=client,
+            )
         # The front wheel rolls freely: disable its default velocity motor.
-        p.setJointMotorControl2(self.body, self.front_joint, p.VELOCITY_CONTROL, targetVelocity=0, force=0,
-                                physicsClientId=client)
+        p.setJointMotorControl2(
+            self.body, self.front_joint, p.VELOCITY_CONTROL, targetVelocity=0, force=0, physicsClientId=client
+        )
         self._wheels = [self.front_joint, *self.rear_joints]
         self.v_cmd = 0.0
         self._torque = spec.mass * G * spec.wheel_radius  # enough to track the ramp; friction limits the rest
@@ -160,9 +171,15 @@ class Scooter:
 
     def set_steer(self, steer_target: float) -> None:
         """Steering is a position motor capped at the steering rate limit."""
-        self.p.setJointMotorControl2(self.body, self.steer_joint, self.p.POSITION_CONTROL,
-                                     targetPosition=float(np.clip(steer_target, -self.spec.max_steer, self.spec.max_steer)),
-                                     force=200.0, maxVelocity=self.spec.steer_rate, physicsClientId=self.client)
+        self.p.setJointMotorControl2(
+            self.body,
+            self.steer_joint,
+            self.p.POSITION_CONTROL,
+            targetPosition=float(np.clip(steer_target, -self.spec.max_steer, self.spec.max_steer)),
+            force=200.0,
+            maxVelocity=self.spec.steer_rate,
+            physicsClientId=self.client,
+        )
 
     def drive(self, speed_target: float, accel: float, decel: float, dt: float, steer: float) -> None:
         """Move the commanded speed toward ``speed_target`` within the accel/decel limits over ``dt``
@@ -182,9 +199,14 @@ class Scooter:
         w_left = v * (1 - k * half) / s.wheel_radius
         w_right = v * (1 + k * half) / s.wheel_radius
         t = self._torque
-        self.p.setJointMotorControlArray(self.body, self._wheels, self.p.VELOCITY_CONTROL,
-                                         targetVelocities=[w_front, w_left, w_right], forces=[t, t, t],
-                                         physicsClientId=self.client)
+        self.p.setJointMotorControlArray(
+            self.body,
+            self._wheels,
+            self.p.VELOCITY_CONTROL,
+            targetVelocities=[w_front, w_left, w_right],
+            forces=[t, t, t],
+            physicsClientId=self.client,
+        )
 
     def state(self) -> tuple[float, float, float, float]:
         """(x, y, yaw, forward speed) of the deck centre."""

@@ -90,7 +90,9 @@ class Suite:
         if not isinstance(d, dict) or d.get("format") != FORMAT:
             raise SuiteError(f"{where}: not an edgebc route suite (expected \"format\": \"{FORMAT}\")")
         if d.get("format_version") != FORMAT_VERSION:
-            raise SuiteError(f"{where}: format_version {d.get('format_version')!r} is not supported (expected {FORMAT_VERSION})")
+            raise SuiteError(
+                f"{where}: format_version {d.get('format_version')!r} is not supported (expected {FORMAT_VERSION})"
+            )
         eps = d.get("episodes")
         if not isinstance(eps, list) or not eps:
             raise SuiteError(f"{where}: 'episodes' must be a non-empty list")
@@ -123,8 +125,13 @@ def episode_seed(town_seed: int, route_index: int) -> int:
     return int(town_seed) * 1000 + int(route_index)
 
 
-def default_suite(routes: int = 50, town_seed: int = HELD_OUT_TOWN_SEED, routes_per_town: int = ROUTES_PER_TOWN,
-                  town_file: str | None = None, town_scale: str | None = None) -> Suite:
+def default_suite(
+    routes: int = 50,
+    town_seed: int = HELD_OUT_TOWN_SEED,
+    routes_per_town: int = ROUTES_PER_TOWN,
+    town_file: str | None = None,
+    town_scale: str | None = None,
+) -> Suite:
     """``routes`` episodes over consecutive towns from ``town_seed``, ``routes_per_town`` routes each
     (or all in one layout file). Routes are picked by the env's ``route_index``; ``resolve`` pins them."""
     if routes < 1:
@@ -135,8 +142,16 @@ def default_suite(routes: int = 50, town_seed: int = HELD_OUT_TOWN_SEED, routes_
     for k in range(routes):
         ts = town_seed if town_file else town_seed + k // routes_per_town
         ri = k if town_file else k % routes_per_town
-        cases.append(RouteCase(id=f"t{ts}-r{ri:02d}", town_seed=ts, route_index=ri, seed=episode_seed(ts, ri),
-                               town_file=town_file, town_scale=town_scale))
+        cases.append(
+            RouteCase(
+                id=f"t{ts}-r{ri:02d}",
+                town_seed=ts,
+                route_index=ri,
+                seed=episode_seed(ts, ri),
+                town_file=town_file,
+                town_scale=town_scale,
+            )
+        )
     where = Path(town_file).stem if town_file else f"t{town_seed}"
     return Suite(name=f"{where}-{routes}routes", cases=cases)
 

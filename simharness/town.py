@@ -56,13 +56,34 @@ def generate_town(seed: int = 0, scale: str = "small", *, obstacles: int = 2, li
     roads = []
     for u, v in sorted(g.edges):
         a, b = (u, v) if u < v else (v, u)
-        roads.append(Road(len(roads), ids[a], ids[b], ((float(xs[a[0]]), float(ys[a[1]])), (float(xs[b[0]]), float(ys[b[1]]))),
-                          ROAD_WIDTH, speed_limit_kmh))
+        roads.append(
+            Road(
+                len(roads),
+                ids[a],
+                ids[b],
+                ((float(xs[a[0]]), float(ys[a[1]])), (float(xs[b[0]]), float(ys[b[1]]))),
+                ROAD_WIDTH,
+                speed_limit_kmh,
+            )
+        )
     lights, signs = _controls(rng, nodes, roads, lights_prob, stop_prob)
     buildings = _buildings(rng, g, xs, ys)
-    layout = TownLayout(nodes, tuple(roads), lights, signs, (), buildings, SIDEWALK,
-                        params={"generator": "edgebc.simharness.town", "seed": int(seed), "scale": scale,
-                                "size_m": [sx, sy], "obstacles": int(obstacles)})
+    layout = TownLayout(
+        nodes,
+        tuple(roads),
+        lights,
+        signs,
+        (),
+        buildings,
+        SIDEWALK,
+        params={
+            "generator": "edgebc.simharness.town",
+            "seed": int(seed),
+            "scale": scale,
+            "size_m": [sx, sy],
+            "obstacles": int(obstacles),
+        },
+    )
     if obstacles:
         layout = _with_obstacles(rng, layout, obstacles)
     return layout
@@ -93,8 +114,17 @@ def _controls(rng, nodes, roads, lights_prob, stop_prob):
             for r in approaches:
                 horizontal = abs(r.points[-1][0] - r.points[0][0]) >= abs(r.points[-1][1] - r.points[0][1])
                 o = off if horizontal else (off - (green + yellow + all_red)) % cycle
-                lights.append(TrafficLight(len(lights), n.id, r.id, round(green, 2), yellow, round(cycle - green - yellow, 2),
-                                           round(o % cycle, 2)))
+                lights.append(
+                    TrafficLight(
+                        len(lights),
+                        n.id,
+                        r.id,
+                        round(green, 2),
+                        yellow,
+                        round(cycle - green - yellow, 2),
+                        round(o % cycle, 2),
+                    )
+                )
         elif u < lights_prob + (1 - lights_prob) * stop_prob:
             for r in approaches:
                 signs.append(StopSign(len(signs), n.id, r.id))
@@ -107,8 +137,15 @@ def _buildings(rng, g, xs, ys) -> tuple[Building, ...]:
 
     def box(x0, y0, x1, y1):
         if x1 - x0 > 2 and y1 - y0 > 2:
-            out.append(Building(round((x0 + x1) / 2, 2), round((y0 + y1) / 2, 2), round(x1 - x0, 2), round(y1 - y0, 2),
-                                round(float(rng.uniform(6, 25)), 1)))
+            out.append(
+                Building(
+                    round((x0 + x1) / 2, 2),
+                    round((y0 + y1) / 2, 2),
+                    round(x1 - x0, 2),
+                    round(y1 - y0, 2),
+                    round(float(rng.uniform(6, 25)), 1),
+                )
+            )
 
     for i in range(len(xs) - 1):
         for j in range(len(ys) - 1):
@@ -117,7 +154,12 @@ def _buildings(rng, g, xs, ys) -> tuple[Building, ...]:
             cx = float(rng.uniform(0.35, 0.65)) * (x1 - x0) + x0
             cy = float(rng.uniform(0.35, 0.65)) * (y1 - y0) + y0
             if rng.uniform() < 0.5:
-                box(x0, y0, cx - 2, cy - 2), box(cx + 2, y0, x1, cy - 2), box(x0, cy + 2, cx - 2, y1), box(cx + 2, cy + 2, x1, y1)
+                (
+                    box(x0, y0, cx - 2, cy - 2),
+                    box(cx + 2, y0, x1, cy - 2),
+                    box(x0, cy + 2, cx - 2, y1),
+                    box(cx + 2, cy + 2, x1, y1),
+                )
             else:
                 box(x0, y0, cx - 2, y1), box(cx + 2, y0, x1, y1)
     # fill where an interior road was left out, so that driving "straight on" at a T ends in a wall
@@ -154,26 +196,50 @@ def _with_obstacles(rng, layout: TownLayout, count: int) -> TownLayout:
         t = (s - lane.cum[i]) / max(lane.cum[i + 1] - lane.cum[i], 1e-9)
         x, y = lane.points[i] + t * d
         o = Obstacle(len(placed), round(float(x), 2), round(float(y), 2), round(math.atan2(d[1], d[0]), 4))
-        trial = TownLayout(layout.nodes, layout.roads, layout.traffic_lights, layout.stop_signs,
-                           (*placed, o), layout.buildings, layout.sidewalk_m, layout.params)
+        trial = TownLayout(
+            layout.nodes,
+            layout.roads,
+            layout.traffic_lights,
+            layout.stop_signs,
+            (*placed, o),
+            layout.buildings,
+            layout.sidewalk_m,
+            layout.params,
+        )
         if RoadNetwork(trial).is_routable():
             placed.append(o)
-    return TownLayout(layout.nodes, layout.roads, layout.traffic_lights, layout.stop_signs, tuple(placed),
-                      layout.buildings, layout.sidewalk_m, layout.params)
+    return TownLayout(
+        layout.nodes,
+        layout.roads,
+        layout.traffic_lights,
+        layout.stop_signs,
+        tuple(placed),
+        layout.buildings,
+        layout.sidewalk_m,
+        layout.params,
+    )
 
 
 def _lane_of(net, o: Obstacle) -> int:
     return net.nearest_lane(o.x, o.y)[0].road
 
 
-def t_junction(control: str | None = None, *, arm_m: float = 60.0, light: dict | None = None,
-               walls: tuple[tuple[float, float, float, float], ...] = (), obstacles: tuple[Obstacle, ...] = ()) -> TownLayout:
+def t_junction(
+    control: str | None = None,
+    *,
+    arm_m: float = 60.0,
+    light: dict | None = None,
+    walls: tuple[tuple[float, float, float, float], ...] = (),
+    obstacles: tuple[Obstacle, ...] = (),
+) -> TownLayout:
     """A tiny hand-made town (for tests and as a layout example): a straight road from (-arm, 0) to
     (arm, 0) with a side road north from (0, 0). ``control`` puts a traffic light (``light`` overrides
     its timing) or a stop sign on the west approach; ``walls`` are extra buildings (x, y, sx, sy)."""
     nodes = (Node(0, -arm_m, 0.0), Node(1, 0.0, 0.0), Node(2, arm_m, 0.0), Node(3, 0.0, arm_m * 2 / 3))
-    roads = tuple(Road(i, a, b, ((nodes[a].x, nodes[a].y), (nodes[b].x, nodes[b].y)), ROAD_WIDTH, 30.0)
-                  for i, (a, b) in enumerate(((0, 1), (1, 2), (1, 3))))
+    roads = tuple(
+        Road(i, a, b, ((nodes[a].x, nodes[a].y), (nodes[b].x, nodes[b].y)), ROAD_WIDTH, 30.0)
+        for i, (a, b) in enumerate(((0, 1), (1, 2), (1, 3)))
+    )
     lights: tuple[TrafficLight, ...] = ()
     signs: tuple[StopSign, ...] = ()
     if control == "light":
@@ -183,5 +249,13 @@ def t_junction(control: str | None = None, *, arm_m: float = 60.0, light: dict |
     elif control is not None:
         raise SimError(f"unknown control {control!r} (expected 'light', 'stop_sign' or None)")
     buildings = tuple(Building(x, y, sx, sy, 5.0) for x, y, sx, sy in walls)
-    return TownLayout(nodes, roads, lights, signs, tuple(obstacles), buildings, SIDEWALK,
-                      params={"generator": "edgebc.simharness.town.t_junction", "seed": 0, "control": control})
+    return TownLayout(
+        nodes,
+        roads,
+        lights,
+        signs,
+        tuple(obstacles),
+        buildings,
+        SIDEWALK,
+        params={"generator": "edgebc.simharness.town.t_junction", "seed": 0, "control": control},
+    )

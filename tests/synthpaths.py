@@ -9,7 +9,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
 from edgebc.runtime.actions import Action
 from edgebc.runtime.dataset import DatasetWriter
 

@@ -13,9 +13,8 @@ import numpy as np
 def train_tiny(seed: int = 0, n: int = 512, epochs: int = 10):
     """(net in eval mode, images, actions): an edgecnn PolicyNet trained on ``n`` synthetic frames."""
     import torch
-    from synthpaths import make_arrays
-
     from edgebc.bc.model import PolicyNet
+    from synthpaths import make_arrays
 
     torch.manual_seed(seed)
     images, actions = make_arrays(n, seed)
@@ -48,13 +47,20 @@ def fit_xgb_head(net, images, actions, path: Path, rounds: int = 20, max_depth: 
     return path
 
 
-def write_tiny_runs(root: Path, *, n: int = 512, epochs: int = 10, rounds: int = 20, max_depth: int = 3) -> dict[str, Path]:
+def write_tiny_runs(
+    root: Path, *, n: int = 512, epochs: int = 10, rounds: int = 20, max_depth: int = 3
+) -> dict[str, Path]:
     """Two run folders sharing one trained net: ``mlp`` (policy.pt) and ``xgb`` (policy.pt + head.xgb.json)."""
     from edgebc.bc.checkpoint import XGB_HEAD, save_checkpoint
     from edgebc.runtime.imagespec import ImageSpec
 
     net, images, actions = train_tiny(n=n, epochs=epochs)
-    save_checkpoint(root / "mlp" / "policy.pt", net, ImageSpec(), train={"source": "tests.tinymodels", "frames": n, "epochs": epochs})
+    save_checkpoint(
+        root / "mlp" / "policy.pt",
+        net,
+        ImageSpec(),
+        train={"source": "tests.tinymodels", "frames": n, "epochs": epochs},
+    )
     (root / "xgb").mkdir(parents=True)
     fit_xgb_head(net, images, actions, root / "xgb" / XGB_HEAD, rounds=rounds, max_depth=max_depth)
     save_checkpoint(root / "xgb" / "policy.pt", net, ImageSpec(), head="xgboost")

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import torch
-
 from edgebc.bc.augment import AugmentConfig, augment_batch
 from edgebc.runtime.actions import Action
 
@@ -37,10 +36,17 @@ def test_disabled_is_identity_and_seeded():
 
 def test_hflip_swaps_left_and_right():
     x, y = _batch()
-    cfg = AugmentConfig(max_rotate_deg=0, max_shift_y_px=0, p_thicken=0, p_thin=0, p_dropout=0, p_speckle=0, p_hflip=1.0)
+    cfg = AugmentConfig(
+        max_rotate_deg=0, max_shift_y_px=0, p_thicken=0, p_thin=0, p_dropout=0, p_speckle=0, p_hflip=1.0
+    )
     xa, ya = augment_batch(x, y, cfg, torch.Generator().manual_seed(0))
     assert torch.equal(xa, x.flip(-1))
-    swap = {Action.FORWARD: Action.FORWARD, Action.STOP: Action.STOP, Action.LEFT: Action.RIGHT, Action.RIGHT: Action.LEFT}
+    swap = {
+        Action.FORWARD: Action.FORWARD,
+        Action.STOP: Action.STOP,
+        Action.LEFT: Action.RIGHT,
+        Action.RIGHT: Action.LEFT,
+    }
     assert ya.tolist() == [int(swap[Action(int(v))]) for v in y]
 
 
@@ -60,8 +66,11 @@ def _row_offsets(img):
     """Median lit column minus the centre, for every row with path pixels: what the expert steers by."""
     import numpy as np
 
-    return {r: float(np.median(np.flatnonzero(img[r] == 255))) - (img.shape[1] - 1) / 2
-            for r in range(img.shape[0]) if (img[r] == 255).any()}
+    return {
+        r: float(np.median(np.flatnonzero(img[r] == 255))) - (img.shape[1] - 1) / 2
+        for r in range(img.shape[0])
+        if (img[r] == 255).any()
+    }
 
 
 def test_default_augmentations_keep_what_the_label_is_made_of():

@@ -8,7 +8,6 @@ import sys
 
 import numpy as np
 import pytest
-
 from edgebc.bc.cli import main
 from edgebc.bc.data import load_training_data
 
@@ -84,12 +83,16 @@ def test_reference_csv_and_pixel_cache(tiny_dataset, tmp_path):
 
 def test_weights_flag_is_recorded_and_a_bad_file_is_one_line(tiny_dataset, tmp_path, capsys):
     import torch
-
     from edgebc.bc.backbones import build_backbone
 
     w = tmp_path / "edgecnn.pt"
     torch.save(build_backbone("edgecnn").state_dict(), w)
-    assert main([str(tiny_dataset), "--out", str(tmp_path / "run"), "--epochs", "1", "--threads", "1", "--weights", str(w)]) == 0
+    assert (
+        main(
+            [str(tiny_dataset), "--out", str(tmp_path / "run"), "--epochs", "1", "--threads", "1", "--weights", str(w)]
+        )
+        == 0
+    )
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert m["pretrained"]["path"] == str(w)
     capsys.readouterr()

@@ -4,7 +4,6 @@ from __future__ import annotations
 import pytest
 import torch
 import torch.nn.functional as F
-
 from edgebc.bc.train import LOSSES, TrainConfig, TrainError
 
 
@@ -18,7 +17,9 @@ def test_focal_is_cross_entropy_at_gamma_zero_and_smaller_above():
     assert torch.allclose(LOSSES["ce"](logits, y, w, TrainConfig()), F.cross_entropy(logits, y, weight=w))
 
 
-@pytest.mark.parametrize("bad", [dict(loss="hinge"), dict(head="svm"), dict(split="kfold"), dict(epochs=0), dict(class_weights="auto")])
+@pytest.mark.parametrize(
+    "bad", [dict(loss="hinge"), dict(head="svm"), dict(split="kfold"), dict(epochs=0), dict(class_weights="auto")]
+)
 def test_bad_options_are_train_errors(bad):
     with pytest.raises(TrainError):
         TrainConfig(**bad).validate()

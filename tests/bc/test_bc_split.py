@@ -5,7 +5,6 @@ import json
 
 import numpy as np
 import pytest
-
 from edgebc.bc.data import make_split
 from edgebc.runtime.dataset import load_dataset
 from edgebc.runtime.errors import DatasetError

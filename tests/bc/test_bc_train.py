@@ -5,7 +5,6 @@ import csv
 import json
 
 import numpy as np
-
 from edgebc.bc.augment import AugmentConfig
 from edgebc.bc.checkpoint import load_checkpoint
 from edgebc.bc.evaluate import evaluate_checkpoint, predict_proba
@@ -21,7 +20,16 @@ def test_tiny_dataset_trains_well_above_chance(mlp_run):
 
 def test_run_folder_is_complete_and_self_describing(mlp_run):
     out = mlp_run.out_dir
-    for name in ("policy.pt", "metrics.json", "confusion.png", "curve.csv", "curve.png", "split.json", "config.json", "train.log"):
+    for name in (
+        "policy.pt",
+        "metrics.json",
+        "confusion.png",
+        "curve.csv",
+        "curve.png",
+        "split.json",
+        "config.json",
+        "train.log",
+    ):
         assert (out / name).is_file(), name
     metrics = json.loads((out / "metrics.json").read_text())
     for part in ("train", "val", "test"):
@@ -31,7 +39,8 @@ def test_run_folder_is_complete_and_self_describing(mlp_run):
         rows = list(csv.DictReader(f))
     assert len(rows) == metrics["epochs_run"] >= 1
     assert TrainConfig.from_dict(json.loads((out / "config.json").read_text())) == TrainConfig(
-        epochs=8, batch_size=32, threads=1, patience=8, augment=AugmentConfig(enabled=False))
+        epochs=8, batch_size=32, threads=1, patience=8, augment=AugmentConfig(enabled=False)
+    )
     assert "training from scratch" in (out / "train.log").read_text()
     ck = load_checkpoint(out)
     assert ck.meta["data_hash"] == metrics["data_hash"] and ck.meta["train_config"]["epochs"] == 8
@@ -66,7 +75,9 @@ def test_xgboost_head_on_frozen_embeddings(mlp_run, tiny_dataset, tmp_path):
     parts = [r.metrics[p] for p in ("train", "val", "test")]
     assert abs(m["accuracy"] * m["n"] - sum(p["accuracy"] * p["n"] for p in parts)) < 1e-6
     ds = load_dataset(tiny_dataset, progress=False)
-    np.testing.assert_array_equal(predict_proba(ck, ds.images[:32]), predict_proba(load_checkpoint(r.checkpoint), ds.images[:32]))
+    np.testing.assert_array_equal(
+        predict_proba(ck, ds.images[:32]), predict_proba(load_checkpoint(r.checkpoint), ds.images[:32])
+    )
 
 
 def test_same_seed_same_metrics(tiny_dataset, tmp_path):

@@ -8,14 +8,18 @@ import numpy as np
 import onnx
 import pytest
 import torch
-from synthpaths import make_arrays
-
 from edgebc.bc.checkpoint import load_checkpoint
 from edgebc.runtime import load
 from edgebc.runtime.dataset import load_dataset
 from edgebc.runtime.manifest import read_manifest, sha256_file
+from synthpaths import make_arrays
 
-KINDS = {"fp32": ("onnx", "fp32"), "int8": ("onnx", "int8"), "hybrid": ("hybrid", "fp32"), "hybrid_gtil": ("hybrid", "fp32")}
+KINDS = {
+    "fp32": ("onnx", "fp32"),
+    "int8": ("onnx", "int8"),
+    "hybrid": ("hybrid", "fp32"),
+    "hybrid_gtil": ("hybrid", "fp32"),
+}
 
 
 def _torch_probs(run, images):
@@ -92,7 +96,9 @@ def test_int8_agrees_above_threshold_and_is_smaller(bundles):
     par = m["parity"]
     assert par["checks"]["onnx_int8"]["agreement"] >= 0.99
     assert par["checks"]["onnx_fp32"]["max_abs_prob_diff"] < 1e-4
-    assert (bundles["int8"] / "policy.onnx").stat().st_size < 0.6 * (bundles["int8"] / "policy.fp32.onnx").stat().st_size
+    assert (bundles["int8"] / "policy.onnx").stat().st_size < 0.6 * (
+        bundles["int8"] / "policy.fp32.onnx"
+    ).stat().st_size
 
 
 def test_hybrid_compiled_and_gtil_heads_agree(bundles):
@@ -126,7 +132,10 @@ def test_library_for_another_platform_or_unloadable_falls_back_to_gtil(bundles, 
     assert p.backend.engine == "gtil" and "riscv64" in p.backend.engine_reason
     # a library that cannot be dlopen'ed here (hash made to match, so only loading can catch it)
     (b / "head.so").write_bytes(b"\x7fELF not really")
-    _rewrite(b, lambda m: _lib(m).update(machine=here, sha256=sha256_file(b / "head.so"), bytes=(b / "head.so").stat().st_size))
+    _rewrite(
+        b,
+        lambda m: _lib(m).update(machine=here, sha256=sha256_file(b / "head.so"), bytes=(b / "head.so").stat().st_size),
+    )
     p = load(b)
     assert p.backend.engine == "gtil" and "cannot load head.so" in p.backend.engine_reason
     img = make_arrays(1, seed=3)[0][0]

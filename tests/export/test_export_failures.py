@@ -8,12 +8,11 @@ import sys
 
 import numpy as np
 import pytest
-from synthpaths import make_arrays
-
 from edgebc.export import ExportError, export_bundle
 from edgebc.export.cli import main
 from edgebc.runtime import BundleError, InputError, load
 from edgebc.runtime.dataset import DatasetWriter
+from synthpaths import make_arrays
 
 
 @pytest.fixture(scope="module")

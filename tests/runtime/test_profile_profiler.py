@@ -7,7 +7,6 @@ import shutil
 
 import numpy as np
 import pytest
-
 from edgebc.runtime.errors import BundleError, ProfileError
 from edgebc.runtime.profiler import PERCENTILES, main, measure, profile_bundle
 
@@ -149,8 +148,10 @@ def test_profiler_and_profiles_import_without_torch():
     import subprocess
     import sys
 
-    code = ("import sys, edgebc.runtime.profiler, edgebc.runtime.device; "
-            "bad = [m for m in ('torch', 'edgebc.bc', 'edgebc.simharness') if m in sys.modules]; "
-            "print(*bad); sys.exit(1 if bad else 0)")
+    code = (
+        "import sys, edgebc.runtime.profiler, edgebc.runtime.device; "
+        "bad = [m for m in ('torch', 'edgebc.bc', 'edgebc.simharness') if m in sys.modules]; "
+        "print(*bad); sys.exit(1 if bad else 0)"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, f"imported: {r.stdout} {r.stderr}"

@@ -1,4 +1,5 @@
 """edge-serve's HTTP contract through FastAPI's TestClient: /act in every encoding, every refusal, auth, CORS, metrics."""
+
 from __future__ import annotations
 
 import base64
@@ -6,10 +7,9 @@ import base64
 import cv2
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
-
 from edgebc.runtime.dataset import load_dataset
 from edgebc.serve.app import create_app
+from fastapi.testclient import TestClient
 
 
 def line_image(x: int, size: int = 64) -> np.ndarray:
@@ -43,14 +43,21 @@ def test_act_answers_for_png_jpeg_raw_and_base64(client):
     right = line_image(61)
     bodies = {
         "png": dict(content=png(right), headers={"content-type": "image/png"}),
-        "jpeg": dict(content=cv2.imencode(".jpg", right, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes(),
-                     headers={"content-type": "image/jpeg"}),
-        "raw header": dict(content=right.tobytes(), headers={"content-type": "application/octet-stream",
-                                                             "x-image-shape": "64x64"}),
-        "raw query": dict(content=right.tobytes(), params={"shape": "64x64"},
-                          headers={"content-type": "application/octet-stream"}),
-        "raw rgb": dict(content=np.repeat(right[:, :, None], 3, 2).tobytes(), params={"shape": "64x64x3"},
-                        headers={"content-type": "application/octet-stream"}),
+        "jpeg": dict(
+            content=cv2.imencode(".jpg", right, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes(),
+            headers={"content-type": "image/jpeg"},
+        ),
+        "raw header": dict(
+            content=right.tobytes(), headers={"content-type": "application/octet-stream", "x-image-shape": "64x64"}
+        ),
+        "raw query": dict(
+            content=right.tobytes(), params={"shape": "64x64"}, headers={"content-type": "application/octet-stream"}
+        ),
+        "raw rgb": dict(
+            content=np.repeat(right[:, :, None], 3, 2).tobytes(),
+            params={"shape": "64x64x3"},
+            headers={"content-type": "application/octet-stream"},
+        ),
         "json png": dict(json={"image_b64": base64.b64encode(png(right)).decode()}),
         "json raw": dict(json={"image_b64": base64.b64encode(right.tobytes()).decode(), "shape": "64x64"}),
         "rgb png": dict(content=png(cv2.cvtColor(right, cv2.COLOR_GRAY2BGR)), headers={"content-type": "image/png"}),
@@ -84,8 +91,12 @@ def _png_claiming(w: int, h: int) -> bytes:
     def chunk(kind: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
 
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0))
-            + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(b"IEND", b""))
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0))
+        + chunk(b"IDAT", zlib.compress(b"\0" * 64))
+        + chunk(b"IEND", b"")
+    )
 
 
 def _gray_alpha_png() -> bytes:
@@ -95,33 +106,90 @@ def _gray_alpha_png() -> bytes:
 BAD_INPUTS = {
     # name: (request kwargs, expected status, expected error code)
     "empty body": (dict(content=b"", headers={"content-type": "image/png"}), 400, "empty_body"),
-    "truncated png": (dict(content=LEFT_PNG[: len(LEFT_PNG) // 2], headers={"content-type": "image/png"}), 400, "corrupt_image"),
+    "truncated png": (
+        dict(content=LEFT_PNG[: len(LEFT_PNG) // 2], headers={"content-type": "image/png"}),
+        400,
+        "corrupt_image",
+    ),
     "png header only": (dict(content=LEFT_PNG[:40], headers={"content-type": "image/png"}), 400, None),
     "not an image": (dict(content=b"GIF89a not really", headers={"content-type": "image/png"}), 400, "not_an_image"),
-    "jpeg labelled png": (dict(content=cv2.imencode(".jpg", line_image(2))[1].tobytes(),
-                               headers={"content-type": "image/png"}), 400, "not_an_image"),
-    "wrong size": (dict(content=png(np.zeros((32, 48), np.uint8)), headers={"content-type": "image/png"}), 422, "wrong_size"),
+    "jpeg labelled png": (
+        dict(content=cv2.imencode(".jpg", line_image(2))[1].tobytes(), headers={"content-type": "image/png"}),
+        400,
+        "not_an_image",
+    ),
+    "wrong size": (
+        dict(content=png(np.zeros((32, 48), np.uint8)), headers={"content-type": "image/png"}),
+        422,
+        "wrong_size",
+    ),
     "alpha channel": (dict(content=_gray_alpha_png(), headers={"content-type": "image/png"}), 422, "wrong_channels"),
-    "16-bit png": (dict(content=png(np.zeros((64, 64), np.uint16)), headers={"content-type": "image/png"}), 422, "wrong_dtype"),
-    "raw truncated": (dict(content=b"\0" * 4000, headers={"content-type": "application/octet-stream",
-                                                         "x-image-shape": "64x64"}), 400, "truncated_body"),
-    "raw no shape": (dict(content=b"\0" * 4096, headers={"content-type": "application/octet-stream"}), 400, "missing_shape"),
-    "raw bad shape": (dict(content=b"\0" * 4096, headers={"content-type": "application/octet-stream",
-                                                         "x-image-shape": "sixty-four"}), 400, "bad_shape"),
-    "raw wrong size": (dict(content=b"\0" * 1024, headers={"content-type": "application/octet-stream",
-                                                          "x-image-shape": "32x32"}), 422, "wrong_size"),
-    "raw 2 channels": (dict(content=b"\0" * 8192, headers={"content-type": "application/octet-stream",
-                                                          "x-image-shape": "64x64x2"}), 422, "wrong_channels"),
-    "oversized body": (dict(content=b"\0" * 100_001, headers={"content-type": "application/octet-stream",
-                                                             "x-image-shape": "100001x1"}), 413, "body_too_large"),
-    "oversized dimensions": (dict(content=png(np.zeros((400, 400), np.uint8)), params={"resize": "true"},
-                                  headers={"content-type": "image/png"}), 413, "image_too_large"),
-    "bomb header": (dict(content=_png_claiming(40_000, 40_000), params={"resize": "true"},
-                         headers={"content-type": "image/png"}), 413, "image_too_large"),
-    "header lies about data": (dict(content=_png_claiming(64, 64), headers={"content-type": "image/png"}), 400, "corrupt_image"),
-    "resize not a boolean": (dict(content=LEFT_PNG, params={"resize": "maybe"}, headers={"content-type": "image/png"}),
-                             422, "invalid_request"),
-    "wrong content type": (dict(content=LEFT_PNG, headers={"content-type": "text/plain"}), 415, "unsupported_media_type"),
+    "16-bit png": (
+        dict(content=png(np.zeros((64, 64), np.uint16)), headers={"content-type": "image/png"}),
+        422,
+        "wrong_dtype",
+    ),
+    "raw truncated": (
+        dict(content=b"\0" * 4000, headers={"content-type": "application/octet-stream", "x-image-shape": "64x64"}),
+        400,
+        "truncated_body",
+    ),
+    "raw no shape": (
+        dict(content=b"\0" * 4096, headers={"content-type": "application/octet-stream"}),
+        400,
+        "missing_shape",
+    ),
+    "raw bad shape": (
+        dict(content=b"\0" * 4096, headers={"content-type": "application/octet-stream", "x-image-shape": "sixty-four"}),
+        400,
+        "bad_shape",
+    ),
+    "raw wrong size": (
+        dict(content=b"\0" * 1024, headers={"content-type": "application/octet-stream", "x-image-shape": "32x32"}),
+        422,
+        "wrong_size",
+    ),
+    "raw 2 channels": (
+        dict(content=b"\0" * 8192, headers={"content-type": "application/octet-stream", "x-image-shape": "64x64x2"}),
+        422,
+        "wrong_channels",
+    ),
+    "oversized body": (
+        dict(
+            content=b"\0" * 100_001, headers={"content-type": "application/octet-stream", "x-image-shape": "100001x1"}
+        ),
+        413,
+        "body_too_large",
+    ),
+    "oversized dimensions": (
+        dict(
+            content=png(np.zeros((400, 400), np.uint8)),
+            params={"resize": "true"},
+            headers={"content-type": "image/png"},
+        ),
+        413,
+        "image_too_large",
+    ),
+    "bomb header": (
+        dict(content=_png_claiming(40_000, 40_000), params={"resize": "true"}, headers={"content-type": "image/png"}),
+        413,
+        "image_too_large",
+    ),
+    "header lies about data": (
+        dict(content=_png_claiming(64, 64), headers={"content-type": "image/png"}),
+        400,
+        "corrupt_image",
+    ),
+    "resize not a boolean": (
+        dict(content=LEFT_PNG, params={"resize": "maybe"}, headers={"content-type": "image/png"}),
+        422,
+        "invalid_request",
+    ),
+    "wrong content type": (
+        dict(content=LEFT_PNG, headers={"content-type": "text/plain"}),
+        415,
+        "unsupported_media_type",
+    ),
     "no content type": (dict(content=LEFT_PNG, headers={"content-type": ""}), 415, "unsupported_media_type"),
     "bad json": (dict(content=b"{not json", headers={"content-type": "application/json"}), 400, "bad_json"),
     "json missing image": (dict(json={"picture": "x"}), 422, "invalid_request"),
@@ -156,13 +224,21 @@ def test_token_required_and_checked(toy_bundle, tmp_path):
     app = create_app(toy_bundle, token="s3cret", record_dir=tmp_path / "rec")
     with TestClient(app) as c:
         for path, params in (("/act", {}), ("/demonstrations", {"action": "left"})):
-            for headers in ({}, {"authorization": "Bearer wrong"}, {"authorization": "Basic s3cret"},
-                            {"authorization": "Bearer s3cre"}):
+            for headers in (
+                {},
+                {"authorization": "Bearer wrong"},
+                {"authorization": "Basic s3cret"},
+                {"authorization": "Bearer s3cre"},
+            ):
                 r = c.post(path, content=LEFT_PNG, params=params, headers={"content-type": "image/png", **headers})
                 assert r.status_code == 401, (path, headers, r.text)
                 assert r.json()["error"] == "unauthorized" and r.headers["www-authenticate"] == "Bearer"
-            r = c.post(path, content=LEFT_PNG, params=params,
-                       headers={"content-type": "image/png", "authorization": "Bearer s3cret"})
+            r = c.post(
+                path,
+                content=LEFT_PNG,
+                params=params,
+                headers={"content-type": "image/png", "authorization": "Bearer s3cret"},
+            )
             assert r.status_code in (200, 201), r.text
         assert len(load_dataset(tmp_path / "rec", progress=False)) == 1  # only the authorised frame was recorded
         assert c.get("/healthz").status_code == 200  # health and metrics stay open for probes
@@ -171,7 +247,9 @@ def test_token_required_and_checked(toy_bundle, tmp_path):
 def test_health_model_metrics_and_docs(client):
     assert client.get("/healthz").json()["status"] == "ok"
     m = client.get("/model").json()
-    assert m["format"] == "edgebc.bundle" and m["name"] == "toy" and m["classes"] == ["forward", "left", "right", "stop"]
+    assert (
+        m["format"] == "edgebc.bundle" and m["name"] == "toy" and m["classes"] == ["forward", "left", "right", "stop"]
+    )
     client.post("/act", content=b"", headers={"content-type": "image/png"})
     assert_serving(client)
     r = client.get("/metrics")
@@ -183,7 +261,11 @@ def test_health_model_metrics_and_docs(client):
     assert 'edgebc_model_info{name="toy",kind="onnx",precision="fp32"} 1' in text
     # Counts agree with what the app recorded, and the histogram's +Inf bucket counts every /act request.
     metrics = client.app.state.metrics
-    inf = [ln for ln in text.splitlines() if ln.startswith('edgebc_http_request_duration_seconds_bucket{route="/act",le="+Inf"}')]
+    inf = [
+        ln
+        for ln in text.splitlines()
+        if ln.startswith('edgebc_http_request_duration_seconds_bucket{route="/act",le="+Inf"}')
+    ]
     assert int(inf[0].rsplit(" ", 1)[1]) == metrics.count("/act") >= 2
     schema = client.get("/openapi.json").json()
     assert {"/act", "/demonstrations", "/healthz", "/model", "/metrics"} <= set(schema["paths"])
@@ -200,14 +282,19 @@ def test_unknown_routes_are_json_errors(client):
 
 
 def test_demonstrations_off_without_record_dir(client):
-    r = client.post("/demonstrations", content=LEFT_PNG, params={"action": "left"}, headers={"content-type": "image/png"})
+    r = client.post(
+        "/demonstrations", content=LEFT_PNG, params={"action": "left"}, headers={"content-type": "image/png"}
+    )
     assert r.status_code == 404 and r.json()["error"] == "recording_disabled"
 
 
 def test_cors_origins_configurable(toy_bundle):
     with TestClient(create_app(toy_bundle, cors_origins=["http://frontend.local"])) as c:
-        pre = {"origin": "http://frontend.local", "access-control-request-method": "POST",
-               "access-control-request-headers": "authorization,content-type"}
+        pre = {
+            "origin": "http://frontend.local",
+            "access-control-request-method": "POST",
+            "access-control-request-headers": "authorization,content-type",
+        }
         r = c.options("/act", headers=pre)
         assert r.status_code == 200 and r.headers["access-control-allow-origin"] == "http://frontend.local"
         r = c.options("/act", headers={**pre, "origin": "http://evil.example"})
@@ -228,10 +315,12 @@ def test_server_never_imports_torch(toy_bundle):
     import subprocess
     import sys
 
-    code = ("import sys; from fastapi.testclient import TestClient; from edgebc.serve.app import create_app; "
-            f"c = TestClient(create_app({str(toy_bundle)!r})); "
-            "assert c.post('/act', content=b'', headers={'content-type': 'image/png'}).status_code == 400; "
-            "print('torch' in sys.modules)")
+    code = (
+        "import sys; from fastapi.testclient import TestClient; from edgebc.serve.app import create_app; "
+        f"c = TestClient(create_app({str(toy_bundle)!r})); "
+        "assert c.post('/act', content=b'', headers={'content-type': 'image/png'}).status_code == 400; "
+        "print('torch' in sys.modules)"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "False"
@@ -241,9 +330,8 @@ def test_server_never_imports_torch(toy_bundle):
 def test_png_header_size_agrees_with_pillow(shape):
     import io
 
-    from PIL import Image
-
     from edgebc.serve.decode import image_header_size
+    from PIL import Image
 
     data = png(np.zeros(shape, np.uint8))
     with Image.open(io.BytesIO(data)) as im:
@@ -251,8 +339,9 @@ def test_png_header_size_agrees_with_pillow(shape):
 
 
 @pytest.mark.parametrize("inline_max_ms, on_infer_thread", [(1e9, False), (0.0, True)])
-def test_quick_policies_decide_on_the_event_loop_slow_ones_on_a_thread(toy_bundle, monkeypatch, inline_max_ms,
-                                                                       on_infer_thread):
+def test_quick_policies_decide_on_the_event_loop_slow_ones_on_a_thread(
+    toy_bundle, monkeypatch, inline_max_ms, on_infer_thread
+):
     import threading
 
     import edgebc.serve.app as serve_app

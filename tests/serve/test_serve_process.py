@@ -9,7 +9,6 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-
 from serveproc import EDGE_SERVE, free_port, start_server, stop_server
 
 
@@ -101,8 +100,11 @@ def test_workers_serve_from_several_processes_with_the_parents_config(toy_bundle
         assert len(psutil.Process(proc.pid).children()) >= 2  # uvicorn's worker processes
         with httpx.Client(base_url=url, timeout=10) as c:
             for _ in range(6):  # new connections, so more than one worker is likely to answer
-                r = c.post("/act", content=_png(61), headers={"content-type": "image/png", "authorization": "Bearer tok2",
-                                                              "connection": "close"})
+                r = c.post(
+                    "/act",
+                    content=_png(61),
+                    headers={"content-type": "image/png", "authorization": "Bearer tok2", "connection": "close"},
+                )
                 assert r.status_code == 200 and r.json()["action"] == "right"
             assert c.post("/act", content=_png(61), headers={"content-type": "image/png"}).status_code == 401
     finally:

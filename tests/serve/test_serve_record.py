@@ -8,13 +8,12 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
-
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.dataset import COLUMNS, load_dataset
 from edgebc.runtime.errors import DatasetError
 from edgebc.serve.app import create_app
 from edgebc.serve.recorder import DemoRecorder
+from fastapi.testclient import TestClient
 from synthpaths import path_image
 
 
@@ -81,7 +80,9 @@ def test_bad_demonstrations_refused_and_nothing_written(toy_bundle, tmp_path):
         r = client.post("/demonstrations", json={"image_b64": base64.b64encode(good).decode(), "action": "dance"})
         assert r.status_code == 422 and r.json()["error"] == "unknown_action"
         assert list((rec / "images").iterdir()) == []
-        r = client.post("/demonstrations", content=good, params={"action": "fwd"}, headers={"content-type": "image/png"})
+        r = client.post(
+            "/demonstrations", content=good, params={"action": "fwd"}, headers={"content-type": "image/png"}
+        )
         assert r.status_code == 201 and r.json()["action"] == "forward" and r.json()["frames"] == 1
     ds = load_dataset(rec, progress=False)
     assert len(ds) == 1 and ds.actions.tolist() == [0] and ds.episodes.tolist() == ["teleop"]
@@ -123,8 +124,14 @@ def test_recorded_demonstrations_train(toy_bundle, tmp_path):
     rng = np.random.default_rng(3)
     with TestClient(create_app(toy_bundle, record_dir=rec)) as client:
         for i in range(48):
-            r = client.post("/demonstrations", content=_png(path_image(i % 4, rng)), headers={"content-type": "image/png"},
-                            params={"action": ACTIONS[i % 4], "session_id": "op", "episode_id": str(i // 8), "step": i % 8})
+            r = client.post(
+                "/demonstrations",
+                content=_png(path_image(i % 4, rng)),
+                headers={"content-type": "image/png"},
+                params={"action": ACTIONS[i % 4], "session_id": "op", "episode_id": str(i // 8), "step": i % 8},
+            )
             assert r.status_code == 201
-    result = bc_train.train(bc_train.TrainConfig(epochs=1, batch_size=16, threads=1), rec, tmp_path / "run", verbose=False)
+    result = bc_train.train(
+        bc_train.TrainConfig(epochs=1, batch_size=16, threads=1), rec, tmp_path / "run", verbose=False
+    )
     assert (tmp_path / "run").is_dir() and result is not None

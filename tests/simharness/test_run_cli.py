@@ -8,7 +8,6 @@ import subprocess
 import sys
 
 import pytest
-
 from edgebc.simharness.evaluate import main
 from edgebc.simharness.suite import RouteCase, Suite, SuiteError, default_suite
 

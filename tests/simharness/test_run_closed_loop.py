@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from edgebc.runtime.actions import ACTIONS, action_id
 from edgebc.runtime.atomic import atomic_write_json
 from edgebc.runtime.imagespec import ImageSpec
@@ -78,14 +77,25 @@ def constant_bundle(out: Path, action: str, h: int = 64, w: int = 64) -> Path:
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
     onnx.save(model, out / "model.onnx")
-    atomic_write_json(out / "manifest.json", {
-        "format": FORMAT, "format_version": FORMAT_VERSION, "name": f"always-{action}", "kind": "onnx", "precision": "fp32",
-        "classes": list(ACTIONS), "image_spec": ImageSpec(h, w).to_dict(),
-        "input": {"name": "image", "shape": [None, 1, h, w], "dtype": "float32", "layout": "NCHW"},
-        "output": {"name": "probs", "shape": [None, len(ACTIONS)]},
-        "preprocessing": {"inside_graph": True, "steps": []},
-        "artifacts": [artifact_entry(out, "model.onnx", "policy", "onnx", precision="fp32")],
-        "parity": {}, "tools": {"onnx": onnx.__version__}, "source": {"test": f"always {action}"}})
+    atomic_write_json(
+        out / "manifest.json",
+        {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "name": f"always-{action}",
+            "kind": "onnx",
+            "precision": "fp32",
+            "classes": list(ACTIONS),
+            "image_spec": ImageSpec(h, w).to_dict(),
+            "input": {"name": "image", "shape": [None, 1, h, w], "dtype": "float32", "layout": "NCHW"},
+            "output": {"name": "probs", "shape": [None, len(ACTIONS)]},
+            "preprocessing": {"inside_graph": True, "steps": []},
+            "artifacts": [artifact_entry(out, "model.onnx", "policy", "onnx", precision="fp32")],
+            "parity": {},
+            "tools": {"onnx": onnx.__version__},
+            "source": {"test": f"always {action}"},
+        },
+    )
     return out
 
 
@@ -175,8 +185,23 @@ def test_profile_sets_latency_and_control_rate(tmp_path, suite):
 
     prof = load_profile("cpu-2core")
     s = suite.save(tmp_path / "suite.json")
-    assert main(["--expert", "--suite", str(s), "--profile", "cpu-2core", "--workers", "1", "--no-plots",
-                 "--out", str(tmp_path / "prof")]) == 0
+    assert (
+        main(
+            [
+                "--expert",
+                "--suite",
+                str(s),
+                "--profile",
+                "cpu-2core",
+                "--workers",
+                "1",
+                "--no-plots",
+                "--out",
+                str(tmp_path / "prof"),
+            ]
+        )
+        == 0
+    )
     cfg = json.loads((tmp_path / "prof" / "results.json").read_text())["config"]
     assert cfg["latency_ms"] == pytest.approx(prof.budget.latency_p99_ms)
     assert cfg["control_hz"] == pytest.approx(prof.budget.control_rate_hz)

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import pytest
-
 from edgebc.simharness.scoring import PENALTY, Trace, aggregate, dedup_collisions, infraction_penalty, score_episode
 
 

@@ -5,7 +5,6 @@ import json
 
 import numpy as np
 import pytest
-
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.dataset import COLUMNS, load_dataset
 from edgebc.runtime.imagespec import ImageSpec
@@ -72,7 +71,9 @@ def test_collect_from_a_layout_file(tmp_path):
 ])
 def test_bad_arguments_give_one_line_and_exit_2(tmp_path, capsys, bad):
     out = tmp_path / "ds"
-    assert main(["--out", str(out), "--frames", "10", *bad] if "--frames" not in bad else ["--out", str(out), *bad]) == 2
+    assert (
+        main(["--out", str(out), "--frames", "10", *bad] if "--frames" not in bad else ["--out", str(out), *bad]) == 2
+    )
     err = capsys.readouterr().err.strip()
     assert err.startswith("edge-collect: error:") and "\n" not in err and "Traceback" not in err
     assert not out.exists()  # nothing half-written

@@ -2,9 +2,7 @@
 from __future__ import annotations
 
 import gymnasium as gym
-import numpy as np
 import pytest
-
 from edgebc.runtime.actions import Action
 from edgebc.simharness.env import DrivingEnv
 from edgebc.simharness.errors import SimError

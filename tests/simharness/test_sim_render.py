@@ -1,8 +1,8 @@
 """The path image: path pixels where the geometry puts them, the stop disc when (and only when) the scooter must stop."""
+
 from __future__ import annotations
 
 import numpy as np
-
 from edgebc.runtime.actions import Action
 from edgebc.runtime.imagespec import PATH_VALUE, STOP_VALUE, ImageSpec
 from edgebc.simharness.env import DrivingEnv
@@ -16,7 +16,7 @@ def test_camera_view_puts_waypoints_where_the_pinhole_projects_them():
     r = PathRenderer(ImageSpec(64, 64, "camera"))
     img = r.render(0.0, 0.0, 0.0, STRAIGHT)
     assert set(np.unique(img)) <= {0, PATH_VALUE}
-    (u, v), = r.project(np.array([[4.5, 0.0]]))[0]
+    ((u, v),) = r.project(np.array([[4.5, 0.0]]))[0]
     assert img[int(round(v)), int(round(u))] == PATH_VALUE
     cols = np.flatnonzero(img.max(axis=0))
     assert abs(cols.mean() - r.cx) < 1.5  # a straight path stays in the middle
@@ -40,7 +40,7 @@ def test_stop_disc_marks_the_stop_point_and_stays_in_frame():
     r = PathRenderer(ImageSpec(64, 64, "camera"))
     assert not (r.render(0, 0, 0, STRAIGHT) == STOP_VALUE).any()
     img = r.render(0, 0, 0, STRAIGHT, stop_xy=(4.0, 0.0))
-    (u, v), = r.stop_pixel(0, 0, 0, (4.0, 0.0))
+    ((u, v),) = r.stop_pixel(0, 0, 0, (4.0, 0.0))
     assert img[int(round(v)), int(round(u))] == STOP_VALUE
     under = r.render(0, 0, 0, STRAIGHT, stop_xy=(0.1, 0.0))  # already below the camera's view
     assert (under == STOP_VALUE).any()

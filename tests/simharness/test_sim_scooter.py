@@ -5,7 +5,6 @@ import math
 
 import numpy as np
 import pytest
-
 from edgebc.runtime.actions import Action
 from edgebc.simharness.controls import controls_for
 from edgebc.simharness.env import DrivingEnv

@@ -5,7 +5,6 @@ import json
 
 import numpy as np
 import pytest
-
 from edgebc.simharness.errors import SimError
 from edgebc.simharness.layout import TownLayout
 from edgebc.simharness.planner import plan_route
