@@ -5,7 +5,13 @@ image (stop if any pixel is 128; else left/right when the path's median column i
 row is more than ~2.75 px off centre), so the defaults are the transforms that provably keep it:
 a horizontal flip with left/right swapped (exact: the rule is mirror-symmetric; frames with no
 path in view, labelled from the route geometry instead, are not flipped) and line-thickness
-jitter along rows (1x3 dilation/erosion: the median column of a row does not move).
+jitter along rows (1x3 dilation/erosion: the median column of a row does not move), and a
+stop disc pasted at a random place with the label set to stop (exact: any 128 pixel means stop,
+and the renderer too draws the disc over the path). The disc paste is there for coverage: an
+expert that brakes the instant the disc appears halts 0.75-1.2 m before the line, so its data
+never shows the disc in the bottom rows of the frame. A policy whose action lands 45-100 ms late
+rolls into those rows while still moving; trained without the paste it read them as "go" and ran
+40 % of stop signs at 100 ms.
 Rotations, shifts, square dilation, pixel dropout and speckle are available but off: on an
 edge-collect dataset they changed the expert's label on 4.0% (1 degree rotation), 5.6% (2 px
 vertical shift), 3.3% (3x3 dilation), 1.4% (5% dropout) and 2.1% (speckle) of frames, which caps
@@ -19,7 +25,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from edgebc.runtime.actions import Action
-from edgebc.runtime.imagespec import PATH_VALUE
+from edgebc.runtime.imagespec import PATH_VALUE, STOP_VALUE
 
 
 @dataclass
@@ -36,6 +42,7 @@ class AugmentConfig:
     dropout_rate: float = 0.05    # fraction of pixels blacked out in those
     p_speckle: float = 0.0
     speckle_rate: float = 0.003   # fraction of pixels lit white in those
+    p_stop_disc: float = 0.1      # frames that get a stop disc pasted at a random place, label -> stop
 
     def __post_init__(self) -> None:
         self.thickness_kernel = tuple(int(k) for k in self.thickness_kernel)  # a list after a JSON round trip
@@ -72,6 +79,9 @@ def augment_batch(
         speck = (u(n) < cfg.p_speckle).view(n, 1, 1, 1) & (r > 1 - cfg.speckle_rate)
         x = x.masked_fill(drop, 0.0).masked_fill(speck, float(PATH_VALUE))
 
+    if cfg.p_stop_disc > 0:
+        x, y = _paste_stop_disc(x, y, u(n) < cfg.p_stop_disc, gen)
+
     if cfg.p_hflip > 0:
         # A frame with no path in view is the one case where the expert's label does not come from
         # the image: it steers by the route geometry, and in right-hand traffic the path leaves the
@@ -83,6 +93,43 @@ def augment_batch(
         swapped[y == Action.LEFT] = Action.RIGHT
         swapped[y == Action.RIGHT] = Action.LEFT
         y = torch.where(flip, swapped, y)
+    return x, y
+
+
+def stop_disc_radius(width: int) -> int:
+    """The stop disc's radius in pixels for a frame ``width`` wide: the path renderer's rule."""
+    return max(2, round(3 * width / 64))
+
+
+def stop_disc_stencil(width: int) -> torch.Tensor:
+    """The filled disc the renderer draws (OpenCV, 8-connected), as a boolean (2r+1) x (2r+1) mask."""
+    import cv2
+    import numpy as np
+
+    r = stop_disc_radius(width)
+    m = np.zeros((2 * r + 1, 2 * r + 1), np.uint8)
+    cv2.circle(m, (r, r), r, 1, -1, cv2.LINE_8)
+    return torch.from_numpy(m.astype(bool))
+
+
+def _paste_stop_disc(x: torch.Tensor, y: torch.Tensor, chosen: torch.Tensor, gen: torch.Generator):
+    """Draw a stop disc, centre uniform over the frame (kept inside it, as the renderer keeps it), on the
+    chosen frames and label them stop."""
+    idx = torch.nonzero(chosen).flatten()
+    if not len(idx):
+        return x, y
+    _, _, h, w = x.shape
+    st = stop_disc_stencil(w)
+    d = st.shape[0]
+    if d > min(h, w):
+        return x, y
+    x, y = x.clone(), y.clone()
+    top = torch.randint(0, h - d + 1, (len(idx),), generator=gen)
+    left = torch.randint(0, w - d + 1, (len(idx),), generator=gen)
+    for i, t, l in zip(idx.tolist(), top.tolist(), left.tolist()):
+        patch = x[i, 0, t : t + d, l : l + d]
+        patch[st] = float(STOP_VALUE)
+    y[idx] = int(Action.STOP)
     return x, y
 
 
