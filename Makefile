@@ -9,7 +9,7 @@ export PIP_DISABLE_PIP_VERSION_CHECK := 1
 # Tests and benchmarks run on 2 cores: keep thread pools from oversubscribing them.
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: venv demo test bench clean
+.PHONY: venv demo test lint bench clean
 
 venv: $(STAMP)
 
@@ -33,8 +33,19 @@ demo: venv
 	$(BIN)/edge-run $(DEMO)/bundle --routes 50 --out $(DEMO)/closed-loop
 	@$(PY) -m bench.demo_summary $(DEMO)
 
-test: venv
+test: venv lint
 	$(PY) -m pytest -q
+
+# Style (ruff) and the layer contract (import-linter, [tool.importlinter] in pyproject.toml). The
+# packages are installed as edgebc.* through package-dir, which import-linter cannot follow from an
+# editable install, so it reads them through a folder of links laid out as installed.
+LAYERS := build/layers
+lint: venv
+	$(BIN)/ruff check .
+	@rm -rf $(LAYERS) && mkdir -p $(LAYERS)/edgebc
+	@for p in runtime bc export simharness serve profiles testing; do ln -s $(CURDIR)/$$p $(LAYERS)/edgebc/$$p; done
+	@ln -s $(CURDIR)/bench $(LAYERS)/bench
+	cd $(LAYERS) && PYTHONPATH=. $(CURDIR)/$(BIN)/lint-imports --config $(CURDIR)/pyproject.toml --no-cache
 
 bench: venv
 	$(PY) -m bench

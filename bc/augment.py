@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+
 from edgebc.runtime.actions import Action
 from edgebc.runtime.imagespec import PATH_VALUE
 

@@ -15,8 +15,9 @@ from pathlib import Path
 from typing import Callable
 
 import torch
-from edgebc.runtime.errors import EdgeBCError
 from torch import nn
+
+from edgebc.runtime.errors import EdgeBCError
 
 _BACKBONES: dict[str, Callable[..., nn.Module]] = {}
 
@@ -193,7 +194,8 @@ def load_backbone_weights(backbone: nn.Module, path: str | os.PathLike) -> dict:
         sd = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
         raise WeightsError(
-            f"{path} is not a readable torch state dict ({type(e).__name__}); save one with torch.save(model.state_dict(), path)"
+            f"{path} is not a readable torch state dict ({type(e).__name__}); save one with "
+            "torch.save(model.state_dict(), path)"
         ) from None
     for key in ("state_dict", "model"):
         if isinstance(sd, dict) and isinstance(sd.get(key), dict):

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import atomic_write_bytes
 from edgebc.runtime.errors import EdgeBCError
@@ -71,7 +72,8 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
         raise CheckpointError(f"{path} is not an edgebc checkpoint (no format {FORMAT!r})")
     if payload.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(
-            f"{path}: checkpoint format_version {payload.get('format_version')} is not supported (expected {FORMAT_VERSION})"
+            f"{path}: checkpoint format_version {payload.get('format_version')} is not supported (expected "
+            f"{FORMAT_VERSION})"
         )
     cfg = payload["model"]
     model = PolicyNet(**cfg)

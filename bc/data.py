@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
 from edgebc.runtime.atomic import atomic_write_bytes
 from edgebc.runtime.dataset import Dataset, load_dataset, read_labels
 from edgebc.runtime.errors import DatasetError

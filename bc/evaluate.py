@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
 from edgebc.runtime.errors import DatasetError
 
 from .checkpoint import Checkpoint, CheckpointError, load_checkpoint

@@ -5,6 +5,7 @@ import os
 from pathlib import Path
 
 import numpy as np
+
 from edgebc.runtime.actions import ACTIONS, NUM_ACTIONS
 
 
@@ -106,6 +107,7 @@ def _save(fig, path) -> Path:
     import io
 
     import matplotlib.pyplot as plt
+
     from edgebc.runtime.atomic import atomic_write_bytes
 
     buf = io.BytesIO()

@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from edgebc.runtime.actions import NUM_ACTIONS
 from torch import nn
+
+from edgebc.runtime.actions import NUM_ACTIONS
 
 from .backbones import build_backbone
 

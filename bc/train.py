@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+
 from edgebc.runtime.actions import ACTIONS, NUM_ACTIONS
 from edgebc.runtime.atomic import atomic_write_json, atomic_write_text, staged_dir
 from edgebc.runtime.cli import progress
@@ -262,7 +263,8 @@ def _fit(
             }
         )
         log(
-            f"epoch {epoch}: train loss {rows[-1]['train_loss']:.4f} acc {rows[-1]['train_acc']:.4f} | val loss {val_loss:.4f} acc {val_acc:.4f}"
+            f"epoch {epoch}: train loss {rows[-1]['train_loss']:.4f} acc {rows[-1]['train_acc']:.4f} | val loss "
+            f"{val_loss:.4f} acc {val_acc:.4f}"
         )
         if val_loss < best - 1e-6:
             best, best_state, best_epoch, stale = val_loss, copy.deepcopy(model.state_dict()), epoch, 0
@@ -398,7 +400,8 @@ def _train(cfg: TrainConfig, dataset, out_dir, verbose: bool) -> RunResult:
     }
     metrics = {**metrics, **summary}
     log(
-        f"test: accuracy {metrics['test']['accuracy']:.4f}, weighted F1 {metrics['test']['weighted']['f1']:.4f} ({wall:.1f}s)"
+        f"test: accuracy {metrics['test']['accuracy']:.4f}, weighted F1 {metrics['test']['weighted']['f1']:.4f} "
+        f"({wall:.1f}s)"
     )
 
     out_dir = Path(out_dir)

@@ -53,8 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     routes = a.routes or (3 if a.quick else 50)
 
     from edgebc.runtime import load
-    from edgebc.simharness.evaluate import RunConfig, median_latency_ms, run_suite
-    from edgebc.simharness.suite import default_suite
+    from edgebc.simharness.judge.evaluate import RunConfig, median_latency_ms, run_suite
+    from edgebc.simharness.judge.suite import default_suite
 
     suite = default_suite(routes)  # town seeds 1000+: never used by edge-collect's defaults
     with tempfile.TemporaryDirectory(prefix="bench-closed-loop-") as tmp:

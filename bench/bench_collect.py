@@ -10,9 +10,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from edgebc.simharness.collect import collect
-
 from bench.common import write_result
+from edgebc.simharness.collect import collect
 
 
 def main(argv=None) -> int:

@@ -2,7 +2,7 @@
 the Python overhead around the model, and the tree head alone.
 
 Targets (issue 4): int8 edgecnn p99 <= 1 ms at one thread; tree head <= 50 us per prediction.
-Without ``--ckpt`` a small edgecnn is trained inline on synthetic path images (tests/synthpaths.py)
+Without ``--ckpt`` a small edgecnn is trained inline on synthetic path images (edgebc.testing.synthpaths)
 and an XGBoost head fitted on its embeddings; ``--ckpt RUN`` uses a real run folder instead
 (with head.xgb.json beside it for the hybrid).
 
@@ -20,12 +20,10 @@ import numpy as np
 
 from bench.common import write_result
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-
 
 def train_inline(root: Path, n: int, epochs: int) -> Path:
     """A run folder with policy.pt (mlp) and a sibling with an XGBoost head (100 rounds, depth 4) on the same net."""
-    from tinymodels import write_tiny_runs
+    from edgebc.testing.tinymodels import write_tiny_runs
 
     write_tiny_runs(root, n=n, epochs=epochs, rounds=100, max_depth=4)
     return root
@@ -91,7 +89,7 @@ def main(argv=None) -> int:
     warmup = 50 if args.quick else 300
 
     from edgebc.export import export_bundle
-    from synthpaths import make_arrays, write_dataset
+    from edgebc.testing.synthpaths import make_arrays, write_dataset
 
     results, cases = {}, {}
     with tempfile.TemporaryDirectory(prefix="bench-runtime-") as tmp:

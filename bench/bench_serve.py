@@ -22,21 +22,21 @@ import psutil
 from bench.common import RESULTS, write_result
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))  # the toy bundle, synthetic path images and the server launcher
 TARGET = {"concurrency": 8, "min_rps": 500.0, "max_p99_ms": 10.0}
 
 
 def _bodies(n: int = 64) -> list[bytes]:
-    """PNG path images as a frontend would send them (tests/synthpaths: the simulator's look, cheaply)."""
+    """PNG path images as a frontend would send them (edgebc.testing.synthpaths: the simulator's look, cheaply)."""
     import cv2
-    from synthpaths import make_arrays
+
+    from edgebc.testing.synthpaths import make_arrays
 
     images, _ = make_arrays(n, seed=7)
     return [cv2.imencode(".png", img)[1].tobytes() for img in images]
 
 
 def _toy_bundle(where: Path) -> Path:
-    from toybundle import write_toy_bundle
+    from edgebc.testing.toybundle import write_toy_bundle
 
     return write_toy_bundle(where / "bundle")
 
@@ -50,7 +50,7 @@ def _uvicorn_impl() -> dict:
 
 
 def start_server(bundle: Path, threads: int, workers: int = 1) -> tuple[subprocess.Popen, str]:
-    from serveproc import start_server as spawn
+    from edgebc.testing.serveproc import start_server as spawn
 
     try:
         return spawn(bundle, "--host", "127.0.0.1", "--threads", str(threads), "--workers", str(workers),
@@ -242,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
                 lv["client_cpu_ms_per_request"] = round((sum(client.cpu_times()[:2]) - c0) * 1e3 / n, 3)
                 levels.append(lv)
         finally:
-            from serveproc import stop_server
+            from edgebc.testing.serveproc import stop_server
 
             stop_server(proc)
 
@@ -261,11 +261,13 @@ def main(argv: list[str] | None = None) -> int:
     print("|---:|---:|---:|---:|---:|---:|---:|---:|")
     for lv in levels:
         print(
-            f"| {lv['concurrency']} | {lv['requests']} | {lv['errors']} | {lv['rps']} | {lv['p50_ms']} | {lv['p99_ms']} "
+            f"| {lv['concurrency']} | {lv['requests']} | {lv['errors']} | {lv['rps']} | {lv['p50_ms']} | "
+            f"{lv['p99_ms']} "
             f"| {lv['server_cpu_ms_per_request']} | {lv['client_cpu_ms_per_request']} |"
         )
     print(
-        f"target at concurrency {TARGET['concurrency']} (>= {TARGET['min_rps']:g} req/s, p99 <= {TARGET['max_p99_ms']:g} ms, "
+        f"target at concurrency {TARGET['concurrency']} (>= {TARGET['min_rps']:g} req/s, p99 <= "
+        f"{TARGET['max_p99_ms']:g} ms, "
         f"0 errors): {'met' if meets else 'NOT met' if meets is not None else 'not measured'}"
     )
     _plot(levels, RESULTS / "serve.png")
@@ -273,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
         "serve",
         {
             "quick": args.quick,
-            "bundle": "toy (tests/toybundle.py)" if args.bundle is None else str(args.bundle),
+            "bundle": "toy (edgebc.testing.toybundle)" if args.bundle is None else str(args.bundle),
             "body": "PNG 64x64 synthetic path images",
             "server": {"threads": args.threads, "workers": args.workers, **_uvicorn_impl()},
             "client": {"raw": "asyncio streams, keep-alive", "httpx": "httpx.AsyncClient, keep-alive"}[args.client],

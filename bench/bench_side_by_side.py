@@ -24,8 +24,6 @@ import numpy as np
 
 from bench.common import RESULTS, write_result
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-
 #: The reference paper's best model on its host (i7-12700KF), quoted for context only.
 PAPER = {"model": "ResNet50 + MLP", "host": "Intel i7-12700KF (the paper's)", "latency_ms_per_frame": 44.7,
          "ram_gb": 1.55, "disk_mb": 94.0, "note": "the paper's own figures, not measured here"}
@@ -45,6 +43,7 @@ MODELS = {
 
 def make_checkpoint(root: Path, backbone: str, head: str, images: np.ndarray, actions: np.ndarray) -> Path:
     import torch
+
     from edgebc.bc.checkpoint import XGB_HEAD, save_checkpoint
     from edgebc.bc.model import PolicyNet
     from edgebc.runtime.imagespec import ImageSpec
@@ -68,7 +67,7 @@ def make_checkpoint(root: Path, backbone: str, head: str, images: np.ndarray, ac
 def run(args) -> dict:
     from edgebc.export import export_bundle
     from edgebc.runtime.profiler import latency_stats, measure, sample_frames
-    from synthpaths import make_arrays, write_dataset
+    from edgebc.testing.synthpaths import make_arrays, write_dataset
 
     frames, frames_source = sample_frames()
     names = [n for n in MODELS if not (args.quick and n == "vit_b14+mlp")]
@@ -186,18 +185,21 @@ def markdown(res: dict) -> str:
     out = [
         f"## Side by side at {res['threads']} threads ({res['weights']})",
         "",
-        "| model | precision | p50 ms | p99 ms | peak RSS MB | disk MB | p50 speedup vs ResNet50 | RSS vs ResNet50 | disk vs ResNet50 |",
+        "| model | precision | p50 ms | p99 ms | peak RSS MB | disk MB | p50 speedup vs ResNet50 | RSS vs ResNet50 | "
+        "disk vs ResNet50 |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in res["models"].items():
         v = r["vs_resnet50"]
         out.append(
-            f"| {name} | {r['precision']} | {r['p50_ms']:.3f} | {r['p99_ms']:.3f} | {r['peak_rss_mb']:.1f} | {r['disk_mb']:.3f} | "
+            f"| {name} | {r['precision']} | {r['p50_ms']:.3f} | {r['p99_ms']:.3f} | {r['peak_rss_mb']:.1f} | "
+            f"{r['disk_mb']:.3f} | "
             f"{v['speedup_p50']:.1f}x | {v['rss_ratio']:.2f} | {v['disk_ratio']:.4f} |"
         )
     p = res["paper_reference"]
     out.append(
-        f"| *{p['model']}: the paper's figures, {p['host']}, not measured here* | fp32 | *{p['latency_ms_per_frame']} (per frame)* "
+        f"| *{p['model']}: the paper's figures, {p['host']}, not measured here* | fp32 | "
+        f"*{p['latency_ms_per_frame']} (per frame)* "
         f"| – | *{p['ram_gb']} GB* | *{p['disk_mb']:g}* | – | – | – |"
     )
     out += [
@@ -249,7 +251,8 @@ def plot(res: dict, path: Path) -> None:
     for ax in axes[1:]:
         ax.set_yticklabels([])
     fig.suptitle(
-        f"edgebc side by side, {res['threads']} threads, untrained weights, load {res['load_average_at_start']:.2f} at start",
+        f"edgebc side by side, {res['threads']} threads, untrained weights, load {res['load_average_at_start']:.2f} "
+        "at start",
         fontsize=10,
     )
     fig.tight_layout()

@@ -11,11 +11,10 @@ import argparse
 import time
 from collections import Counter
 
+from bench.common import write_result
 from edgebc.runtime.actions import Action
 from edgebc.simharness.env import DrivingEnv
-from edgebc.simharness.town import generate_town, t_junction
-
-from bench.common import write_result
+from edgebc.simharness.world.town import generate_town, t_junction
 
 
 def drive_routes(env: DrivingEnv, routes: range) -> dict:
@@ -108,11 +107,13 @@ def main(argv=None) -> int:
     }
     print(f"expert + renderer: {result['steps_per_s_per_core']} control steps/s on one core (target 500)")
     print(
-        f"expert: {result['expert_clean_routes']}/{result['expert_routes']} routes clean (goal, no collision or infraction)"
+        f"expert: {result['expert_clean_routes']}/{result['expert_routes']} routes clean (goal, no collision or "
+        "infraction)"
     )
     for k, v in result["physics_rate_comparison"].items():
         print(
-            f"  physics {k}: {v['steps_per_s']} steps/s, braking from {v['brake_from_m_s']} m/s in {v['braking_distance_m']} m"
+            f"  physics {k}: {v['steps_per_s']} steps/s, braking from {v['brake_from_m_s']} m/s in "
+            f"{v['braking_distance_m']} m"
         )
     write_result("sim", result)
     return 0

@@ -5,7 +5,7 @@ backbones on a reduced setting (smaller dataset, input and epochs: labelled as s
     python -m bench.bench_train [--quick] [--frames N] [--dataset DIR] [--no-reference]
 
 The dataset comes from edge-collect when it is installed (``edgebc.simharness.collect``), otherwise
-from tests/synthpaths.py; the JSON says which.
+from edgebc.testing.synthpaths; the JSON says which.
 """
 from __future__ import annotations
 
@@ -44,8 +44,7 @@ def make_dataset(out: Path, frames: int, seed: int = 0) -> dict:
                 "seconds": round(time.perf_counter() - t0, 1),
             }
         print(f"edge-collect failed ({r.stderr.strip().splitlines()[-1:]}); using synthetic data", file=sys.stderr)
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from synthpaths import write_dataset
+    from edgebc.testing.synthpaths import write_dataset
 
     write_dataset(out, n=frames, seed=seed, episodes=max(10, frames // 100))
     return {"source": "tests.synthpaths (edge-collect not available)", "seconds": round(time.perf_counter() - t0, 1)}
@@ -54,12 +53,13 @@ def make_dataset(out: Path, frames: int, seed: int = 0) -> dict:
 def augment_label_check(ds_path: Path, n: int = 2000) -> dict:
     """How often the default augmentations change the expert's own label (simharness.expert.label_from_image)."""
     try:
-        from edgebc.simharness.expert import label_from_image
-        from edgebc.simharness.render import PathRenderer
+        from edgebc.simharness.drivers.expert import label_from_image
+        from edgebc.simharness.world.render import PathRenderer
     except ImportError as e:
         return {"skipped": f"simharness not importable ({e})"}
     import numpy as np
     import torch
+
     from edgebc.bc.augment import AugmentConfig, augment_batch
     from edgebc.bc.data import load_training_data
     from edgebc.runtime.imagespec import ImageSpec

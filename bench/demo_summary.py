@@ -19,7 +19,8 @@ def summary(demo: Path) -> str:
     rows = [
         (
             "offline: held-out-route test accuracy",
-            f"{m['test']['accuracy'] * 100:.2f} %  (weighted F1 {m['test']['weighted']['f1']:.4f}, {m['test']['n']} frames)",
+            f"{m['test']['accuracy'] * 100:.2f} %  (weighted F1 {m['test']['weighted']['f1']:.4f}, {m['test']['n']} "
+            "frames)",
         ),
         (
             "model",
@@ -28,7 +29,8 @@ def summary(demo: Path) -> str:
         ),
         (
             "bundle latency p50 / p99",
-            f"{lat['p50']:.3f} / {lat['p99']:.3f} ms  ({p['profile']['name']}, {p['emulation']['threads_used']} threads)",
+            f"{lat['p50']:.3f} / {lat['p99']:.3f} ms  ({p['profile']['name']}, {p['emulation']['threads_used']} "
+            "threads)",
         ),
         ("policy process peak RSS / size", f"{p['memory']['peak_rss_mb']:.1f} MB / {size * 1000:.0f} kB"),
         (
@@ -49,7 +51,8 @@ def summary(demo: Path) -> str:
     lines += [f"  {k:<{w}}  {v}" for k, v in rows]
     lines += [
         "",
-        f"  dataset {demo}/data  run {demo}/run  bundle {demo}/bundle  profile {demo}/profile  closed loop {demo}/closed-loop",
+        f"  dataset {demo}/data  run {demo}/run  bundle {demo}/bundle  profile {demo}/profile  closed loop "
+        f"{demo}/closed-loop",
     ]
     return "\n".join(lines)
 

@@ -3,9 +3,10 @@
     .venv/bin/python -m bench.make_sample_frames [--dataset DIR | --source renderer|synthetic] [--n 64]
 
 Source: an edge-collect dataset (``--dataset``, preferred once one exists), else the simulator's
-renderer (``edgebc.simharness.render.PathRenderer``) on route-like geometry (``--source renderer``,
-the default), else the synthetic path images of tests/synthpaths.py (``--source synthetic``). The source is recorded inside the file and shown in
-every profile report. Not a benchmark (no ``bench_`` prefix): ``make bench`` does not run it.
+renderer (``edgebc.simharness.world.render.PathRenderer``) on route-like geometry (``--source renderer``,
+the default), else the synthetic path images of edgebc.testing.synthpaths (``--source synthetic``).
+The source is recorded inside the file and shown in every profile report.
+Not a benchmark (no ``bench_`` prefix): ``make bench`` does not run it.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
 from edgebc.runtime.atomic import atomic_write_bytes
 
 OUT = Path(__file__).resolve().parent.parent / "profiles" / "sample_frames.npz"
@@ -38,8 +40,8 @@ def frames_from_dataset(path: str, n: int, seed: int) -> tuple[np.ndarray, np.nd
 def frames_from_renderer(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, str]:
     """The simulator's own renderer (camera view) on route-like geometry: straights, bends, 90-degree
     turns at a junction ahead, stop points; the scooter slightly off-centre and off-heading as when driving."""
-    from edgebc.simharness.planner import LOOKAHEAD_SPACING_M
-    from edgebc.simharness.render import PathRenderer
+    from edgebc.simharness.world.planner import LOOKAHEAD_SPACING_M
+    from edgebc.simharness.world.render import PathRenderer
 
     rng = np.random.default_rng(seed)
     r = PathRenderer()
@@ -63,16 +65,16 @@ def frames_from_renderer(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, str
     return (
         np.stack(images),
         np.asarray(actions, np.int64),
-        "edgebc.simharness.render.PathRenderer (camera view) on route-like geometry (straights, junction turns, stops)",
+        "edgebc.simharness.world.render.PathRenderer (camera view) on route-like geometry (straights, junction "
+        "turns, stops)",
     )
 
 
 def frames_synthetic(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, str]:
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-    from synthpaths import make_arrays
+    from edgebc.testing.synthpaths import make_arrays
 
     images, actions = make_arrays(n, seed=seed)
-    return images, actions, f"tests/synthpaths.py synthetic path images (seed {seed}); not simulator renders"
+    return images, actions, f"edgebc.testing.synthpaths synthetic path images (seed {seed}); not simulator renders"
 
 
 def main(argv=None) -> int:
@@ -84,7 +86,7 @@ def main(argv=None) -> int:
         "--source",
         choices=("renderer", "synthetic"),
         default="renderer",
-        help="without --dataset: the simulator's renderer, or tests/synthpaths.py",
+        help="without --dataset: the simulator's renderer, or edgebc.testing.synthpaths",
     )
     args = ap.parse_args(argv)
     ap_source = args.source

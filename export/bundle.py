@@ -23,6 +23,7 @@ from importlib import metadata
 from pathlib import Path
 
 import numpy as np
+
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import atomic_write_json, staged_dir
 from edgebc.runtime.manifest import FORMAT, FORMAT_VERSION, MANIFEST, artifact_entry, sha256_file

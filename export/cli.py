@@ -89,7 +89,8 @@ def summary(m: dict, out) -> str:
     """A short table for people: what was written and how well it agrees."""
     par = m["parity"]
     lines = [
-        f"wrote {out}: kind {m['kind']}, {m['precision']}, input {m['image_spec']['height']}x{m['image_spec']['width']}",
+        f"wrote {out}: kind {m['kind']}, {m['precision']}, input "
+        f"{m['image_spec']['height']}x{m['image_spec']['width']}",
         "",
         "| artifact | role | bytes |",
         "|---|---|---:|",

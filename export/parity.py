@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
 from edgebc.runtime.dataset import load_dataset
 from edgebc.runtime.errors import DatasetError
 from edgebc.runtime.imagespec import PATH_VALUE, STOP_VALUE, ImageSpec

@@ -152,7 +152,8 @@ def read_labels(path: str | os.PathLike) -> tuple[Path, list[str], np.ndarray, d
             header = reader.fieldnames or []
             missing = [c for c in ("file", *LABEL_COLUMNS) if c not in header]
             if missing:
-                raise DatasetError(f"{csv_path}: missing column(s) {', '.join(missing)} (need file,{','.join(LABEL_COLUMNS)})")
+                need = ",".join(("file", *LABEL_COLUMNS))
+                raise DatasetError(f"{csv_path}: missing column(s) {', '.join(missing)} (need {need})")
             files, actions = [], []
             ctx_cols = [c for c in CONTEXT_COLUMNS if c in header]
             ctx: dict[str, list] = {c: [] for c in ctx_cols}

@@ -117,7 +117,8 @@ class DeviceProfile:
             est = dataclasses.replace(
                 est,
                 relative_speed=est.relative_speed * mode.clock_ghz / base.clock_ghz,
-                source=f"{est.source}; scaled by clock {mode.clock_ghz:g}/{base.clock_ghz:g} GHz for power mode {mode.name}",
+                source=f"{est.source}; scaled by clock {mode.clock_ghz:g}/{base.clock_ghz:g} GHz "
+                f"for power mode {mode.name}",
             )
         return dataclasses.replace(
             self,
@@ -146,7 +147,7 @@ def profile_names() -> list[str]:
 
 
 def load_profile(name_or_path: str | os.PathLike) -> DeviceProfile:
-    """A packaged profile by name (``"jetson-nano"``, optionally ``"jetson-nano:5W"`` for a power mode) or a TOML path."""
+    """A packaged profile by name (``"jetson-nano"``, or ``"jetson-nano:5W"`` for a power mode) or a TOML path."""
     text = str(name_or_path)
     mode = None
     looks_like_path = text.endswith(".toml") or os.sep in text or Path(text).is_file()

@@ -67,7 +67,8 @@ class Policy:
         self._buf = np.zeros((1, 1, *self.spec.shape), dtype=np.float32)  # reused by act(): no per-call allocation
 
     def __repr__(self) -> str:
-        return f"Policy({self.name!r}, kind={self.kind}, precision={self.precision}, input={self.spec.height}x{self.spec.width})"
+        size = f"{self.spec.height}x{self.spec.width}"
+        return f"Policy({self.name!r}, kind={self.kind}, precision={self.precision}, input={size})"
 
     def preprocess(self, image: np.ndarray, *, resize: bool = False) -> np.ndarray:
         """uint8 image -> the backend's float32 1 x 1 x H x W input (the shared buffer)."""

@@ -493,11 +493,13 @@ def _emulation(prof: DeviceProfile, host: dict, threads: int, pin, raw: dict) ->
         not_emulated.append("memory: native libraries differ in size across architectures; RSS is this host's")
     elif prof.name.split(":")[0] != "cpu-2core":
         not_emulated.append(
-            f"CPU speed: this host ({host['cpu']}) is not the device's {prof.hardware.cpu} at {prof.hardware.clock_ghz:g} GHz"
+            f"CPU speed: this host ({host['cpu']}) is not the device's {prof.hardware.cpu} at "
+            f"{prof.hardware.clock_ghz:g} GHz"
         )
     not_emulated.append("thermal throttling, power mode clocks and other processes on the device")
     if prof.speed_estimate is not None:
-        lat = f"latency scaled by the profile's speed estimate {prof.speed_estimate.relative_speed:g} (an estimate, {prof.speed_estimate.confidence})"
+        est = prof.speed_estimate
+        lat = f"latency scaled by the profile's speed estimate {est.relative_speed:g} (an estimate, {est.confidence})"
     else:
         lat = "latency as measured on this host (no scaling)"
     summary = (
@@ -520,12 +522,14 @@ def _warnings(lat: dict, raw: dict, host: dict, emul: dict) -> list[str]:
     w = []
     if lat["cov"] > NOISY_COV:
         w.append(
-            f"noisy run: coefficient of variation {lat['cov']:.2f} > {NOISY_COV} - latency figures are not trustworthy; "
+            f"noisy run: coefficient of variation {lat['cov']:.2f} > {NOISY_COV} - latency figures are not "
+            "trustworthy; "
             "rerun on a quiet machine or with more --min-seconds"
         )
     if raw["seconds"] < SHORT_SECONDS:
         w.append(
-            f"short run: {raw['seconds']:.2f} s of timed frames (< {SHORT_SECONDS:g} s); use --min-seconds >= {SHORT_SECONDS:g}"
+            f"short run: {raw['seconds']:.2f} s of timed frames (< {SHORT_SECONDS:g} s); use --min-seconds >= "
+            f"{SHORT_SECONDS:g}"
         )
     if lat["n"] < 100:
         w.append(f"only {lat['n']} frames: p99 needs >= 100 frames to mean anything, p99.9 >= 1000")
@@ -542,7 +546,8 @@ def _warnings(lat: dict, raw: dict, host: dict, emul: dict) -> list[str]:
         w.append("the input frames were resized to the bundle's image size: the resize is timed as preprocessing")
     if emul["threads_used"] < emul["threads_requested"]:
         w.append(
-            f"the profile asks for {emul['threads_requested']} threads but only {emul['threads_used']} cores are available here"
+            f"the profile asks for {emul['threads_requested']} threads but only {emul['threads_used']} cores are "
+            "available here"
         )
     return w
 
@@ -587,7 +592,8 @@ def summary_table(report: dict) -> str:
     for v in report["verdicts"]:
         out.append(
             f"| {v['budget']} | {v['value']:.3f} {v['unit']} | {v['limit']:g} {v['unit']} | "
-            f"{v['margin']:+.3f} {v['unit']} ({v['margin_pct']:+.0f}%) | {'PASS' if v['pass'] else 'FAIL'} | {v['basis']} |"
+            f"{v['margin']:+.3f} {v['unit']} ({v['margin_pct']:+.0f}%) | {'PASS' if v['pass'] else 'FAIL'} | "
+            f"{v['basis']} |"
         )
     return "\n".join(out)
 
@@ -701,7 +707,7 @@ def _main(argv: Sequence[str] | None) -> int:
     )
     ap.add_argument(
         "--images",
-        help="dataset folder or labels CSV whose path images are the inputs; None = the sample frames packaged with edgebc",
+        help="dataset folder or labels CSV whose path images are the inputs (default: the packaged sample frames)",
     )
     ap.add_argument("--frames", type=_positive(int), default=1000, help="timed frames (at least)")
     ap.add_argument(

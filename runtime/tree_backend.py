@@ -47,7 +47,10 @@ class HybridBackend:
         here = {"system": platform.system().lower(), "machine": platform.machine().lower()}
         built = {k: art.get(k) for k in here}
         if built != here:
-            return f"head library built for {built['system']}/{built['machine']}, this is {here['system']}/{here['machine']}"
+            return (
+                f"head library built for {built['system']}/{built['machine']}, "
+                f"this is {here['system']}/{here['machine']}"
+            )
         try:
             import tl2cgen
 

@@ -6,9 +6,11 @@ The policy is loaded through ``edgebc.runtime.load`` (no torch). Every refusal i
 ``{error, message, status, request_id}`` with a precise status, and the server keeps serving.
 
     curl -s --data-binary @frame.png -H 'Content-Type: image/png' localhost:8000/act
-    curl -s --data-binary @frame.raw -H 'Content-Type: application/octet-stream' -H 'X-Image-Shape: 64x64' localhost:8000/act
+    curl -s --data-binary @frame.raw -H 'Content-Type: application/octet-stream' -H 'X-Image-Shape: 64x64' \\
+        localhost:8000/act
     curl -s -H 'Content-Type: application/json' -d '{"image_b64": "..."}' localhost:8000/act
-    curl -s --data-binary @frame.png -H 'Content-Type: image/png' 'localhost:8000/demonstrations?action=left&session_id=op1'
+    curl -s --data-binary @frame.png -H 'Content-Type: image/png' \\
+        'localhost:8000/demonstrations?action=left&session_id=op1'
 """
 
 from __future__ import annotations
@@ -28,9 +30,6 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Sequence
 
-from edgebc.runtime.actions import ACTIONS, action_id
-from edgebc.runtime.cli import ArgumentParser, run_cli
-from edgebc.runtime.errors import EdgeBCError
 from fastapi import Depends, FastAPI, Header, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse
@@ -38,6 +37,10 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, Field, TypeAdapter, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
+
+from edgebc.runtime.actions import ACTIONS, action_id
+from edgebc.runtime.cli import ArgumentParser, run_cli
+from edgebc.runtime.errors import EdgeBCError
 
 from .decode import BODY_TYPES, JSON_TYPE, RAW_TYPE, ImageDecoder, RequestError, media_type
 from .metrics import Metrics

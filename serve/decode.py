@@ -12,6 +12,7 @@ import re
 import struct
 
 import numpy as np
+
 from edgebc.runtime.errors import EdgeBCError
 from edgebc.runtime.imagespec import as_gray
 

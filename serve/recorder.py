@@ -26,6 +26,7 @@ import uuid
 from pathlib import Path
 
 import numpy as np
+
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import atomic_write_bytes, atomic_write_json
 from edgebc.runtime.dataset import COLUMNS, FORMAT, FORMAT_VERSION, encode_png, format_row

@@ -1,6 +1,12 @@
-"""edgebc.simharness — the PyBullet town, scooter, planner, renderer, expert, data collection and closed-loop judge.
+"""edgebc.simharness — the simulated town, its drivers, data collection and the closed-loop judge.
 
-Entry points: ``env.DrivingEnv`` (the gymnasium world), ``town.generate_town`` / ``layout.TownLayout``
-(maps), ``expert.Expert`` (the rule-based driver), ``collect`` (``edge-collect``), ``evaluate`` (``edge-run``).
+The pipeline inside it, one sub-package per stage (each imports only the ones below it):
+
+- ``world/``   the town and the physics: ``layout`` (the JSON map format), ``town`` (the generator),
+  ``roads`` (lane graph), ``planner``, ``scooter``, ``physics``, ``render`` (path images), ``controls``.
+- ``drivers/`` who picks the action from the true state: ``expert`` (the rule-based demonstrator).
+- ``env.py``   ``DrivingEnv``, the gymnasium world that ties the two together; ``collect.py`` (``edge-collect``).
+- ``judge/``   closed-loop evaluation: ``suite`` (routes), ``scoring``, ``report``, ``evaluate`` (``edge-run``).
+
 Town seeds 0..999 are for data collection, 1000 and up for closed-loop evaluation.
 """

@@ -18,14 +18,15 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from edgebc.runtime.actions import ACTIONS, Action
 from edgebc.runtime.cli import ArgumentParser, progress, run_cli
 from edgebc.runtime.dataset import DatasetWriter
 from edgebc.runtime.imagespec import ImageSpec
 
 from .errors import SimError
-from .layout import TownLayout
-from .town import SCALES, generate_town
+from .world.layout import TownLayout
+from .world.town import SCALES, generate_town
 
 VERSION = 1
 EVAL_TOWN_SEEDS_FROM = 1000
@@ -149,9 +150,23 @@ def parse_town_seeds(text: str) -> list[int]:
     return seeds
 
 
-def collect(out: str, *, frames: int | None = None, routes: int | None = None, town_seeds=(0,), scale: str = "small",
-            layout: TownLayout | None = None, view: str = "camera", size: int = 64, dart_prob: float = 0.0,
-            workers: int = 1, seed: int = 0, obstacles: int = 2, max_repeats: int = 3, show_progress: bool = True) -> dict:
+def collect(
+    out: str,
+    *,
+    frames: int | None = None,
+    routes: int | None = None,
+    town_seeds=(0,),
+    scale: str = "small",
+    layout: TownLayout | None = None,
+    view: str = "camera",
+    size: int = 64,
+    dart_prob: float = 0.0,
+    workers: int = 1,
+    seed: int = 0,
+    obstacles: int = 2,
+    max_repeats: int = 3,
+    show_progress: bool = True,
+) -> dict:
     """Collect a dataset into ``out``; returns its meta (class counts, episodes, timings)."""
     if (frames is None) == (routes is None):
         raise SimError("give exactly one of --frames N or --routes N")
@@ -246,7 +261,8 @@ def collect(out: str, *, frames: int | None = None, routes: int | None = None, t
 
 
 def _expert_params() -> dict:
-    from . import env, expert
+    from . import env
+    from .drivers import expert
 
     return {
         "heading_threshold_deg": expert.HEADING_THRESHOLD_DEG,

@@ -17,19 +17,20 @@ from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
+
 from edgebc.runtime.actions import NUM_ACTIONS
 from edgebc.runtime.imagespec import ImageSpec
 
-from .controls import ControlTarget, controls_for
+from .drivers.expert import HEADING_THRESHOLD_DEG, Expert
 from .errors import SimError
-from .expert import HEADING_THRESHOLD_DEG, Expert
-from .layout import TownLayout
-from .planner import LocalPlanner, Route, RouteStop, plan_route
-from .render import CameraSpec, PathRenderer
-from .roads import RoadNetwork
-from .scooter import ScooterSpec
-from .town import generate_town
-from .world import PHYSICS_HZ, World
+from .world.controls import ControlTarget, controls_for
+from .world.layout import TownLayout
+from .world.physics import PHYSICS_HZ, World
+from .world.planner import LocalPlanner, Route, RouteStop, plan_route
+from .world.render import CameraSpec, PathRenderer
+from .world.roads import RoadNetwork
+from .world.scooter import ScooterSpec
+from .world.town import generate_town
 
 GOAL_TOLERANCE_M = 2.0
 DEVIATION_M = 6.0
@@ -87,18 +88,18 @@ class DrivingEnv(gym.Env):
         self.net = RoadNetwork(town)
         self.world = World(town, physics_hz=physics_hz, scooter=scooter)
         self.renderer = PathRenderer(image_spec, camera)
-        self.expert = Expert(self)
-        self._la_row = self.renderer.lookahead_row()
+        self.expert = Expert()
+        self._lookahead_row = self.renderer.lookahead_row()
         self._steer_thr = self.renderer.steer_threshold_px(deg=HEADING_THRESHOLD_DEG)
         self.substeps = max(1, int(round(physics_hz / control_hz)))
         self.dt = 1.0 / physics_hz
         self.observation_space = gym.spaces.Box(0, 255, image_spec.shape, np.uint8)
         self.action_space = gym.spaces.Discrete(NUM_ACTIONS)
         self._lights = {t.id: t for t in town.traffic_lights}
-        sl = self.net.stop_lines
-        self._sl_xy = np.array([[l.x, l.y] for l in sl]).reshape(-1, 2)
-        self._sl_dir = np.array([[math.cos(l.heading), math.sin(l.heading)] for l in sl]).reshape(-1, 2)
-        self._sl_hw = np.array([l.half_width for l in sl])
+        lines = self.net.stop_lines
+        self._stop_line_xy = np.array([[ln.x, ln.y] for ln in lines]).reshape(-1, 2)
+        self._stop_line_dir = np.array([[math.cos(ln.heading), math.sin(ln.heading)] for ln in lines]).reshape(-1, 2)
+        self._stop_line_half_width = np.array([ln.half_width for ln in lines])
         self.route: Route | None = None
         self.state: DrivingState | None = None
         self.last_timing_ms: dict[str, float] = {}
@@ -127,7 +128,7 @@ class DrivingEnv(gym.Env):
         self._touching: dict[int, str] = {}
         self.progress = 0.0
         self._last_progress = (0.0, 0.0)  # (time, progress) of the last real advance
-        self._served = np.zeros(len(self._sl_xy), bool)
+        self._served = np.zeros(len(self._stop_line_xy), bool)
         self._commit: dict[int, str] = {}  # route-stop index -> "stop"|"go" decided at yellow
         self._front_long = self._stop_line_long(*self.world.scooter.state()[:3])[0]
         # timeout scaled to the route: an average of 1.5 m/s plus a minute, room for every red light
@@ -190,8 +191,10 @@ class DrivingEnv(gym.Env):
         a, b = self.sample_endpoints(rng, min_length)
         return plan_route(self.net, a, b)
 
-    def sample_endpoints(self, rng: np.random.Generator, min_length: float = MIN_ROUTE_M) -> tuple[np.ndarray, np.ndarray]:
-        lanes = [l for l in self.net.lanes if not l.blocked and l.length > 8]
+    def sample_endpoints(
+        self, rng: np.random.Generator, min_length: float = MIN_ROUTE_M
+    ) -> tuple[np.ndarray, np.ndarray]:
+        lanes = [lane for lane in self.net.lanes if not lane.blocked and lane.length > 8]
         for _ in range(200):
             pa, pb = (self._lane_point(lanes[int(rng.integers(len(lanes)))], rng) for _ in range(2))
             if np.hypot(*(pa - pb)) >= min_length:
@@ -248,24 +251,24 @@ class DrivingEnv(gym.Env):
         return None
 
     def _served_for(self, st: RouteStop) -> bool:
-        for j, l in enumerate(self.net.stop_lines):
-            if l.kind == "stop_sign" and l.ref == st.ref:
+        for j, line in enumerate(self.net.stop_lines):
+            if line.kind == "stop_sign" and line.ref == st.ref:
                 return bool(self._served[j])
         return True
 
     def _stop_line_long(self, x: float, y: float, yaw: float) -> tuple[np.ndarray, np.ndarray]:
         f = self.scooter_spec.deck_length / 2
         p = np.array([x + f * math.cos(yaw), y + f * math.sin(yaw)])
-        d = p - self._sl_xy
-        long = np.einsum("ij,ij->i", d, self._sl_dir)
-        lat = d[:, 0] * -self._sl_dir[:, 1] + d[:, 1] * self._sl_dir[:, 0]
+        d = p - self._stop_line_xy
+        long = np.einsum("ij,ij->i", d, self._stop_line_dir)
+        lat = d[:, 0] * -self._stop_line_dir[:, 1] + d[:, 1] * self._stop_line_dir[:, 0]
         return long, lat
 
     def _stop_line_events(self, x, y, yaw, speed) -> list[dict]:
-        if not len(self._sl_xy):
+        if not len(self._stop_line_xy):
             return []
         long, lat = self._stop_line_long(x, y, yaw)
-        in_lane = np.abs(lat) <= self._sl_hw + 0.5
+        in_lane = np.abs(lat) <= self._stop_line_half_width + 0.5
         zone = in_lane & (long >= -STOP_SIGN_ZONE_M) & (long <= 0.0)
         if speed < STOP_SPEED:
             self._served |= zone
@@ -297,7 +300,7 @@ class DrivingEnv(gym.Env):
         """Draw the observation and read the expert's steering cue off the path before the disc covers it."""
         st, r = self.state, self.renderer
         img = r.render_path(st.x, st.y, st.yaw, st.waypoints)
-        st.path_offset_px = r.path_offset(img, self._la_row)
+        st.path_offset_px = r.path_offset(img, self._lookahead_row)
         st.steer_threshold_px = self._steer_thr
         if st.active_stop is not None:
             r.draw_stop(img, st.x, st.y, st.yaw, (st.active_stop.x, st.active_stop.y))

@@ -6,7 +6,7 @@ import pytest
 
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory):
-    from synthpaths import write_dataset
+    from edgebc.testing.synthpaths import write_dataset
 
     return write_dataset(tmp_path_factory.mktemp("bc") / "ds", n=480, episodes=12, seed=3)
 

@@ -2,12 +2,13 @@
 from __future__ import annotations
 
 import torch
+
 from edgebc.bc.augment import AugmentConfig, augment_batch
 from edgebc.runtime.actions import Action
 
 
 def _batch():
-    from synthpaths import make_arrays
+    from edgebc.testing.synthpaths import make_arrays
 
     im, a = make_arrays(64, seed=5)
     return torch.from_numpy(im).float().unsqueeze(1), torch.from_numpy(a)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+
 from edgebc.bc.backbones import WeightsError, backbone_names, build_backbone, load_backbone_weights
 from edgebc.bc.model import PolicyNet
 

@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+
 from edgebc.bc.cli import main
 from edgebc.bc.data import load_training_data
 
@@ -33,7 +34,7 @@ def test_bad_dataset_is_one_line_exit_2(tiny_dataset, tmp_path, capsys, case, ex
     if case != "no_dataset":
         _copy(tiny_dataset, ds)
     if case == "missing_column":
-        _edit_csv(ds, lambda ls: [",".join(c for i, c in enumerate(l.split(",")) if i != 4) for l in ls])
+        _edit_csv(ds, lambda ls: [",".join(c for i, c in enumerate(row.split(",")) if i != 4) for row in ls])
     elif case == "missing_image":
         (ds / "images" / "000007.png").unlink()
     elif case == "unknown_label":
@@ -69,7 +70,7 @@ def test_console_script_has_help_and_no_traceback(tmp_path):
 def test_reference_csv_and_pixel_cache(tiny_dataset, tmp_path):
     ds_dir = _copy(tiny_dataset, tmp_path / "ref")
     # The bare reference format: only file,fwd,left,right,stop.
-    _edit_csv(ds_dir, lambda ls: [",".join(l.split(",")[:5]) for l in ls])
+    _edit_csv(ds_dir, lambda ls: [",".join(row.split(",")[:5]) for row in ls])
     (ds_dir / "meta.json").unlink()
     first = load_training_data(ds_dir / "labels.csv", progress=False)
     assert len(first) == 480 and list((ds_dir).glob(".edgebc-cache-*.npz"))
@@ -83,6 +84,7 @@ def test_reference_csv_and_pixel_cache(tiny_dataset, tmp_path):
 
 def test_weights_flag_is_recorded_and_a_bad_file_is_one_line(tiny_dataset, tmp_path, capsys):
     import torch
+
     from edgebc.bc.backbones import build_backbone
 
     w = tmp_path / "edgecnn.pt"
@@ -104,7 +106,7 @@ def test_weights_flag_is_recorded_and_a_bad_file_is_one_line(tiny_dataset, tmp_p
 
 
 def test_eval_refuses_a_dataset_of_another_image_size(mlp_run, tmp_path, capsys):
-    from synthpaths import write_dataset
+    from edgebc.testing.synthpaths import write_dataset
 
     small = write_dataset(tmp_path / "small", n=16, episodes=4, size=32)
     assert main(["eval", str(mlp_run.out_dir), str(small)]) == 2

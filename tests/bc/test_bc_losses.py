@@ -4,6 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 import torch.nn.functional as F
+
 from edgebc.bc.train import LOSSES, TrainConfig, TrainError
 
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import pytest
+
 from edgebc.bc.metrics import classification_metrics
 
 

@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+
 from edgebc.bc.data import make_split
 from edgebc.runtime.dataset import load_dataset
 from edgebc.runtime.errors import DatasetError
@@ -39,7 +40,7 @@ def test_split_is_saved_with_the_run(mlp_run):
 
 
 def test_too_few_episodes_for_a_route_split(tmp_path):
-    from synthpaths import write_dataset
+    from edgebc.testing.synthpaths import write_dataset
 
     ds = load_dataset(write_dataset(tmp_path / "two", n=40, episodes=2), progress=False)
     with pytest.raises(DatasetError, match="--split random"):

@@ -5,6 +5,7 @@ import csv
 import json
 
 import numpy as np
+
 from edgebc.bc.augment import AugmentConfig
 from edgebc.bc.checkpoint import load_checkpoint
 from edgebc.bc.evaluate import evaluate_checkpoint, predict_proba

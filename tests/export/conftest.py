@@ -12,7 +12,7 @@ import pytest
 @pytest.fixture(scope="session")
 def tiny_runs(tmp_path_factory) -> dict[str, Path]:
     """Two run folders sharing one trained net: ``mlp`` (policy.pt) and ``xgb`` (policy.pt + head.xgb.json)."""
-    from tinymodels import write_tiny_runs
+    from edgebc.testing.tinymodels import write_tiny_runs
 
     return write_tiny_runs(tmp_path_factory.mktemp("runs"))
 
@@ -20,7 +20,7 @@ def tiny_runs(tmp_path_factory) -> dict[str, Path]:
 @pytest.fixture(scope="session")
 def tiny_data(tmp_path_factory) -> dict[str, Path]:
     """A calibration and a held-out dataset in the edge-collect format (other seeds than training)."""
-    from synthpaths import write_dataset
+    from edgebc.testing.synthpaths import write_dataset
 
     root = tmp_path_factory.mktemp("data")
     return {"calib": write_dataset(root / "calib", n=200, seed=1), "held": write_dataset(root / "held", n=240, seed=2)}

@@ -8,11 +8,12 @@ import numpy as np
 import onnx
 import pytest
 import torch
+
 from edgebc.bc.checkpoint import load_checkpoint
 from edgebc.runtime import load
 from edgebc.runtime.dataset import load_dataset
 from edgebc.runtime.manifest import read_manifest, sha256_file
-from synthpaths import make_arrays
+from edgebc.testing.synthpaths import make_arrays
 
 KINDS = {
     "fp32": ("onnx", "fp32"),

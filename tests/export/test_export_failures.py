@@ -8,11 +8,12 @@ import sys
 
 import numpy as np
 import pytest
+
 from edgebc.export import ExportError, export_bundle
 from edgebc.export.cli import main
 from edgebc.runtime import BundleError, InputError, load
 from edgebc.runtime.dataset import DatasetWriter
-from synthpaths import make_arrays
+from edgebc.testing.synthpaths import make_arrays
 
 
 @pytest.fixture(scope="module")

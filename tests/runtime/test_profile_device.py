@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import pytest
+
 from edgebc.runtime.device import load_profile, parse_profile, profile_names
 from edgebc.runtime.errors import ProfileError
 

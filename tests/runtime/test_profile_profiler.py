@@ -7,6 +7,7 @@ import shutil
 
 import numpy as np
 import pytest
+
 from edgebc.runtime.errors import BundleError, ProfileError
 from edgebc.runtime.profiler import PERCENTILES, main, measure, profile_bundle
 
@@ -112,7 +113,7 @@ def test_estimate_is_labelled_and_used_for_other_devices(toy_bundle, tmp_path):
 
 
 def test_dataset_frames_are_the_inputs(toy_bundle, tmp_path):
-    from synthpaths import write_dataset
+    from edgebc.testing.synthpaths import write_dataset
 
     ds = write_dataset(tmp_path / "ds", n=12, episodes=2)
     r = profile_bundle(toy_bundle, "cpu-2core", images=ds, frames=50, min_seconds=0, warmup=0)
@@ -134,7 +135,12 @@ def test_cli_errors_are_one_line_with_exit_2(toy_bundle, tmp_path, capsys):
     m["artifacts"][0] |= {"sha256": sha256_file(bad / "model.onnx"), "bytes": (bad / "model.onnx").stat().st_size}
     (bad / "manifest.json").write_text(json.dumps(m))
     cases.append([str(bad), *FAST])  # fails inside the measuring process: still one line
-    expect = ["bundle not found", "unknown device profile 'no-such-device'", "dataset not found", "onnxruntime cannot load"]
+    expect = [
+        "bundle not found",
+        "unknown device profile 'no-such-device'",
+        "dataset not found",
+        "onnxruntime cannot load",
+    ]
     for argv, msg in zip(cases, expect):
         assert main([*argv, "--out", str(tmp_path / "o")]) == 2
         err = capsys.readouterr().err.strip()

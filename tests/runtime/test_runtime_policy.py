@@ -7,6 +7,7 @@ import shutil
 import cv2
 import numpy as np
 import pytest
+
 from edgebc.runtime import ACTIONS, BundleError, InputError, load
 
 

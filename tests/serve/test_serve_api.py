@@ -1,4 +1,6 @@
-"""edge-serve's HTTP contract through FastAPI's TestClient: /act in every encoding, every refusal, auth, CORS, metrics."""
+"""edge-serve's HTTP contract through FastAPI's TestClient.
+
+/act in every encoding, every refusal, auth, CORS, metrics."""
 
 from __future__ import annotations
 
@@ -7,9 +9,10 @@ import base64
 import cv2
 import numpy as np
 import pytest
+from fastapi.testclient import TestClient
+
 from edgebc.runtime.dataset import load_dataset
 from edgebc.serve.app import create_app
-from fastapi.testclient import TestClient
 
 
 def line_image(x: int, size: int = 64) -> np.ndarray:
@@ -330,8 +333,9 @@ def test_server_never_imports_torch(toy_bundle):
 def test_png_header_size_agrees_with_pillow(shape):
     import io
 
-    from edgebc.serve.decode import image_header_size
     from PIL import Image
+
+    from edgebc.serve.decode import image_header_size
 
     data = png(np.zeros(shape, np.uint8))
     with Image.open(io.BytesIO(data)) as im:

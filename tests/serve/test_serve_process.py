@@ -9,7 +9,8 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-from serveproc import EDGE_SERVE, free_port, start_server, stop_server
+
+from edgebc.testing.serveproc import EDGE_SERVE, free_port, start_server, stop_server
 
 
 def _png(x: int) -> bytes:

@@ -8,13 +8,14 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 import pytest
+from fastapi.testclient import TestClient
+
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.dataset import COLUMNS, load_dataset
 from edgebc.runtime.errors import DatasetError
 from edgebc.serve.app import create_app
 from edgebc.serve.recorder import DemoRecorder
-from fastapi.testclient import TestClient
-from synthpaths import path_image
+from edgebc.testing.synthpaths import path_image
 
 
 def _png(img: np.ndarray) -> bytes:

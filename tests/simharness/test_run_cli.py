@@ -8,8 +8,9 @@ import subprocess
 import sys
 
 import pytest
-from edgebc.simharness.evaluate import main
-from edgebc.simharness.suite import RouteCase, Suite, SuiteError, default_suite
+
+from edgebc.simharness.judge.evaluate import main
+from edgebc.simharness.judge.suite import RouteCase, Suite, SuiteError, default_suite
 
 
 def one_line_error(capsys, argv) -> str:
@@ -84,7 +85,7 @@ def test_default_suite_is_held_out_and_seeded_by_route_not_order():
 
 
 def test_console_script_prints_one_line(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "edgebc.simharness.evaluate", str(tmp_path / "missing")],
+    r = subprocess.run([sys.executable, "-m", "edgebc.simharness.judge.evaluate", str(tmp_path / "missing")],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert r.stderr.strip().count("\n") == 0 and "bundle not found" in r.stderr

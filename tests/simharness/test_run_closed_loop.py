@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from edgebc.runtime.actions import ACTIONS, action_id
 from edgebc.runtime.atomic import atomic_write_json
 from edgebc.runtime.imagespec import ImageSpec
@@ -15,8 +16,8 @@ from edgebc.runtime.manifest import FORMAT, FORMAT_VERSION, artifact_entry
 
 pytest.importorskip("edgebc.simharness.env")
 
-from edgebc.simharness.evaluate import RunConfig, evaluate, main  # noqa: E402
-from edgebc.simharness.suite import RouteCase, Suite  # noqa: E402
+from edgebc.simharness.judge.evaluate import RunConfig, evaluate, main  # noqa: E402
+from edgebc.simharness.judge.suite import RouteCase, Suite  # noqa: E402
 
 TOWN_SEED = 1000  # a held-out evaluation town, "small" scale (about 200 m x 200 m)
 

@@ -2,7 +2,15 @@
 from __future__ import annotations
 
 import pytest
-from edgebc.simharness.scoring import PENALTY, Trace, aggregate, dedup_collisions, infraction_penalty, score_episode
+
+from edgebc.simharness.judge.scoring import (
+    PENALTY,
+    Trace,
+    aggregate,
+    dedup_collisions,
+    infraction_penalty,
+    score_episode,
+)
 
 
 def coll(t, x, y=0.0, what="building"):

@@ -5,13 +5,14 @@ import json
 
 import numpy as np
 import pytest
+
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.dataset import COLUMNS, load_dataset
 from edgebc.runtime.imagespec import ImageSpec
 from edgebc.simharness.collect import main
-from edgebc.simharness.expert import label_from_image
-from edgebc.simharness.render import PathRenderer
-from edgebc.simharness.town import generate_town
+from edgebc.simharness.drivers.expert import label_from_image
+from edgebc.simharness.world.render import PathRenderer
+from edgebc.simharness.world.town import generate_town
 
 
 def test_collect_writes_a_dataset_that_round_trips(tmp_path, capsys):

@@ -3,10 +3,11 @@ from __future__ import annotations
 
 import gymnasium as gym
 import pytest
+
 from edgebc.runtime.actions import Action
 from edgebc.simharness.env import DrivingEnv
 from edgebc.simharness.errors import SimError
-from edgebc.simharness.town import generate_town, t_junction
+from edgebc.simharness.world.town import generate_town, t_junction
 
 ROUTE = ((-50.0, -1.75), (40.0, -1.75))
 
@@ -118,7 +119,7 @@ def test_action_latency_holds_the_previous_action():
 
 
 def test_obstacle_on_the_route_makes_the_expert_stop():
-    from edgebc.simharness.layout import Obstacle
+    from edgebc.simharness.world.layout import Obstacle
 
     with DrivingEnv(t_junction(obstacles=(Obstacle(0, -20.0, -1.75),))) as env:
         infos = _run(env, max_steps=150, options={"route": ((-50.0, -1.75), (-10.0, -1.75))})

@@ -1,13 +1,14 @@
-"""The path image: path pixels where the geometry puts them, the stop disc when (and only when) the scooter must stop."""
+"""The path image: path pixels where the geometry puts them, the stop disc exactly when the scooter must stop."""
 
 from __future__ import annotations
 
 import numpy as np
+
 from edgebc.runtime.actions import Action
 from edgebc.runtime.imagespec import PATH_VALUE, STOP_VALUE, ImageSpec
 from edgebc.simharness.env import DrivingEnv
-from edgebc.simharness.render import PathRenderer
-from edgebc.simharness.town import t_junction
+from edgebc.simharness.world.render import PathRenderer
+from edgebc.simharness.world.town import t_junction
 
 STRAIGHT = np.stack([np.arange(0, 16, 1.5), np.zeros(11)], axis=1)
 

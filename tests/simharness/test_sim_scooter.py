@@ -5,11 +5,12 @@ import math
 
 import numpy as np
 import pytest
+
 from edgebc.runtime.actions import Action
-from edgebc.simharness.controls import controls_for
 from edgebc.simharness.env import DrivingEnv
-from edgebc.simharness.scooter import ScooterSpec, write_urdf
-from edgebc.simharness.town import t_junction
+from edgebc.simharness.world.controls import controls_for
+from edgebc.simharness.world.scooter import ScooterSpec, write_urdf
+from edgebc.simharness.world.town import t_junction
 
 SPEC = ScooterSpec()
 

@@ -5,11 +5,12 @@ import json
 
 import numpy as np
 import pytest
+
 from edgebc.simharness.errors import SimError
-from edgebc.simharness.layout import TownLayout
-from edgebc.simharness.planner import plan_route
-from edgebc.simharness.roads import RoadNetwork
-from edgebc.simharness.town import generate_town
+from edgebc.simharness.world.layout import TownLayout
+from edgebc.simharness.world.planner import plan_route
+from edgebc.simharness.world.roads import RoadNetwork
+from edgebc.simharness.world.town import generate_town
 
 
 @pytest.mark.parametrize("scale,seeds", [("small", range(6)), ("town01", range(2))])

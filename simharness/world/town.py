@@ -12,7 +12,7 @@ import math
 import networkx as nx
 import numpy as np
 
-from .errors import SimError
+from ..errors import SimError
 from .layout import Building, Node, Obstacle, Road, StopSign, TownLayout, TrafficLight
 
 #: name -> (size x, size y in m, grid columns, grid rows, target number of junctions)
@@ -77,7 +77,7 @@ def generate_town(seed: int = 0, scale: str = "small", *, obstacles: int = 2, li
         buildings,
         SIDEWALK,
         params={
-            "generator": "edgebc.simharness.town",
+            "generator": "edgebc.simharness.world.town",
             "seed": int(seed),
             "scale": scale,
             "size_m": [sx, sy],
@@ -257,5 +257,5 @@ def t_junction(
         tuple(obstacles),
         buildings,
         SIDEWALK,
-        params={"generator": "edgebc.simharness.town.t_junction", "seed": 0, "control": control},
+        params={"generator": "edgebc.simharness.world.town.t_junction", "seed": 0, "control": control},
     )

@@ -158,14 +158,14 @@ def default_suite(
 
 def make_env(case: RouteCase, **env_kwargs):
     """A DrivingEnv for the case's town (generated from its seed, or loaded from its layout file)."""
-    from .env import DrivingEnv
+    from ..env import DrivingEnv
 
     if case.town_file:
         if not Path(case.town_file).is_file():
             raise SuiteError(f"town layout not found: {case.town_file}")
         return DrivingEnv(case.town_file, town_seed=case.town_seed, **env_kwargs)
     if case.town_scale:
-        from .town import generate_town
+        from ..world.town import generate_town
 
         return DrivingEnv(generate_town(case.town_seed, scale=case.town_scale), town_seed=case.town_seed, **env_kwargs)
     return DrivingEnv(None, town_seed=case.town_seed, **env_kwargs)

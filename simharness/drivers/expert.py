@@ -12,18 +12,27 @@ a function of the image alone, without hysteresis or sub-pixel ties.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import Protocol, Sequence
 
 from edgebc.runtime.actions import Action
 
-if TYPE_CHECKING:
-    from .env import DrivingEnv, DrivingState
+
+class DrivingState(Protocol):
+    """What the expert reads of the true state (``edgebc.simharness.env.DrivingState`` has it)."""
+
+    x: float
+    y: float
+    yaw: float
+    waypoints: Sequence[tuple[float, float]]
+    active_stop: object | None
+    path_offset_px: float | None
+    steer_threshold_px: float
 
 HEADING_THRESHOLD_DEG = 4.0
 LOOKAHEAD_INDEX = 3  # waypoint 3 of the local planner: 4.5 m ahead at 1.5 m spacing
 
 
-def heading_error(state: "DrivingState") -> float:
+def heading_error(state: DrivingState) -> float:
     """Bearing (rad, + = left) of the look-ahead waypoint in the scooter's frame."""
     wx, wy = state.waypoints[min(LOOKAHEAD_INDEX, len(state.waypoints) - 1)]
     dx, dy = wx - state.x, wy - state.y
@@ -32,16 +41,12 @@ def heading_error(state: "DrivingState") -> float:
 
 
 class Expert:
-    """``Expert(env).act()`` -> action id for the env's current state (or ``act(state)`` for a given one)."""
+    """``Expert().act(state)`` -> the action id for a true driving state."""
 
-    def __init__(self, env: "DrivingEnv | None" = None, threshold_deg: float = HEADING_THRESHOLD_DEG):
-        self.env = env
+    def __init__(self, threshold_deg: float = HEADING_THRESHOLD_DEG):
         self.threshold = math.radians(threshold_deg)
 
-    def act(self, state: "DrivingState | None" = None) -> int:
-        if state is None:
-            assert self.env is not None, "Expert.act() without a state needs an env"
-            state = self.env.state
+    def act(self, state: DrivingState) -> int:
         if state.active_stop is not None:
             return int(Action.STOP)
         if state.path_offset_px is not None:

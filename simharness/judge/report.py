@@ -123,8 +123,9 @@ def plot_episode(
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from edgebc.runtime.atomic import atomic_write_bytes
     from matplotlib.patches import Polygon
+
+    from edgebc.runtime.atomic import atomic_write_bytes
 
     g = (
         _town_geometry(town)

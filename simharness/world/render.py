@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
 from edgebc.runtime.imagespec import PATH_VALUE, STOP_VALUE, ImageSpec
 
 _SHIFT = 4  # cv2 fixed-point bits: sub-pixel accurate lines

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
 from edgebc.runtime.actions import Action
 from edgebc.runtime.dataset import DatasetWriter
 

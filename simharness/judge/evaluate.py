@@ -9,8 +9,9 @@ Latency default: the bundle's *median* measured ``Policy.act`` latency, measured
 then applied as a fixed delay to every frame, so one run is deterministic whatever the worker count.
 It is recorded in results.json (``config.latency_ms``): pass it back with ``--latency-ms`` to replay a
 run exactly. (The env applies a delayed action at the next physics substep, 1/120 s, so every latency
-within one substep has the same effect: a sub-millisecond model's runs repeat exactly anyway.) ``--measured-latency`` applies each frame's own measured latency instead (realistic, but
-not reproducible run to run).
+within one substep has the same effect: a sub-millisecond model's runs repeat exactly anyway.)
+``--measured-latency`` applies each frame's own measured latency instead (realistic, but not
+reproducible run to run).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import atomic_write_json, atomic_write_text, staged_dir
 from edgebc.runtime.cli import ArgumentParser, progress, run_cli
@@ -328,7 +330,7 @@ def evaluate(suite: Suite, cfg: RunConfig, out: str | os.PathLike, workers: int 
 
 
 def build_parser() -> ArgumentParser:
-    from .town import SCALES
+    from ..world.town import SCALES
 
     p = ArgumentParser(
         prog="edge-run",
@@ -472,7 +474,8 @@ def _main(argv: Sequence[str] | None) -> int:
     print(report.summary_terminal(results))
     tm = results["timing"]
     print(
-        f"harness: {tm['steps_per_s_per_worker']} control steps/s per worker ({tm['realtime_factor_per_worker']}x real time), "
+        f"harness: {tm['steps_per_s_per_worker']} control steps/s per worker ({tm['realtime_factor_per_worker']}x "
+        "real time), "
         f"{tm['workers']} worker(s), {tm['wall_s']:.1f} s"
     )
     print(

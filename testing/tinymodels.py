@@ -13,8 +13,9 @@ import numpy as np
 def train_tiny(seed: int = 0, n: int = 512, epochs: int = 10):
     """(net in eval mode, images, actions): an edgecnn PolicyNet trained on ``n`` synthetic frames."""
     import torch
+
     from edgebc.bc.model import PolicyNet
-    from synthpaths import make_arrays
+    from edgebc.testing.synthpaths import make_arrays
 
     torch.manual_seed(seed)
     images, actions = make_arrays(n, seed)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from edgebc.runtime.atomic import atomic_write_json
 
-from .errors import SimError
+from ..errors import SimError
 
 FORMAT = "edgebc.town"
 FORMAT_VERSION = 1
@@ -167,7 +167,7 @@ class TownLayout:
             raise SimError(f"{source}: {e}") from None
         except (KeyError, TypeError, ValueError) as e:
             raise SimError(
-                f"{source}: malformed layout ({type(e).__name__}: {e}); see edgebc.simharness.layout"
+                f"{source}: malformed layout ({type(e).__name__}: {e}); see edgebc.simharness.world.layout"
             ) from None
 
     def save(self, path: str | os.PathLike) -> Path:

@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import atomic_write_json
 from edgebc.runtime.imagespec import ImageSpec

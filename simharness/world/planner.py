@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import networkx as nx
 import numpy as np
 
-from .errors import SimError
+from ..errors import SimError
 from .roads import RoadNetwork
 
 WAYPOINT_SPACING_M = 1.0  # route resolution (issue: 1-2 m)
@@ -94,7 +94,8 @@ def plan_route(net: RoadNetwork, start_xy, goal_xy, start_heading: float | None 
             break
     if not path:
         raise SimError(
-            f"no route from {tuple(np.round(start_xy, 1))} to {tuple(np.round(goal_xy, 1))}: the lanes are not connected"
+            f"no route from {tuple(np.round(start_xy, 1))} to {tuple(np.round(goal_xy, 1))}: the lanes are not "
+            "connected"
         )
     pieces, limits = [], []
     for k, sid in enumerate(path):
@@ -108,7 +109,7 @@ def plan_route(net: RoadNetwork, start_xy, goal_xy, start_heading: float | None 
         pieces.append(pts)
         limits.append(np.full(len(pts), seg.speed_limit))
     dense = np.concatenate([p for p in pieces if len(p)])
-    dense_lim = np.concatenate([l for l in limits if len(l)])
+    dense_lim = np.concatenate([lim for lim in limits if len(lim)])
     keep = np.concatenate([[True], np.hypot(*np.diff(dense, axis=0).T) > 1e-6])
     dense, dense_lim = dense[keep], dense_lim[keep]
     cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(dense, axis=0).T))])

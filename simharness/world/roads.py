@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import networkx as nx
 import numpy as np
 
-from .errors import SimError
+from ..errors import SimError
 from .layout import TownLayout
 
 
@@ -76,7 +76,9 @@ def _trim(points: np.ndarray, a: float, b: float) -> np.ndarray:
 
 
 def _bezier(p0: np.ndarray, h0: np.ndarray, p1: np.ndarray, h1: np.ndarray, n: int = 12) -> np.ndarray:
-    """A quadratic Bezier from p0 (leaving along h0) to p1 (arriving along h1); control at the tangents' meeting point."""
+    """A quadratic Bezier from p0 (leaving along h0) to p1 (arriving along h1).
+
+    The control point is where the two tangents meet."""
     det = h0[0] * (-h1[1]) - h0[1] * (-h1[0])
     if abs(det) < 1e-6:  # straight on (or a U-turn): a line, or a loop through a point ahead
         if float(np.dot(h0, h1)) > 0:

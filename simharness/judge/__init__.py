@@ -1,0 +1,1 @@
+"""The closed-loop judge: route suites, episode scoring, reports, and `edge-run`."""
