@@ -67,8 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         median = median_latency_ms(policy)
 
         def policy_run(latency_ms: float, source: str) -> RunConfig:
-            return RunConfig(bundle=str(bundle), latency_ms=latency_ms, latency_source=source, plots=False,
-                             image_spec=policy.spec.to_dict())
+            return RunConfig(bundle=str(bundle), latency_ms=latency_ms, latency_source=source, plots=False)
 
         runs = {
             "expert": RunConfig(expert=True, plots=False, latency_source="none"),

@@ -1,7 +1,7 @@
 """Single-frame latency of ``Policy.act`` for edgecnn fp32, int8 and hybrid bundles at 1 and 2 threads,
 the Python overhead around the model, and the tree head alone.
 
-Targets (issue 4): int8 edgecnn p99 <= 1 ms at one thread; tree head <= 50 us per prediction.
+Targets: int8 edgecnn p99 <= 1 ms at one thread; tree head <= 50 us per prediction.
 Without ``--ckpt`` a small edgecnn is trained inline on synthetic path images (edgebc.testing.synthpaths)
 and an XGBoost head fitted on its embeddings; ``--ckpt RUN`` uses a real run folder instead
 (with head.xgb.json beside it for the hybrid).

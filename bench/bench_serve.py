@@ -2,7 +2,7 @@
 
 A real `edge-serve` uvicorn process on a free 127.0.0.1 port (loopback only), PNG bodies of
 synthetic path images, an asyncio httpx load generator bounded in request count and in time.
-Target (issue 7): >= 500 req/s and p99 <= 10 ms at concurrency 8 on 2 cores, zero errors.
+Target: >= 500 req/s and p99 <= 10 ms at concurrency 8 on 2 cores, zero errors.
 
     python -m bench.bench_serve [--quick] [--bundle DIR] [--concurrency 1 8 32]
 """

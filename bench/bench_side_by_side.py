@@ -6,7 +6,7 @@ on the packaged sample path images. Weights are UNTRAINED (seeded init; the XGBo
 untrained embeddings): this times and weighs the models, it says nothing about how well they drive.
 The paper's ResNet50+MLP figures are quoted, labelled as the paper's, never mixed with ours.
 
-Targets (issue 5): edgecnn int8 >= 100x faster than ResNet50+MLP at p50, <= 100 MB peak RSS for the
+Targets: edgecnn int8 >= 100x faster than ResNet50+MLP at p50, <= 100 MB peak RSS for the
 whole policy process, <= 1 MB on disk.
 
     python -m bench.bench_side_by_side [--quick] [--threads 2] [--keep DIR]

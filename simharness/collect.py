@@ -22,14 +22,13 @@ import numpy as np
 from edgebc.runtime.actions import ACTIONS, Action
 from edgebc.runtime.cli import ArgumentParser, progress, run_cli
 from edgebc.runtime.dataset import DatasetWriter
-from edgebc.runtime.imagespec import ImageSpec
+from edgebc.runtime.imagespec import VIEWS, ImageSpec
 
 from .errors import SimError
 from .world.layout import TownLayout
-from .world.town import SCALES, generate_town
+from .world.town import HELD_OUT_TOWN_SEEDS_FROM, SCALES, generate_town
 
 VERSION = 1
-EVAL_TOWN_SEEDS_FROM = 1000
 
 
 @dataclass
@@ -297,7 +296,7 @@ def _main(argv=None) -> int:
     )
     ap.add_argument("--layout", default=none, help="town layout JSON to drive in instead of a generated town")
     ap.add_argument("--obstacles", type=int, default=2, help="parked obstacles per generated town")
-    ap.add_argument("--view", default="camera", choices=["camera", "bev"], help="path image view")
+    ap.add_argument("--view", default="camera", choices=VIEWS, help="path image view")
     ap.add_argument("--size", type=int, default=64, help="image width and height in pixels")
     ap.add_argument("--dart-prob", type=float, default=0.0, help="probability that a step's steering is perturbed")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (one per core)")
@@ -307,9 +306,10 @@ def _main(argv=None) -> int:
     args.frames, args.routes, args.layout = (getattr(args, k, None) for k in ("frames", "routes", "layout"))
     seeds = parse_town_seeds(args.town_seed)
     layout = TownLayout.load(args.layout) if args.layout else None
-    if layout is None and max(seeds) >= EVAL_TOWN_SEEDS_FROM:
+    if layout is None and max(seeds) >= HELD_OUT_TOWN_SEEDS_FROM:
         print(
-            f"edge-collect: warning: town seeds >= {EVAL_TOWN_SEEDS_FROM} are reserved for evaluation", file=sys.stderr
+            f"edge-collect: warning: town seeds >= {HELD_OUT_TOWN_SEEDS_FROM} are reserved for evaluation",
+            file=sys.stderr,
         )
     frames = args.frames if args.frames is not None or args.routes is not None else 2000
     meta = collect(

@@ -2,7 +2,7 @@
 
 One control step (10 Hz by default) runs ``PHYSICS_HZ / control_hz`` PyBullet substeps. An action
 takes effect ``action_latency_s`` after it is given (until then the previous one is held; longer
-latencies queue), so a slow policy pays for its slowness in closed loop. Infractions follow issue 6:
+latencies queue), so a slow policy pays for its slowness in closed loop. Infractions:
 red light = crossing a stop line while its light is red; stop sign = crossing its stop line without
 having been below 0.1 m/s within 4 m before it. Collisions come from PyBullet contact points,
 off-road from the road geometry. The same town, route and actions give identical infos.

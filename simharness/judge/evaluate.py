@@ -31,7 +31,16 @@ from edgebc.runtime.errors import EdgeBCError
 
 from . import report
 from .scoring import EpisodeResult, Trace, aggregate, score_episode
-from .suite import HELD_OUT_TOWN_SEED, ROUTES_PER_TOWN, RouteCase, Suite, SuiteError, default_suite, make_env, resolve
+from .suite import (
+    HELD_OUT_TOWN_SEEDS_FROM,
+    ROUTES_PER_TOWN,
+    RouteCase,
+    Suite,
+    SuiteError,
+    default_suite,
+    make_env,
+    resolve,
+)
 
 #: Frames timed at startup to set the default (median) in-loop latency.
 LATENCY_PROBE_FRAMES = 30
@@ -56,6 +65,7 @@ class RunConfig:
     plots: bool = True
     video: bool = False
     suite: str = ""
+    # The expert's view only: a bundle is always driven on the image spec in its own manifest.
     image_spec: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -102,12 +112,23 @@ def median_latency_ms(policy, frames: int = LATENCY_PROBE_FRAMES) -> float:
 # ---- one episode ------------------------------------------------------------------------------
 
 
-def env_kwargs(cfg: RunConfig) -> dict:
+def image_spec_for(cfg: RunConfig):
+    """The path images the env must render: a bundle's own spec (from its manifest), so a policy is never
+    fed a view it was not trained on; for the expert ``cfg.image_spec``, or the env's default (None)."""
     from edgebc.runtime.imagespec import ImageSpec
 
+    if cfg.bundle and not cfg.expert:
+        from edgebc.runtime.manifest import read_manifest
+
+        return ImageSpec.from_dict(read_manifest(cfg.bundle, verify=False)["image_spec"])
+    return ImageSpec.from_dict(cfg.image_spec) if cfg.image_spec else None
+
+
+def env_kwargs(cfg: RunConfig) -> dict:
     kw = {"control_hz": cfg.control_hz, "action_latency_s": cfg.latency_ms / 1000.0, "max_time_s": cfg.max_time_s}
-    if cfg.image_spec:
-        kw["image_spec"] = ImageSpec.from_dict(cfg.image_spec)
+    spec = image_spec_for(cfg)
+    if spec is not None:
+        kw["image_spec"] = spec
     return kw
 
 
@@ -295,7 +316,7 @@ def run_suite(
     return {
         "format": "edgebc.closed_loop_results",
         "format_version": 1,
-        "config": cfg.to_dict() | {"workers": workers},
+        "config": cfg.to_dict() | {"workers": workers, "image_spec": _spec_dict(cfg)},
         "suite": suite.to_dict(),
         "aggregate": aggregate(results),
         "episodes": episodes,
@@ -315,6 +336,11 @@ def run_suite(
             "note": "wall-clock measurements; they vary run to run and are not part of the score",
         },
     }
+
+
+def _spec_dict(cfg: RunConfig) -> dict:
+    spec = image_spec_for(cfg)
+    return spec.to_dict() if spec is not None else {}
 
 
 def evaluate(suite: Suite, cfg: RunConfig, out: str | os.PathLike, workers: int = 1) -> dict:
@@ -352,7 +378,7 @@ def build_parser() -> ArgumentParser:
     g.add_argument(
         "--town-seed",
         type=int,
-        default=HELD_OUT_TOWN_SEED,
+        default=HELD_OUT_TOWN_SEEDS_FROM,
         help="first town seed of the default suite (edge-collect uses 0..999)",
     )
     g.add_argument("--routes", type=int, default=10, help="episodes in the default suite")
@@ -465,7 +491,6 @@ def _main(argv: Sequence[str] | None) -> int:
         plots=not a.no_plots,
         video=a.video,
         suite=a.suite or suite.name,
-        image_spec=policy.spec.to_dict() if policy else {},
     )
     out = Path(a.out or f"runs/edge-run-{name}")
     results = evaluate(suite, cfg, out, workers=a.workers)

@@ -21,10 +21,10 @@ from pathlib import Path
 from edgebc.runtime.atomic import atomic_write_json
 from edgebc.runtime.errors import EdgeBCError
 
+from ..world.town import HELD_OUT_TOWN_SEEDS_FROM
+
 FORMAT = "edgebc.suite"
 FORMAT_VERSION = 1
-#: First town seed of the default evaluation suite (edge-collect's defaults stay below it).
-HELD_OUT_TOWN_SEED = 1000
 ROUTES_PER_TOWN = 10
 
 
@@ -37,7 +37,7 @@ class RouteCase:
     """One episode of a suite: a town, a route in it, and the seed the episode resets with."""
 
     id: str
-    town_seed: int = HELD_OUT_TOWN_SEED
+    town_seed: int = HELD_OUT_TOWN_SEEDS_FROM
     route_index: int = 0
     seed: int = 0
     town_file: str | None = None          # a layout JSON instead of a generated town
@@ -127,7 +127,7 @@ def episode_seed(town_seed: int, route_index: int) -> int:
 
 def default_suite(
     routes: int = 50,
-    town_seed: int = HELD_OUT_TOWN_SEED,
+    town_seed: int = HELD_OUT_TOWN_SEEDS_FROM,
     routes_per_town: int = ROUTES_PER_TOWN,
     town_file: str | None = None,
     town_scale: str | None = None,

@@ -14,7 +14,7 @@ import numpy as np
 from ..errors import SimError
 from .roads import RoadNetwork
 
-WAYPOINT_SPACING_M = 1.0  # route resolution (issue: 1-2 m)
+WAYPOINT_SPACING_M = 1.0  # route resolution: 1-2 m keeps turns smooth at 1.5 m look-ahead spacing
 LOOKAHEAD_SPACING_M = 1.5  # spacing of the local planner's waypoints in the path image
 OBSTACLE_CLEARANCE_M = 1.5  # stop this far before an obstacle's near face
 

@@ -34,7 +34,7 @@ class ScooterSpec:
     mass: float = 90.0  # scooter + rider, lumped low for static stability
     top_speed: float = 20 / 3.6  # m/s
     max_accel: float = 2.0  # m/s^2
-    brake_decel: float = 6.0  # m/s^2, commanded hard brake (issue floor: >= 3.5); see env.STOP_WINDOW_M
+    brake_decel: float = 6.0  # m/s^2, commanded hard brake (never below 3.5); see env.STOP_WINDOW_M
     coast_decel: float = 2.0  # m/s^2, speed reduction when a turn asks to slow down
     max_steer: float = math.radians(30)
     steer_rate: float = math.radians(120)  # rad/s

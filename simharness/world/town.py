@@ -21,6 +21,8 @@ SCALES = {
     "town01": (450.0, 385.0, 5, 4, 12),
 }
 ROAD_WIDTH = 7.0
+#: Town seeds from here up are held out for evaluation (edge-run's default suite); edge-collect stays below.
+HELD_OUT_TOWN_SEEDS_FROM = 1000
 SIDEWALK = 2.0
 
 

@@ -57,7 +57,7 @@ def turning_routes(n: int = 2) -> Suite:
     return Suite("test-turns", cases)
 
 
-def constant_bundle(out: Path, action: str, h: int = 64, w: int = 64) -> Path:
+def constant_bundle(out: Path, action: str, h: int = 64, w: int = 64, view: str = "camera") -> Path:
     """A real ONNX bundle whose graph ignores the image and always prefers ``action`` (zero weights, fixed bias)."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
@@ -87,7 +87,7 @@ def constant_bundle(out: Path, action: str, h: int = 64, w: int = 64) -> Path:
             "kind": "onnx",
             "precision": "fp32",
             "classes": list(ACTIONS),
-            "image_spec": ImageSpec(h, w).to_dict(),
+            "image_spec": ImageSpec(h, w, view=view).to_dict(),
             "input": {"name": "image", "shape": [None, 1, h, w], "dtype": "float32", "layout": "NCHW"},
             "output": {"name": "probs", "shape": [None, len(ACTIONS)]},
             "preprocessing": {"inside_graph": True, "steps": []},
@@ -120,6 +120,23 @@ def test_expert_passes_the_tiny_suite(tmp_path, suite):
     assert json.loads((out / "results.json").read_text())["aggregate"] == agg
     assert "success rate" in (out / "summary.md").read_text()
     assert sorted(p.name for p in (out / "maps").glob("*.png")) == sorted(f"{c.id}.png" for c in suite.cases)
+
+
+def test_a_bundle_is_driven_on_its_own_image_spec(tmp_path, suite):
+    """A bev-trained bundle run through the API with no image spec given still sees bev images."""
+    from edgebc.simharness.judge.evaluate import env_kwargs
+    from edgebc.simharness.judge.suite import make_env
+
+    b = constant_bundle(tmp_path / "bev", "stop", view="bev")
+    cfg = RunConfig(bundle=str(b), plots=False)
+    env = make_env(suite.cases[0], **env_kwargs(cfg))
+    try:
+        assert env.image_spec.view == "bev"
+    finally:
+        env.close()
+    res = evaluate(Suite("one", suite.cases[:1]), cfg, tmp_path / "out-bev")
+    assert res["config"]["image_spec"]["view"] == "bev"
+    assert RunConfig(expert=True).image_spec == {}  # the expert alone may use the env's default view
 
 
 def test_always_stop_is_blocked_without_progress(tmp_path, suite):

@@ -62,7 +62,7 @@ def test_braking_distance_from_20_kmh_is_within_physics_bounds(straight_env):
     stopped = next(i for i in infos[60:] if abs(i["speed"]) < 0.02)
     dist = math.hypot(stopped["x"] - before["x"], stopped["y"] - before["y"])
     v = before["speed"]
-    assert dist <= v * v / (2 * 3.5)  # the floor: at least 3.5 m/s^2
+    assert dist <= v * v / (2 * 3.5)  # the floor: at least 3.5 m/s^2
     assert dist >= v * v / (2 * 1.5 * 9.81)  # no tyre brakes harder than its grip
     assert abs(stopped["yaw"]) < 0.05  # a straight stop, no spin-out
 
