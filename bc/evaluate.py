@@ -11,14 +11,13 @@ from edgebc.runtime.errors import DatasetError
 
 from .checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from .data import load_training_data
+from .inference import batched, xgb_predict
 from .metrics import classification_metrics
 
 
 def predict_proba(ckpt: Checkpoint, images: np.ndarray, *, batch_size: int = 512) -> np.ndarray:
     """N x 4 action probabilities for uint8 N x H x W frames, through the checkpoint's own head
     (the MLP, or for ``head == 'xgboost'`` the backbone embeddings and head.xgb.json)."""
-    from .train import batched, xgb_predict
-
     if images.shape[1:] != ckpt.image_spec.shape:
         raise DatasetError(f"images are {images.shape[1]}x{images.shape[2]}, the checkpoint {ckpt.path} expects "
                            f"{ckpt.image_spec.height}x{ckpt.image_spec.width}")

@@ -30,6 +30,7 @@ from .augment import AugmentConfig, augment_batch
 from .backbones import load_backbone_weights
 from .checkpoint import XGB_HEAD, load_checkpoint, save_checkpoint
 from .data import SPLITS, load_training_data, make_split
+from .inference import batched, count_params, xgb_predict
 from .metrics import classification_metrics, markdown_table, plot_confusion, plot_curve
 from .model import PolicyNet
 
@@ -148,10 +149,6 @@ class _Log:
             print(f"edge-train: {msg}", file=sys.stderr, flush=True)
 
 
-def count_params(model: torch.nn.Module) -> int:
-    return sum(p.numel() for p in model.parameters())
-
-
 def model_mflops(model: PolicyNet, spec: ImageSpec) -> float:
     """Floating-point operations of one frame's forward pass (multiply-add = 2), in millions."""
     from torch.utils.flop_counter import FlopCounterMode
@@ -162,16 +159,6 @@ def model_mflops(model: PolicyNet, spec: ImageSpec) -> float:
         model(torch.zeros(1, 1, spec.height, spec.width))
     model.train(was)
     return round(fc.get_total_flops() / 1e6, 3)
-
-
-@torch.inference_mode()
-def batched(fn, images: torch.Tensor, idx: np.ndarray, batch_size: int) -> torch.Tensor:
-    """Apply ``fn`` to uint8 frames ``images[idx]`` in batches of float N x 1 x H x W raw pixels."""
-    outs = []
-    for s in range(0, len(idx), batch_size):
-        xb = images[torch.as_tensor(idx[s : s + batch_size])].float().unsqueeze(1)
-        outs.append(fn(xb))
-    return torch.cat(outs) if outs else torch.empty(0)
 
 
 def _image_spec(ds) -> ImageSpec:
@@ -310,12 +297,6 @@ def _fit_xgb(emb: dict[str, np.ndarray], y: dict[str, np.ndarray], cfg: TrainCon
     booster = booster[: best + 1]  # keep only the trees up to the best round: smaller and faster to compile
     log(f"xgboost head: {best + 1} rounds of depth <= {x.max_depth} on {emb['train'].shape[1]}-d embeddings")
     return booster
-
-
-def xgb_predict(booster, emb: np.ndarray) -> np.ndarray:
-    import xgboost as xgb
-
-    return booster.predict(xgb.DMatrix(emb)).reshape(len(emb), NUM_ACTIONS)
 
 
 def train(

@@ -46,16 +46,6 @@ def tool_versions() -> dict:
     return out
 
 
-def _torch_outputs(module, images: np.ndarray, batch: int = 64) -> np.ndarray:
-    import torch
-
-    outs = []
-    with torch.no_grad():
-        for i in range(0, len(images), batch):
-            outs.append(module(torch.from_numpy(images[i:i + batch, None].astype(np.float32))).numpy())
-    return np.concatenate(outs)
-
-
 def _frames_for(ck, spec, *, calib, calib_size, parity, parity_size, int8) -> tuple:
     calib_set = par.dataset_frames(calib, spec, calib_size, "calibration") if calib is not None else None
     if int8 and calib_set is None:
@@ -102,6 +92,7 @@ def export_bundle(
     ``min_agreement`` of the held-out frames. ``on_step(label)`` is called as each stage starts.
     """
     from edgebc.bc.checkpoint import load_checkpoint
+    from edgebc.bc.inference import count_params
     from edgebc.bc.model import EmbeddingOutput, ProbsOutput
 
     step = on_step or (lambda label: None)
@@ -224,7 +215,7 @@ def export_bundle(
                 "head": ck.head,
                 "config": ck.meta["model"],
                 "embedding_dim": int(ck.model.embedding_dim),
-                "parameters": int(sum(p.numel() for p in ck.model.parameters())),
+                "parameters": count_params(ck.model),
             },
             "artifacts": artifacts,
             "quantization": quant,
@@ -274,6 +265,7 @@ def _parity(
     ck, module, bundle: Path, held: par.FrameSet, *, hybrid: bool, int8: bool, fp32_name: str, min_agreement: float
 ) -> dict:
     """Every stage against its reference, and the loaded bundle end to end against torch."""
+    from edgebc.bc.inference import outputs as torch_outputs
     from edgebc.runtime.policy import load
 
     x = held.images
@@ -281,14 +273,14 @@ def _parity(
     shipped = policy.predict_proba(x)
     checks = {}
     if not hybrid:
-        ref = _torch_outputs(module, x)
+        ref = torch_outputs(module, x)
         checks["onnx_fp32"] = par.compare(ref, onnx_export.run_onnx(bundle / fp32_name, x), "torch")
         if int8:
             checks["onnx_int8"] = par.compare(ref, onnx_export.run_onnx(bundle / "policy.onnx", x), "torch")
         reference = "torch"
     else:
         xgb_json = bundle / "head.xgb.json"
-        emb = _torch_outputs(module, x)
+        emb = torch_outputs(module, x)
         ref = trees.predict_xgboost(xgb_json, emb)
         import treelite
 
