@@ -53,8 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     routes = a.routes or (3 if a.quick else 50)
 
     from edgebc.runtime import load
-    from edgebc.simharness.evaluate import RunConfig, median_latency_ms, run_suite
-    from edgebc.simharness.suite import default_suite
+    from edgebc.simharness.judge.evaluate import RunConfig, median_latency_ms, run_suite
+    from edgebc.simharness.judge.suite import default_suite
 
     suite = default_suite(routes)  # town seeds 1000+: never used by edge-collect's defaults
     with tempfile.TemporaryDirectory(prefix="bench-closed-loop-") as tmp:
@@ -67,8 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         median = median_latency_ms(policy)
 
         def policy_run(latency_ms: float, source: str) -> RunConfig:
-            return RunConfig(bundle=str(bundle), latency_ms=latency_ms, latency_source=source, plots=False,
-                             image_spec=policy.spec.to_dict())
+            return RunConfig(bundle=str(bundle), latency_ms=latency_ms, latency_source=source, plots=False)
 
         runs = {
             "expert": RunConfig(expert=True, plots=False, latency_source="none"),

@@ -9,8 +9,9 @@ Latency default: the bundle's *median* measured ``Policy.act`` latency, measured
 then applied as a fixed delay to every frame, so one run is deterministic whatever the worker count.
 It is recorded in results.json (``config.latency_ms``): pass it back with ``--latency-ms`` to replay a
 run exactly. (The env applies a delayed action at the next physics substep, 1/120 s, so every latency
-within one substep has the same effect: a sub-millisecond model's runs repeat exactly anyway.) ``--measured-latency`` applies each frame's own measured latency instead (realistic, but
-not reproducible run to run).
+within one substep has the same effect: a sub-millisecond model's runs repeat exactly anyway.)
+``--measured-latency`` applies each frame's own measured latency instead (realistic, but not
+reproducible run to run).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import atomic_write_json, atomic_write_text, staged_dir
 from edgebc.runtime.cli import ArgumentParser, progress, run_cli
@@ -29,7 +31,16 @@ from edgebc.runtime.errors import EdgeBCError
 
 from . import report
 from .scoring import EpisodeResult, Trace, aggregate, score_episode
-from .suite import HELD_OUT_TOWN_SEED, ROUTES_PER_TOWN, RouteCase, Suite, SuiteError, default_suite, make_env, resolve
+from .suite import (
+    HELD_OUT_TOWN_SEEDS_FROM,
+    ROUTES_PER_TOWN,
+    RouteCase,
+    Suite,
+    SuiteError,
+    default_suite,
+    make_env,
+    resolve,
+)
 
 #: Frames timed at startup to set the default (median) in-loop latency.
 LATENCY_PROBE_FRAMES = 30
@@ -54,6 +65,7 @@ class RunConfig:
     plots: bool = True
     video: bool = False
     suite: str = ""
+    # The expert's view only: a bundle is always driven on the image spec in its own manifest.
     image_spec: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -100,12 +112,23 @@ def median_latency_ms(policy, frames: int = LATENCY_PROBE_FRAMES) -> float:
 # ---- one episode ------------------------------------------------------------------------------
 
 
-def env_kwargs(cfg: RunConfig) -> dict:
+def image_spec_for(cfg: RunConfig):
+    """The path images the env must render: a bundle's own spec (from its manifest), so a policy is never
+    fed a view it was not trained on; for the expert ``cfg.image_spec``, or the env's default (None)."""
     from edgebc.runtime.imagespec import ImageSpec
 
+    if cfg.bundle and not cfg.expert:
+        from edgebc.runtime.manifest import read_manifest
+
+        return ImageSpec.from_dict(read_manifest(cfg.bundle, verify=False)["image_spec"])
+    return ImageSpec.from_dict(cfg.image_spec) if cfg.image_spec else None
+
+
+def env_kwargs(cfg: RunConfig) -> dict:
     kw = {"control_hz": cfg.control_hz, "action_latency_s": cfg.latency_ms / 1000.0, "max_time_s": cfg.max_time_s}
-    if cfg.image_spec:
-        kw["image_spec"] = ImageSpec.from_dict(cfg.image_spec)
+    spec = image_spec_for(cfg)
+    if spec is not None:
+        kw["image_spec"] = spec
     return kw
 
 
@@ -293,7 +316,7 @@ def run_suite(
     return {
         "format": "edgebc.closed_loop_results",
         "format_version": 1,
-        "config": cfg.to_dict() | {"workers": workers},
+        "config": cfg.to_dict() | {"workers": workers, "image_spec": _spec_dict(cfg)},
         "suite": suite.to_dict(),
         "aggregate": aggregate(results),
         "episodes": episodes,
@@ -315,6 +338,11 @@ def run_suite(
     }
 
 
+def _spec_dict(cfg: RunConfig) -> dict:
+    spec = image_spec_for(cfg)
+    return spec.to_dict() if spec is not None else {}
+
+
 def evaluate(suite: Suite, cfg: RunConfig, out: str | os.PathLike, workers: int = 1) -> dict:
     """Run the suite and write ``out/`` atomically: results.json, summary.md, maps/*.png, videos/*.mp4."""
     with staged_dir(out) as tmp:
@@ -328,7 +356,7 @@ def evaluate(suite: Suite, cfg: RunConfig, out: str | os.PathLike, workers: int 
 
 
 def build_parser() -> ArgumentParser:
-    from .town import SCALES
+    from ..world.town import SCALES
 
     p = ArgumentParser(
         prog="edge-run",
@@ -350,7 +378,7 @@ def build_parser() -> ArgumentParser:
     g.add_argument(
         "--town-seed",
         type=int,
-        default=HELD_OUT_TOWN_SEED,
+        default=HELD_OUT_TOWN_SEEDS_FROM,
         help="first town seed of the default suite (edge-collect uses 0..999)",
     )
     g.add_argument("--routes", type=int, default=10, help="episodes in the default suite")
@@ -463,7 +491,6 @@ def _main(argv: Sequence[str] | None) -> int:
         plots=not a.no_plots,
         video=a.video,
         suite=a.suite or suite.name,
-        image_spec=policy.spec.to_dict() if policy else {},
     )
     out = Path(a.out or f"runs/edge-run-{name}")
     results = evaluate(suite, cfg, out, workers=a.workers)
@@ -472,7 +499,8 @@ def _main(argv: Sequence[str] | None) -> int:
     print(report.summary_terminal(results))
     tm = results["timing"]
     print(
-        f"harness: {tm['steps_per_s_per_worker']} control steps/s per worker ({tm['realtime_factor_per_worker']}x real time), "
+        f"harness: {tm['steps_per_s_per_worker']} control steps/s per worker ({tm['realtime_factor_per_worker']}x "
+        "real time), "
         f"{tm['workers']} worker(s), {tm['wall_s']:.1f} s"
     )
     print(
