@@ -127,8 +127,8 @@ def _paste_stop_disc(x: torch.Tensor, y: torch.Tensor, chosen: torch.Tensor, gen
     x, y = x.clone(), y.clone()
     top = torch.randint(0, h - d + 1, (len(idx),), generator=gen)
     left = torch.randint(0, w - d + 1, (len(idx),), generator=gen)
-    for i, t, l in zip(idx.tolist(), top.tolist(), left.tolist()):
-        patch = x[i, 0, t : t + d, l : l + d]
+    for i, t, c in zip(idx.tolist(), top.tolist(), left.tolist()):
+        patch = x[i, 0, t : t + d, c : c + d]
         patch[st] = float(STOP_VALUE)
     y[idx] = int(Action.STOP)
     return x, y

@@ -5,7 +5,9 @@ takes effect ``action_latency_s`` after it is given (until then the previous one
 latencies queue), so a slow policy pays for its slowness in closed loop. Infractions:
 red light = crossing a stop line while its light is red; stop sign = crossing its stop line without
 having been below 0.1 m/s within 4 m before it. Collisions come from PyBullet contact points,
-off-road from the road geometry. The same town, route and actions give identical infos.
+off-road from the road geometry. ``info["crossings"]`` lists every controlled stop line crossed in
+the step, violated or not, so compliance can be judged per approach. The same town, route and
+actions give identical infos.
 """
 from __future__ import annotations
 
@@ -168,7 +170,8 @@ class DrivingEnv(gym.Env):
         prev_progress = self.progress
         events = self._collisions()
         x, y, yaw, speed = sc.state()
-        events += self._stop_line_events(x, y, yaw, speed)
+        line_events, crossings = self._stop_line_events(x, y, yaw, speed)
+        events += line_events
         self.state = self._observe(x, y, yaw, speed)
         c2 = clock()
         obs = self._render()
@@ -180,7 +183,7 @@ class DrivingEnv(gym.Env):
         reward = (self.progress - prev_progress) - 10.0 * len(events)
         terminated = term in ("goal", "deviation", "blocked")
         truncated = term == "timeout"
-        return obs, float(reward), terminated, truncated, self._info(events)
+        return obs, float(reward), terminated, truncated, self._info(events, crossings)
 
     def close(self):
         self.world.close()
@@ -264,9 +267,11 @@ class DrivingEnv(gym.Env):
         lat = d[:, 0] * -self._stop_line_dir[:, 1] + d[:, 1] * self._stop_line_dir[:, 0]
         return long, lat
 
-    def _stop_line_events(self, x, y, yaw, speed) -> list[dict]:
+    def _stop_line_events(self, x, y, yaw, speed) -> tuple[list[dict], list[dict]]:
+        """Infractions at controlled stop lines this step, and every crossing of one (an approach driven
+        through, violated or not): the denominators of per-approach compliance."""
         if not len(self._stop_line_xy):
-            return []
+            return [], []
         long, lat = self._stop_line_long(x, y, yaw)
         in_lane = np.abs(lat) <= self._stop_line_half_width + 0.5
         zone = in_lane & (long >= -STOP_SIGN_ZONE_M) & (long <= 0.0)
@@ -274,16 +279,20 @@ class DrivingEnv(gym.Env):
             self._served |= zone
         crossed = np.flatnonzero(in_lane & (self._front_long < 0.0) & (long >= 0.0))
         self._front_long = long
-        events = []
+        events, crossings = [], []
         for j in crossed:
             line = self.net.stop_lines[j]
+            violated = False
             if line.kind == "light" and self._lights[line.ref].state(self.t) == "red":
                 events.append({"kind": "red_light", "light": line.ref, "t": self.t, "x": x, "y": y})
+                violated = True
             elif line.kind == "stop_sign":
                 if not self._served[j]:
                     events.append({"kind": "stop_sign", "sign": line.ref, "t": self.t, "x": x, "y": y})
+                    violated = True
                 self._served[j] = False
-        return events
+            crossings.append({"control": line.kind, "ref": line.ref, "violated": violated, "t": self.t})
+        return events, crossings
 
     def _collisions(self) -> list[dict]:
         now = self.world.touching()
@@ -321,7 +330,7 @@ class DrivingEnv(gym.Env):
             return "timeout"
         return None
 
-    def _info(self, events: list[dict]) -> dict:
+    def _info(self, events: list[dict], crossings: list[dict] = ()) -> dict:
         st, r = self.state, self.route
         return {
             "t": self.t,
@@ -338,6 +347,7 @@ class DrivingEnv(gym.Env):
             "applied_action": self._applied,
             "stop": None if st.active_stop is None else st.active_stop.kind,
             "events": events,
+            "crossings": list(crossings),  # controlled stop lines crossed this step (light / stop_sign)
             "termination": self.termination,
             "time_limit_s": self._limit,
         }

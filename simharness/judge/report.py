@@ -33,16 +33,38 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence]) -> str:
 
 
 EPISODE_COLUMNS = (("episode", "id"), ("ok", "success"), ("end", "termination"), ("compl %", "completion_pct"),
-                   ("DS", "driving_score"), ("coll", "collisions_n"), ("red", "red_lights"), ("stop", "stop_signs"),
+                   ("DS", "driving_score"), ("coll", "collisions_n"), ("red", "red_lights"),
+                   ("lights", "light_approaches"), ("stop", "stop_signs"), ("signs", "stop_sign_approaches"),
                    ("offroad %", "offroad_pct"), ("lat max m", "lateral_dev_max_m"), ("time s", "time_s"))
+def _per_approach(violations: str, approaches: str, pct: str):
+    """'4 / 157 (2.5 %)': violations over the controlled approaches driven through."""
+
+    def show(agg: Mapping) -> str:
+        n = agg.get(approaches)
+        if n is None:
+            return "-"
+        share = agg.get(pct)
+        return f"{agg.get(violations, 0)} / {n}" + ("" if share is None else f" ({share:.1f} %)")
+
+    return show
+
+
 AGGREGATE_ROWS = (("episodes", "episodes"), ("success rate %", "success_rate_pct"),
                   ("driving score (mean)", "driving_score_mean"), ("route completion % (mean)", "completion_mean_pct"),
                   ("collisions", "collisions"), ("collisions by object", "collisions_by_with"),
                   ("collisions / km", "collisions_per_km"),
-                  ("red-light violations", "red_lights"), ("stop-sign violations", "stop_signs"),
+                  ("red lights run / approaches",
+                   _per_approach("red_lights", "light_approaches", "red_light_violation_pct")),
+                  ("stop signs run / approaches",
+                   _per_approach("stop_signs", "stop_sign_approaches", "stop_sign_violation_pct")),
+                  ("controlled approaches / km", "controlled_approaches_per_km"),
                   ("infractions / km", "infractions_per_km"), ("off-road % (mean)", "offroad_mean_pct"),
                   ("lateral deviation max m", "lateral_dev_max_m"), ("km driven", "km_driven"),
                   ("episode endings", "terminations"))
+
+
+def _aggregate_rows(agg: Mapping) -> list[tuple[str, object]]:
+    return [(name, key(agg) if callable(key) else agg.get(key)) for name, key in AGGREGATE_ROWS]
 
 
 def summary_markdown(results: Mapping) -> str:
@@ -52,7 +74,7 @@ def summary_markdown(results: Mapping) -> str:
     lines = [f"# edge-run: {who} on suite {cfg.get('suite', '?')}", "",
              f"latency in the loop: {_fmt(cfg.get('latency_ms'))} ms ({cfg.get('latency_source', '?')}), "
              f"control {_fmt(cfg.get('control_hz'))} Hz", "",
-             markdown_table(("metric", "value"), [(name, agg.get(k)) for name, k in AGGREGATE_ROWS]), ""]
+             markdown_table(("metric", "value"), _aggregate_rows(agg)), ""]
     eps = results.get("episodes", [])
     if eps:
         lines += [
@@ -75,7 +97,7 @@ def summary_markdown(results: Mapping) -> str:
 def summary_terminal(results: Mapping) -> str:
     """A short table for the terminal: the aggregate rows only."""
     agg = results.get("aggregate", {})
-    rows = [(name, _fmt(agg.get(k))) for name, k in AGGREGATE_ROWS]
+    rows = [(name, _fmt(v)) for name, v in _aggregate_rows(agg)]
     w = max(len(r[0]) for r in rows)
     return "\n".join(f"  {name:<{w}}  {val}" for name, val in rows)
 

@@ -8,6 +8,9 @@ unit-tested on hand-made event lists and has no simulator in it.
 - infraction penalty: the product of one factor per counted event (``PENALTY``) times
   ``1 - off-road fraction`` (fraction of the driven distance spent off the road);
 - driving score = completion x penalty (both in 0..1; reported in per cent like CARLA);
+- red-light and stop-sign compliance per approach: violations / controlled stop lines crossed (the
+  env's ``crossings``), beside the per-km figures, so a suite rich in junctions and one poor in them
+  can be compared;
 - collisions of the same kind within ``DEDUP_RADIUS_M`` and ``DEDUP_WINDOW_S`` of the last counted one are
   one collision (a scrape along a wall is a single event, not one per physics contact).
 """
@@ -85,6 +88,7 @@ class Trace:
     off_road: list[bool] = field(default_factory=list)
     actions: list[int] = field(default_factory=list)
     events: list[dict] = field(default_factory=list)
+    crossings: list[dict] = field(default_factory=list)
     completion: float = 0.0
     route_length_m: float = 0.0
     termination: str | None = None
@@ -99,6 +103,7 @@ class Trace:
         if action is not None:
             self.actions.append(int(action))
         self.events.extend(dict(e) for e in info.get("events", ()) or ())
+        self.crossings.extend(dict(c) for c in info.get("crossings", ()) or ())
         self.completion = float(info.get("completion", self.completion))
         self.route_length_m = float(info.get("route_length_m", self.route_length_m))
         if info.get("termination"):
@@ -130,6 +135,8 @@ class EpisodeResult:
     red_lights: int
     stop_signs: int
     steps: int
+    light_approaches: int = 0  # traffic-light stop lines crossed
+    stop_sign_approaches: int = 0  # stop-sign stop lines crossed
 
     @property
     def infractions(self) -> int:
@@ -186,7 +193,13 @@ def score_episode(trace: Trace, episode_id: str = "", goal_completion: float = 0
         red_lights=red,
         stop_signs=stop,
         steps=max(len(trace.t) - 1, 0),
+        light_approaches=sum(1 for c in trace.crossings if c.get("control") == "light"),
+        stop_sign_approaches=sum(1 for c in trace.crossings if c.get("control") == "stop_sign"),
     )
+
+
+def _pct(part: int, whole: int) -> float | None:
+    return round(100.0 * part / whole, 3) if whole else None
 
 
 def aggregate(results: Sequence[EpisodeResult]) -> dict:
@@ -205,6 +218,9 @@ def aggregate(results: Sequence[EpisodeResult]) -> dict:
     terminations: dict[str, int] = {}
     for r in results:
         terminations[r.termination] = terminations.get(r.termination, 0) + 1
+    red, stop = sum(r.red_lights for r in results), sum(r.stop_signs for r in results)
+    light_n = sum(r.light_approaches for r in results)
+    stop_n = sum(r.stop_sign_approaches for r in results)
     return {
         "episodes": n,
         "success_rate_pct": round(100.0 * sum(r.success for r in results) / n, 3),
@@ -215,8 +231,13 @@ def aggregate(results: Sequence[EpisodeResult]) -> dict:
         "collisions": collisions,
         "collisions_by_with": dict(sorted(by_with.items())),
         "collisions_per_km": round(collisions / km, 4) if km > 0 else None,
-        "red_lights": sum(r.red_lights for r in results),
-        "stop_signs": sum(r.stop_signs for r in results),
+        "red_lights": red,
+        "stop_signs": stop,
+        "light_approaches": light_n,
+        "stop_sign_approaches": stop_n,
+        "red_light_violation_pct": _pct(red, light_n),
+        "stop_sign_violation_pct": _pct(stop, stop_n),
+        "controlled_approaches_per_km": round((light_n + stop_n) / km, 3) if km > 0 else None,
         "infractions": infractions,
         "infractions_per_km": round(infractions / km, 4) if km > 0 else None,
         "offroad_mean_pct": round(sum(r.offroad_pct for r in results) / n, 3),
