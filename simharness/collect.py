@@ -26,7 +26,7 @@ from edgebc.runtime.imagespec import VIEWS, ImageSpec
 
 from .errors import SimError
 from .world.layout import TownLayout
-from .world.town import HELD_OUT_TOWN_SEEDS_FROM, SCALES, generate_town
+from .world.town import CONTROL_PRESETS, HELD_OUT_TOWN_SEEDS_FROM, SCALES, ControlMix, generate_town
 
 VERSION = 1
 
@@ -64,7 +64,7 @@ def _env_for(town_seed: int):
     if town_seed not in _ENVS:
         cfg = _CFG
         layout = TownLayout.from_dict(cfg["layout"]) if cfg.get("layout") else generate_town(
-            town_seed, cfg["scale"], obstacles=cfg["obstacles"])
+            town_seed, cfg["scale"], obstacles=cfg["obstacles"], controls=cfg["controls"])
         _ENVS[town_seed] = DrivingEnv(layout, town_seed=town_seed, image_spec=ImageSpec.from_dict(cfg["image_spec"]))
     return _ENVS[town_seed]
 
@@ -165,6 +165,7 @@ def collect(
     obstacles: int = 2,
     max_repeats: int = 3,
     show_progress: bool = True,
+    controls: "ControlMix | str | None" = None,
 ) -> dict:
     """Collect a dataset into ``out``; returns its meta (class counts, episodes, timings)."""
     if (frames is None) == (routes is None):
@@ -183,11 +184,14 @@ def collect(
         raise SimError(f"--workers must be >= 1, got {workers}")
     town_seeds = list(town_seeds)
     if layout is not None:
-        town_seeds = [int(layout.params.get("seed", town_seeds[0]))]
+        # one rule with edge-run: --town-seed seeds the routes; a layout's params.seed is provenance only
+        town_seeds = town_seeds[:1]
+    mix = ControlMix() if controls is None else ControlMix.parse(controls)
     cfg = {
         "layout": layout.to_dict() if layout is not None else None,
         "scale": scale,
         "obstacles": obstacles,
+        "controls": mix.to_dict(),
         "town_seeds": town_seeds,
         "image_spec": spec.to_dict(),
         "seed": seed,
@@ -196,7 +200,8 @@ def collect(
         "max_frames": frames if frames is not None else 10**9,
     }
     towns = [
-        layout.params if layout is not None else generate_town(s, scale, obstacles=obstacles).params for s in town_seeds
+        layout.params if layout is not None else generate_town(s, scale, obstacles=obstacles, controls=mix).params
+        for s in town_seeds
     ]
     meta = {
         "source": "edge-collect",
@@ -294,7 +299,18 @@ def _main(argv=None) -> int:
     ap.add_argument(
         "--town-scale", default="small", choices=sorted(SCALES), help="small: ~200x200 m; town01: ~450x385 m"
     )
-    ap.add_argument("--layout", default=none, help="town layout JSON to drive in instead of a generated town")
+    ap.add_argument(
+        "--layout",
+        default=none,
+        help="town layout JSON to drive in instead of a generated town (--town-seed then seeds its routes)",
+    )
+    ap.add_argument(
+        "--controls",
+        default="default",
+        metavar="MIX",
+        help=f"share of generated junctions with lights / two-way stops / all-way stops: a preset "
+        f"({', '.join(CONTROL_PRESETS)}) or lights=0.4,stop=0.2,all_way=0.3",
+    )
     ap.add_argument("--obstacles", type=int, default=2, help="parked obstacles per generated town")
     ap.add_argument("--view", default="camera", choices=VIEWS, help="path image view")
     ap.add_argument("--size", type=int, default=64, help="image width and height in pixels")
@@ -326,6 +342,7 @@ def _main(argv=None) -> int:
         seed=args.seed,
         obstacles=args.obstacles,
         max_repeats=args.max_repeats,
+        controls=args.controls,
     )
     print(f"wrote {meta['frames']} frames from {meta['episodes']} routes to {args.out} in {meta['wall_s']} s")
     print(balance_table(meta["class_counts"]))

@@ -68,12 +68,12 @@ class DrivingState:
 class DrivingEnv(gym.Env):
     metadata = {"render_modes": []}
 
-    def __init__(self, town: TownLayout | str | os.PathLike | None = None, *, town_seed: int = 0,
+    def __init__(self, town: TownLayout | str | os.PathLike | None = None, *, town_seed: int | None = None,
                  image_spec: ImageSpec = ImageSpec(), control_hz: float = 10.0, action_latency_s: float = 0.0,
                  max_time_s: float | None = None, physics_hz: float = PHYSICS_HZ,
                  scooter: ScooterSpec = ScooterSpec(), camera: CameraSpec = CameraSpec()):
         if town is None:
-            town = generate_town(town_seed)
+            town = generate_town(town_seed or 0)
         elif not isinstance(town, TownLayout):
             town = TownLayout.load(town)
         if control_hz <= 0 or physics_hz < control_hz:
@@ -81,7 +81,9 @@ class DrivingEnv(gym.Env):
         if action_latency_s < 0:
             raise SimError(f"action_latency_s must be >= 0, got {action_latency_s}")
         self.town = town
-        self.town_seed = int(town.params.get("seed", town_seed))
+        # Route sampling (route_for_index) is seeded by town_seed when given, whatever the layout says; only
+        # without one does a generated layout's own seed stand in, so DrivingEnv(generate_town(5)) keeps seed 5.
+        self.town_seed = int(town_seed if town_seed is not None else town.params.get("seed", 0))
         self.image_spec = image_spec
         self.control_hz = float(control_hz)
         self.action_latency_s = float(action_latency_s)

@@ -32,6 +32,7 @@ from edgebc.runtime.errors import EdgeBCError
 from . import report
 from .scoring import EpisodeResult, Trace, aggregate, score_episode
 from .suite import (
+    DEFAULT_EVAL_CONTROLS,
     HELD_OUT_TOWN_SEEDS_FROM,
     ROUTES_PER_TOWN,
     RouteCase,
@@ -356,7 +357,7 @@ def evaluate(suite: Suite, cfg: RunConfig, out: str | os.PathLike, workers: int 
 
 
 def build_parser() -> ArgumentParser:
-    from ..world.town import SCALES
+    from ..world.town import CONTROL_PRESETS, SCALES
 
     p = ArgumentParser(
         prog="edge-run",
@@ -379,13 +380,22 @@ def build_parser() -> ArgumentParser:
         "--town-seed",
         type=int,
         default=HELD_OUT_TOWN_SEEDS_FROM,
-        help="first town seed of the default suite (edge-collect uses 0..999)",
+        help="first town seed of the default suite (edge-collect uses 0..999); with --town it seeds the route "
+        "sampling in that layout (a layout's own params.seed only records how it was generated)",
     )
     g.add_argument("--routes", type=int, default=10, help="episodes in the default suite")
     g.add_argument("--routes-per-town", type=int, default=ROUTES_PER_TOWN, help="routes per town before the next seed")
     g.add_argument("--town", metavar="LAYOUT.json", help="drive a town layout file instead of generated towns")
     g.add_argument(
         "--town-scale", default=None, choices=sorted(SCALES), help="town generator scale (default: the generator's own)"
+    )
+    g.add_argument(
+        "--controls",
+        default=DEFAULT_EVAL_CONTROLS,
+        metavar="MIX",
+        help=f"share of generated junctions with lights / two-way stops / all-way stops: a preset "
+        f"({', '.join(CONTROL_PRESETS)}) or lights=0.4,stop=0.2,all_way=0.3 (default {DEFAULT_EVAL_CONTROLS}: "
+        "at least one controlled approach per 0.5 km; all: every junction controlled)",
     )
     g = p.add_argument_group("control and latency")
     g.add_argument(
@@ -427,7 +437,9 @@ def _build_suite(a) -> Suite:
         return Suite.load(a.suite)
     if a.town and not Path(a.town).is_file():
         raise SuiteError(f"town layout not found: {a.town}")
-    return default_suite(a.routes, a.town_seed, a.routes_per_town, town_file=a.town, town_scale=a.town_scale)
+    return default_suite(
+        a.routes, a.town_seed, a.routes_per_town, town_file=a.town, town_scale=a.town_scale, controls=a.controls
+    )
 
 
 def _main(argv: Sequence[str] | None) -> int:

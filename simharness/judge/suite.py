@@ -8,8 +8,11 @@ uses seeds 0..999 by default, so evaluation never drives a town the policy was t
      "episodes": [{"id": "t1000-r00", "town_seed": 1000, "route_index": 0, "seed": 1000000,
                    "start": [61.2, -1.75], "goal": [3.5, 140.8]}, ...]}
 
-An episode may instead name ``town_file`` (a layout JSON, relative to the suite file) or ``town_scale``;
+An episode may instead name ``town_file`` (a layout JSON, written and read relative to the suite file),
+``town_scale`` and ``controls`` (the generator's ``ControlMix`` shares; absent: the generator's default);
 without ``start``/``goal`` the env's ``route_index`` picks the route (``edge-run --save-suite`` pins it).
+The default suite asks for the ``eval`` control mix, rich enough to cross a controlled stop line at least
+every 0.5 km.
 """
 from __future__ import annotations
 
@@ -21,11 +24,14 @@ from pathlib import Path
 from edgebc.runtime.atomic import atomic_write_json
 from edgebc.runtime.errors import EdgeBCError
 
-from ..world.town import HELD_OUT_TOWN_SEEDS_FROM
+from ..errors import SimError
+from ..world.town import HELD_OUT_TOWN_SEEDS_FROM, ControlMix
 
 FORMAT = "edgebc.suite"
 FORMAT_VERSION = 1
 ROUTES_PER_TOWN = 10
+#: The control mix of edge-run's default suite (a preset of ``ControlMix``).
+DEFAULT_EVAL_CONTROLS = "eval"
 
 
 class SuiteError(EdgeBCError):
@@ -44,6 +50,7 @@ class RouteCase:
     town_scale: str | None = None         # generator scale (None: the generator's default)
     start: tuple[float, float] | None = None
     goal: tuple[float, float] | None = None
+    controls: dict | None = None          # generator control shares (None: the generator's default)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -51,7 +58,7 @@ class RouteCase:
 
     @property
     def town_key(self) -> tuple:
-        return (self.town_file, self.town_seed, self.town_scale)
+        return (self.town_file, self.town_seed, self.town_scale, tuple(sorted((self.controls or {}).items())))
 
     def reset_options(self) -> dict:
         if self.start is not None and self.goal is not None:
@@ -72,7 +79,15 @@ class Suite:
                 "episodes": [c.to_dict() for c in self.cases]}
 
     def save(self, path: str | os.PathLike) -> Path:
-        return atomic_write_json(path, self.to_dict())
+        """Write the suite to ``path``; layout files are recorded relative to the suite file's folder, the
+        way ``load`` reads them, so the pair can be moved together and reloaded from anywhere."""
+        path = Path(path)
+        base = path.resolve().parent
+        cases = [
+            replace(c, town_file=os.path.relpath(Path(c.town_file).resolve(), base)) if c.town_file else c
+            for c in self.cases
+        ]
+        return atomic_write_json(path, Suite(self.name, cases).to_dict())
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Suite":
@@ -89,6 +104,9 @@ class Suite:
     def from_dict(cls, d: dict, where: str = "suite", base: Path | None = None) -> "Suite":
         if not isinstance(d, dict) or d.get("format") != FORMAT:
             raise SuiteError(f"{where}: not an edgebc route suite (expected \"format\": \"{FORMAT}\")")
+        unknown_top = set(d) - {"format", "format_version", "name", "episodes"}
+        if unknown_top:
+            raise SuiteError(f"{where}: unknown key(s) {', '.join(sorted(unknown_top))}")
         if d.get("format_version") != FORMAT_VERSION:
             raise SuiteError(
                 f"{where}: format_version {d.get('format_version')!r} is not supported (expected {FORMAT_VERSION})"
@@ -114,7 +132,11 @@ class Suite:
                         e[k] = (float(e[k][0]), float(e[k][1]))
                 if e.get("town_file") and base is not None and not Path(e["town_file"]).is_absolute():
                     e["town_file"] = str((base / e["town_file"]).resolve())
+                if e.get("controls") is not None:
+                    e["controls"] = ControlMix.parse(e["controls"]).to_dict()
                 cases.append(RouteCase(**e))
+            except SimError as err:
+                raise SuiteError(f"{where}: episode {e.get('id')!r}: {err}") from None
             except (TypeError, ValueError, IndexError) as err:
                 raise SuiteError(f"{where}: episode {e.get('id')!r} is malformed ({err})") from None
         return cls(name=str(d.get("name", "suite")), cases=cases)
@@ -131,13 +153,20 @@ def default_suite(
     routes_per_town: int = ROUTES_PER_TOWN,
     town_file: str | None = None,
     town_scale: str | None = None,
+    controls: "ControlMix | str | None" = DEFAULT_EVAL_CONTROLS,
 ) -> Suite:
     """``routes`` episodes over consecutive towns from ``town_seed``, ``routes_per_town`` routes each
-    (or all in one layout file). Routes are picked by the env's ``route_index``; ``resolve`` pins them."""
+    (or all in one layout file, whose own controls stand). Generated towns get the ``controls`` mix
+    (default: the ``eval`` preset; None: the generator's default). Routes are picked by the env's
+    ``route_index``; ``resolve`` pins them."""
     if routes < 1:
         raise SuiteError(f"--routes must be >= 1, got {routes}")
     if routes_per_town < 1:
         raise SuiteError(f"--routes-per-town must be >= 1, got {routes_per_town}")
+    try:
+        mix = None if town_file or controls is None else ControlMix.parse(controls).to_dict()
+    except SimError as e:
+        raise SuiteError(f"--controls: {e}") from None
     cases = []
     for k in range(routes):
         ts = town_seed if town_file else town_seed + k // routes_per_town
@@ -150,6 +179,7 @@ def default_suite(
                 seed=episode_seed(ts, ri),
                 town_file=town_file,
                 town_scale=town_scale,
+                controls=mix,
             )
         )
     where = Path(town_file).stem if town_file else f"t{town_seed}"
@@ -164,11 +194,10 @@ def make_env(case: RouteCase, **env_kwargs):
         if not Path(case.town_file).is_file():
             raise SuiteError(f"town layout not found: {case.town_file}")
         return DrivingEnv(case.town_file, town_seed=case.town_seed, **env_kwargs)
-    if case.town_scale:
-        from ..world.town import generate_town
+    from ..world.town import generate_town
 
-        return DrivingEnv(generate_town(case.town_seed, scale=case.town_scale), town_seed=case.town_seed, **env_kwargs)
-    return DrivingEnv(None, town_seed=case.town_seed, **env_kwargs)
+    town = generate_town(case.town_seed, scale=case.town_scale or "small", controls=case.controls)
+    return DrivingEnv(town, town_seed=case.town_seed, **env_kwargs)
 
 
 def route_endpoints(env) -> tuple[tuple[float, float], tuple[float, float]]:

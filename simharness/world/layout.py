@@ -4,9 +4,15 @@ A layout is the whole map: nodes (junctions, corners, dead ends), roads between 
 polylines, width, speed limit; one lane each way, driving on the right), traffic lights and stop
 signs on a road's approach to a junction, static obstacles and buildings (boxes). Everything the
 closed-loop report needs to draw the town top-down is here; lane geometry is derived in ``roads``.
+
+The file is strict: ``format_version`` (the key every edgebc file format uses; files written with the
+older ``version`` key still load) must be one this code reads, and an unknown top-level key is an
+error, so a misspelt ``stop_sings`` cannot load as a town without stop signs. Traffic lights on
+crossing approaches of one junction must never be green or yellow at the same time.
 """
 from __future__ import annotations
 
+import difflib
 import json
 import math
 import os
@@ -19,6 +25,10 @@ from ..errors import SimError
 
 FORMAT = "edgebc.town"
 FORMAT_VERSION = 1
+#: Top-level keys of a layout file (``junctions`` is written for readers and ignored on load).
+KEYS = frozenset({"format", "format_version", "params", "sidewalk_m", "nodes", "roads", "traffic_lights",
+                  "stop_signs", "obstacles", "buildings", "junctions"})
+LEGACY_VERSION_KEY = "version"
 
 
 @dataclass(frozen=True)
@@ -38,6 +48,13 @@ class Road:
     points: tuple[tuple[float, float], ...]
     width: float = 7.0  # both lanes; sidewalks lie outside it
     speed_limit_kmh: float = 30.0
+
+    def outward(self, node_id: int) -> tuple[float, float]:
+        """Unit direction of the road as it leaves node ``node_id`` (one of its ends)."""
+        p = self.points
+        (x0, y0), (x1, y1) = (p[0], p[1]) if self.start == node_id else (p[-1], p[-2])
+        d = math.hypot(x1 - x0, y1 - y0) or 1.0
+        return (x1 - x0) / d, (y1 - y0) / d
 
 
 @dataclass(frozen=True)
@@ -132,7 +149,7 @@ class TownLayout:
 
     # ---- file format ---------------------------------------------------------------------
     def to_dict(self) -> dict:
-        d = {"format": FORMAT, "version": FORMAT_VERSION, "params": self.params, "sidewalk_m": self.sidewalk_m}
+        d = {"format": FORMAT, "format_version": FORMAT_VERSION, "params": self.params, "sidewalk_m": self.sidewalk_m}
         for key in ("nodes", "roads", "traffic_lights", "stop_signs", "obstacles", "buildings"):
             d[key] = [asdict(o) for o in getattr(self, key)]
         d["junctions"] = [n.id for n in self.junctions]  # informational; derived from road degrees
@@ -142,6 +159,7 @@ class TownLayout:
     def from_dict(cls, d: dict, source: str = "layout") -> "TownLayout":
         if not isinstance(d, dict) or d.get("format", FORMAT) != FORMAT:
             raise SimError(f"{source}: not an edgebc town layout (format must be {FORMAT!r})")
+        _check_header(d, source)
         try:
             return cls(
                 nodes=tuple(Node(int(n["id"]), float(n["x"]), float(n["y"])) for n in d["nodes"]),
@@ -185,6 +203,54 @@ class TownLayout:
         return cls.from_dict(d, source=str(path))
 
 
+def _check_header(d: dict, source: str) -> None:
+    """One-line errors for an unsupported version and for unknown top-level keys (with the likely meant one)."""
+    if "format_version" in d and LEGACY_VERSION_KEY in d:
+        raise SimError(f"{source}: give format_version only (version is its old name)")
+    version = d.get("format_version", d.get(LEGACY_VERSION_KEY, FORMAT_VERSION))
+    if type(version) is not int or version != FORMAT_VERSION:
+        raise SimError(f"{source}: format_version {version!r} is not supported (expected {FORMAT_VERSION})")
+    for key in sorted(set(d) - KEYS - {LEGACY_VERSION_KEY}):
+        near = difflib.get_close_matches(key, sorted(KEYS), n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        raise SimError(f"{source}: unknown key {key!r}{hint}; known keys: {', '.join(sorted(KEYS))}")
+
+
+def _go_windows_overlap(a: TrafficLight, b: TrafficLight) -> bool:
+    """Whether two lights of one cycle length are ever green-or-yellow at the same time."""
+    c = a.cycle_s
+    start_a, start_b = (-a.offset_s) % c, (-b.offset_s) % c  # times (mod c) where each goes green
+    d = (start_b - start_a) % c
+    eps = 1e-6
+    return d < a.green_s + a.yellow_s - eps or c - d < b.green_s + b.yellow_s - eps
+
+
+def _check_light_phases(layout: TownLayout, roads: dict[int, Road]) -> None:
+    """Crossing approaches of one junction (any two not running straight through it) share one cycle
+    length and are never green or yellow together; opposite approaches may be."""
+    by_junction: dict[int, list[TrafficLight]] = {}
+    for t in layout.traffic_lights:
+        by_junction.setdefault(t.junction, []).append(t)
+    for j, lights in by_junction.items():
+        for i, a in enumerate(lights):
+            for b in lights[i + 1:]:
+                if a.road == b.road:
+                    raise SimError(f"traffic lights {a.id} and {b.id} are on the same approach to junction {j}")
+                (ax, ay), (bx, by) = roads[a.road].outward(j), roads[b.road].outward(j)
+                if ax * bx + ay * by < -0.9:  # opposite approaches: the same phase is fine
+                    continue
+                if abs(a.cycle_s - b.cycle_s) > 1e-6:
+                    raise SimError(
+                        f"traffic lights {a.id} and {b.id} on crossing approaches to junction {j} have different "
+                        f"cycles ({a.cycle_s:g} s, {b.cycle_s:g} s), so they would be green together"
+                    )
+                if _go_windows_overlap(a, b):
+                    raise SimError(
+                        f"traffic lights {a.id} and {b.id} on crossing approaches to junction {j} (roads {a.road}, "
+                        f"{b.road}) are green or yellow at the same time: shift one offset_s by half a cycle"
+                    )
+
+
 def validate(layout: TownLayout) -> None:
     """Raise SimError naming the first inconsistency: dangling ids, endpoints off their nodes, bad numbers."""
     nodes = {n.id: n for n in layout.nodes}
@@ -225,6 +291,7 @@ def validate(layout: TownLayout) -> None:
     for t in layout.traffic_lights:
         if min(t.green_s, t.red_s) <= 0 or t.yellow_s < 0:
             raise SimError(f"traffic light {t.id}: green and red must be > 0 s, yellow >= 0 s")
+    _check_light_phases(layout, roads)
     for o in layout.obstacles:
         if min(o.length, o.width, o.height) <= 0:
             raise SimError(f"obstacle {o.id} must have positive size")

@@ -1,6 +1,7 @@
 """Seeded procedural towns in the style of CARLA Town01: a grid of two-way roads with some interior
-roads left out (so most junctions are T-junctions), traffic lights or stop signs at junctions,
-buildings filling the blocks and the gaps, optional parked obstacles.
+roads left out (so most junctions are T-junctions), traffic lights, two-way or all-way stops at
+junctions in the shares a ``ControlMix`` asks for, buildings filling the blocks and the gaps,
+optional parked obstacles.
 
 Town seeds 0..999 are meant for data collection (edge-collect's default), 1000 and up for
 closed-loop evaluation, so that a policy is judged in towns it never saw.
@@ -8,6 +9,7 @@ closed-loop evaluation, so that a policy is judged in towns it never saw.
 from __future__ import annotations
 
 import math
+from dataclasses import asdict, dataclass
 
 import networkx as nx
 import numpy as np
@@ -26,14 +28,84 @@ HELD_OUT_TOWN_SEEDS_FROM = 1000
 SIDEWALK = 2.0
 
 
-def generate_town(seed: int = 0, scale: str = "small", *, obstacles: int = 2, lights_prob: float = 0.6,
-                  stop_prob: float = 0.3, speed_limit_kmh: float = 30.0) -> TownLayout:
+@dataclass(frozen=True)
+class ControlMix:
+    """Shares of a town's junctions (three or more roads) with each control; the rest have none.
+
+    ``lights``: traffic lights on every approach, the two crossing directions in turn;
+    ``stop``: a two-way stop, stop signs on the minor road only (the major road is the straightest
+    pair of approaches, east-west on a tie); ``all_way``: a stop sign on every approach.
+    The shares are met exactly, up to rounding to whole junctions (largest remainder).
+    """
+
+    lights: float = 0.6
+    stop: float = 0.0
+    all_way: float = 0.12
+
+    def __post_init__(self) -> None:
+        for name, v in asdict(self).items():
+            if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
+                raise SimError(f"control share {name}={v!r} must be a number in 0..1")
+        if self.lights + self.stop + self.all_way > 1.0 + 1e-9:
+            raise SimError(f"control shares add up to {self.lights + self.stop + self.all_way:g} (at most 1)")
+
+    @property
+    def none(self) -> float:
+        return max(0.0, 1.0 - self.lights - self.stop - self.all_way)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def parse(cls, text: "str | dict | ControlMix") -> "ControlMix":
+        """A preset name (``CONTROL_PRESETS``), ``lights=0.4,stop=0.2,all_way=0.3`` (missing shares are
+        0), or a dict of the same; a one-line SimError otherwise."""
+        if isinstance(text, ControlMix):
+            return text
+        if isinstance(text, dict):
+            unknown = set(text) - set(cls.__dataclass_fields__)
+            if unknown:
+                raise SimError(f"unknown control share(s) {', '.join(sorted(unknown))} (lights, stop, all_way)")
+            return cls(**{k: 0.0 for k in cls.__dataclass_fields__} | text)
+        text = str(text).strip()
+        if text in CONTROL_PRESETS:
+            return CONTROL_PRESETS[text]
+        shares: dict[str, float] = {}
+        for part in filter(None, (p.strip() for p in text.split(","))):
+            key, eq, val = part.partition("=")
+            try:
+                shares[key.strip().replace("-", "_")] = float(val) if eq else float("nan")
+            except ValueError:
+                shares[key.strip()] = float("nan")
+        bad = [k for k, v in shares.items() if v != v]
+        if not shares or bad:
+            raise SimError(
+                f"controls {text!r}: expected a preset ({', '.join(CONTROL_PRESETS)}) "
+                "or shares like lights=0.4,stop=0.2,all_way=0.3"
+            )
+        return cls.parse(shares)
+
+
+#: Named mixes. ``default``: the generator's and edge-collect's (about today's Town01 mix);
+#: ``eval``: edge-run's default suite, every junction but one in ten controlled, so a 50-route run
+#: crosses about 5 controlled stop lines per km (1 per 0.5 km is the floor it must keep);
+#: ``all``: every junction controlled, most of them all-way stops (the stop-compliance benchmark).
+CONTROL_PRESETS = {
+    "default": ControlMix(),
+    "eval": ControlMix(lights=0.4, stop=0.2, all_way=0.3),
+    "all": ControlMix(lights=0.2, stop=0.2, all_way=0.6),
+}
+
+
+def generate_town(seed: int = 0, scale: str = "small", *, obstacles: int = 2, controls: ControlMix | str | None = None,
+                  speed_limit_kmh: float = 30.0) -> TownLayout:
     """A reproducible town: the same seed and arguments give the same layout.
 
     ``scale`` is "small" (about 200 m x 200 m, fast for tests) or "town01" (about 450 m x 385 m,
-    12 junctions). Each junction gets lights with probability ``lights_prob``, else stop signs
-    with probability ``stop_prob`` (relative to the rest), else no control.
+    12 junctions). ``controls`` (a ``ControlMix`` or its text form; default ``ControlMix()``) says
+    which share of the junctions gets lights, a two-way stop or an all-way stop.
     """
+    mix = ControlMix() if controls is None else ControlMix.parse(controls)
     if scale not in SCALES:
         raise SimError(f"unknown town scale {scale!r} (expected one of {', '.join(SCALES)})")
     if obstacles < 0:
@@ -68,7 +140,7 @@ def generate_town(seed: int = 0, scale: str = "small", *, obstacles: int = 2, li
                 speed_limit_kmh,
             )
         )
-    lights, signs = _controls(rng, nodes, roads, lights_prob, stop_prob)
+    lights, signs = _controls(rng, nodes, roads, mix)
     buildings = _buildings(rng, g, xs, ys)
     layout = TownLayout(
         nodes,
@@ -84,6 +156,7 @@ def generate_town(seed: int = 0, scale: str = "small", *, obstacles: int = 2, li
             "scale": scale,
             "size_m": [sx, sy],
             "obstacles": int(obstacles),
+            "controls": mix.to_dict(),
         },
     )
     if obstacles:
@@ -101,14 +174,38 @@ def _on_border(e, nx_: int, ny_: int) -> bool:
     return (x0 == x1 and x0 in (0, nx_ - 1)) or (y0 == y1 and y0 in (0, ny_ - 1))
 
 
-def _controls(rng, nodes, roads, lights_prob, stop_prob):
+def _shares_to_counts(shares: list[float], n: int) -> list[int]:
+    """Whole junction counts for ``shares`` of ``n`` (largest remainder; they sum to ``n``)."""
+    raw = [x * n for x in shares]
+    counts = [int(math.floor(x + 1e-9)) for x in raw]
+    for i in sorted(range(len(raw)), key=lambda i: counts[i] - raw[i])[: n - sum(counts)]:
+        counts[i] += 1
+    return counts
+
+
+def _minor_approaches(node_id: int, approaches: list[Road]) -> list[Road]:
+    """The approaches off the major road: the major road is the straightest pair (east-west on a tie)."""
+    best, key = None, None
+    for i in range(len(approaches)):
+        for j in range(i + 1, len(approaches)):
+            a, b = np.array(approaches[i].outward(node_id)), np.array(approaches[j].outward(node_id))
+            k = (round(float(a @ b), 6), -round(abs(float(a[0])), 6))  # straightest, then most east-west
+            if key is None or k < key:
+                best, key = (i, j), k
+    return [r for k, r in enumerate(approaches) if k not in best]
+
+
+def _controls(rng, nodes, roads, mix: ControlMix):
+    junctions = [n for n in nodes if sum(n.id in (r.start, r.end) for r in roads) >= 3]
+    kinds = ["lights", "stop", "all_way", "none"]
+    plan = [k for k, c in zip(kinds, _shares_to_counts([mix.lights, mix.stop, mix.all_way, mix.none], len(junctions)))
+            for _ in range(c)]
+    kind_of = {n.id: plan[i] for i, n in zip(rng.permutation(len(junctions)), junctions)}
     lights, signs = [], []
-    for n in nodes:
+    for n in junctions:
         approaches = [r for r in roads if n.id in (r.start, r.end)]
-        if len(approaches) < 3:
-            continue
-        u = rng.uniform()
-        if u < lights_prob:
+        kind = kind_of[n.id]
+        if kind == "lights":
             green = float(rng.uniform(8, 12))
             yellow, all_red = 3.0, 1.0
             cycle = 2 * (green + yellow + all_red)
@@ -127,8 +224,8 @@ def _controls(rng, nodes, roads, lights_prob, stop_prob):
                         round(o % cycle, 2),
                     )
                 )
-        elif u < lights_prob + (1 - lights_prob) * stop_prob:
-            for r in approaches:
+        elif kind in ("stop", "all_way"):
+            for r in approaches if kind == "all_way" else _minor_approaches(n.id, approaches):
                 signs.append(StopSign(len(signs), n.id, r.id))
     return tuple(lights), tuple(signs)
 

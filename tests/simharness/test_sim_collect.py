@@ -59,7 +59,9 @@ def test_collect_from_a_layout_file(tmp_path):
     out = tmp_path / "ds"
     assert main(["--out", str(out), "--frames", "60", "--layout", str(layout), "--workers", "1", "--view", "bev"]) == 0
     meta = json.loads((out / "meta.json").read_text())
-    assert meta["town_seeds"] == [7] and meta["image_spec"]["view"] == "bev" and meta["frames"] == 60
+    # --town-seed (default 0) seeds the routes; the layout's own params.seed is only its provenance
+    assert meta["town_seeds"] == [0] and meta["towns"][0]["seed"] == 7
+    assert meta["image_spec"]["view"] == "bev" and meta["frames"] == 60
 
 
 @pytest.mark.parametrize("bad", [
