@@ -1,11 +1,16 @@
-"""Closed-loop benchmark: the expert, the edgecnn int8 policy, and the same policy with 45 ms (the reference
-paper's CPU figure) and 100 ms of injected latency on held-out routes; plus harness speed with a policy in the loop.
+"""Closed-loop benchmark: the expert and the edgecnn int8 policy at its measured latency, 45 ms (the reference
+paper's CPU figure) and 100 ms on two held-out suites, plus harness speed with a policy in the loop.
 
-    python -m bench.bench_closed_loop [--quick] [--bundle BUNDLE] [--routes 50] [--workers 2]
+    python -m bench.bench_closed_loop [--quick] [--bundle BUNDLE] [--routes 50] [--workers 2] [--name closed_loop]
 
+Suites: ``default`` (edge-run's default suite, the ``eval`` control mix) and ``all_controlled`` (every
+junction controlled, most of them all-way stops: the stop-compliance test). Each run reports success,
+driving score, and stop-sign and red-light violations per approach (stop lines crossed).
 Without ``--bundle`` it builds one the way a user would: edge-collect (town seeds 0..), the edgebc.bc
 trainer (edgecnn + MLP), edgebc.export.export_bundle (int8, calibrated on the collected frames).
-Targets: expert >= 99 % success; edgecnn int8 >= 95 % success with zero collisions; >= 50x real time per worker.
+Targets: expert >= 99 % success; the policy >= 95 % success with zero collisions; >= 50x real time per
+worker; on the all-controlled suite, stop signs run on <= 1 % of approaches at the measured latency and
+<= 5 % at 100 ms.
 """
 from __future__ import annotations
 
@@ -23,6 +28,9 @@ PAPER_CPU_LATENCY_MS = 45.0  # ResNet50+MLP per frame on a CPU, reference paper
 # One whole control period at 10 Hz; about ResNet50+MLP on a Raspberry Pi 5 by that profile's rough speed
 # estimate (~35 ms p50 on this host, bench_side_by_side, / relative_speed 0.4 = ~87 ms).
 SLOW_DEVICE_LATENCY_MS = 100.0
+#: The aggregate figures the result's summary table keeps per suite and run.
+SUMMARY = ("success_rate_pct", "driving_score_mean", "collisions", "stop_signs", "stop_sign_approaches",
+           "stop_sign_violation_pct", "red_lights", "light_approaches", "red_light_violation_pct", "km_driven")
 
 
 def build_bundle(work: Path, quick: bool) -> Path:
@@ -49,6 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--routes", type=int, default=None, help="held-out routes (default 50, quick 3)")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--work", help="keep the built dataset, run and bundle in this folder (default: a temp folder)")
+    ap.add_argument("--name", default="closed_loop", help="result name: bench/results/NAME.json")
     a = ap.parse_args(argv)
     routes = a.routes or (3 if a.quick else 50)
 
@@ -56,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     from edgebc.simharness.judge.evaluate import RunConfig, median_latency_ms, run_suite
     from edgebc.simharness.judge.suite import default_suite
 
-    suite = default_suite(routes)  # town seeds 1000+: never used by edge-collect's defaults
+    suites = {"default": default_suite(routes), "all_controlled": default_suite(routes, controls="all")}
     with tempfile.TemporaryDirectory(prefix="bench-closed-loop-") as tmp:
         t0 = time.perf_counter()
         work = Path(a.work or tmp)
@@ -71,33 +80,44 @@ def main(argv: list[str] | None = None) -> int:
 
         runs = {
             "expert": RunConfig(expert=True, plots=False, latency_source="none"),
+            "expert_100ms": RunConfig(expert=True, plots=False, latency_ms=SLOW_DEVICE_LATENCY_MS,
+                                      latency_source="fixed (what the physics allows at 100 ms)"),
             "policy": policy_run(median, "median measured at startup"),
             "policy_45ms": policy_run(PAPER_CPU_LATENCY_MS, "fixed (paper CPU)"),
             "policy_100ms": policy_run(SLOW_DEVICE_LATENCY_MS, "fixed (a ResNet50-class model on a Pi-class CPU)"),
         }
-        out = {}
-        for name, cfg in runs.items():
-            res = run_suite(suite, cfg, workers=a.workers)
-            agg, tim = res["aggregate"], res["timing"]
-            out[name] = {"latency_ms": cfg.latency_ms, "aggregate": agg,
-                         "timing": {k: v for k, v in tim.items() if k != "per_episode"}}
-            print(f"{name:12s} success {agg['success_rate_pct']:6.1f} %  DS {agg['driving_score_mean']:6.1f}  "
-                  f"collisions {agg['collisions']}  red {agg['red_lights']}  stop {agg['stop_signs']}  "
-                  f"{tim['steps_per_s_per_worker']} steps/s/worker ({tim['realtime_factor_per_worker']}x real time)",
-                  flush=True)
-    pol = out["policy"]
+        out: dict[str, dict] = {}
+        for suite_name, suite in suites.items():
+            out[suite_name] = {}
+            for name, cfg in runs.items():
+                res = run_suite(suite, cfg, workers=a.workers, show_progress=False)
+                agg, tim = res["aggregate"], res["timing"]
+                out[suite_name][name] = {"latency_ms": cfg.latency_ms, "aggregate": agg,
+                                         "timing": {k: v for k, v in tim.items() if k != "per_episode"}}
+                print(f"{suite_name:14s} {name:12s} success {agg['success_rate_pct']:6.1f} %  "
+                      f"DS {agg['driving_score_mean']:6.1f}  collisions {agg['collisions']}  "
+                      f"stop signs run {agg['stop_signs']}/{agg['stop_sign_approaches']}  "
+                      f"red lights run {agg['red_lights']}/{agg['light_approaches']}  "
+                      f"{tim['realtime_factor_per_worker']}x real time", flush=True)
+    pol, hard = out["default"]["policy"], out["all_controlled"]
+    stop_pct = {k: hard[k]["aggregate"]["stop_sign_violation_pct"] or 0.0 for k in ("policy", "policy_100ms")}
     targets = {
-        "expert_success_ge_99": out["expert"]["aggregate"]["success_rate_pct"] >= 99.0,
+        "expert_success_ge_99": out["default"]["expert"]["aggregate"]["success_rate_pct"] >= 99.0,
         "policy_success_ge_95": pol["aggregate"]["success_rate_pct"] >= 95.0,
         "policy_zero_collisions": pol["aggregate"]["collisions"] == 0,
         "realtime_ge_50x_per_worker": (pol["timing"]["realtime_factor_per_worker"] or 0) >= 50.0,
+        "all_controlled_stop_signs_run_le_1pct_at_measured_latency": stop_pct["policy"] <= 1.0,
+        "all_controlled_stop_signs_run_le_5pct_at_100ms": stop_pct["policy_100ms"] <= 5.0,
     }
-    write_result("closed_loop", {
-        "quick": a.quick, "routes": routes, "workers": a.workers, "suite": suite.name,
+    table = {s: {k: {m: r["aggregate"].get(m) for m in SUMMARY} for k, r in v.items()} for s, v in out.items()}
+    write_result(a.name, {
+        "quick": a.quick, "routes": routes, "workers": a.workers,
+        "suites": {k: {"name": v.name, "controls": v.cases[0].controls} for k, v in suites.items()},
         "bundle": str(a.bundle) if a.bundle else "built: edge-collect -> edgecnn+mlp -> int8",
         "bundle_build_s": round(build_s, 1), "median_latency_ms": median,
-        "runs": out, "targets": targets,
-        "note": "success = goal reached without a collision; latency_ms is the fixed in-loop delay per action",
+        "summary": table, "runs": out, "targets": targets,
+        "note": "success = goal reached without a collision; latency_ms is the fixed in-loop delay per action; "
+        "*_violation_pct = violations / stop lines of that kind crossed",
     })
     return 0
 

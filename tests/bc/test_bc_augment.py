@@ -17,7 +17,8 @@ def _batch():
 def test_pixels_stay_on_the_rendered_values_and_paths_survive():
     x, y = _batch()
     # Every transform on, the label-changing ones included.
-    cfg = AugmentConfig(max_rotate_deg=5, max_shift_x_px=2, max_shift_y_px=2, p_dropout=0.5, p_speckle=0.5, p_hflip=0)
+    cfg = AugmentConfig(max_rotate_deg=5, max_shift_x_px=2, max_shift_y_px=2, p_dropout=0.5, p_speckle=0.5, p_hflip=0,
+                        p_stop_disc=0)
     xa, ya = augment_batch(x, y, cfg, torch.Generator().manual_seed(0))
     assert set(torch.unique(xa).tolist()) <= {0.0, 128.0, 255.0}
     assert torch.equal(ya, y) and not torch.equal(xa, x)
@@ -38,7 +39,8 @@ def test_disabled_is_identity_and_seeded():
 def test_hflip_swaps_left_and_right():
     x, y = _batch()
     cfg = AugmentConfig(
-        max_rotate_deg=0, max_shift_y_px=0, p_thicken=0, p_thin=0, p_dropout=0, p_speckle=0, p_hflip=1.0
+        max_rotate_deg=0, max_shift_y_px=0, p_thicken=0, p_thin=0, p_dropout=0, p_speckle=0, p_hflip=1.0,
+        p_stop_disc=0,
     )
     xa, ya = augment_batch(x, y, cfg, torch.Generator().manual_seed(0))
     assert torch.equal(xa, x.flip(-1))
@@ -57,7 +59,7 @@ def test_frames_with_no_path_in_view_are_never_mirrored():
     x, y = _batch()
     x[:8] = 0
     y[:8] = Action.RIGHT
-    cfg = AugmentConfig(p_thicken=0, p_thin=0, p_hflip=1.0)
+    cfg = AugmentConfig(p_thicken=0, p_thin=0, p_hflip=1.0, p_stop_disc=0)
     _, ya = augment_batch(x, y, cfg, torch.Generator().manual_seed(0))
     assert (ya[:8] == Action.RIGHT).all()
     assert (ya[8:][y[8:] == Action.LEFT] == Action.RIGHT).all()  # frames with a path still flip
@@ -79,7 +81,10 @@ def test_default_augmentations_keep_what_the_label_is_made_of():
     xa, ya = augment_batch(x, y, AugmentConfig(), torch.Generator().manual_seed(4))
     for i in range(len(x)):
         a, b = x[i, 0].numpy(), xa[i, 0].numpy()
-        assert (a == 128).any() == (b == 128).any()  # the stop disc neither appears nor vanishes
+        assert (b == 128).any() or not (a == 128).any()  # a stop disc never vanishes
+        if (b == 128).any() and not (a == 128).any():  # one was pasted: the frame is a stop frame now
+            assert int(ya[i]) == int(Action.STOP)
+            continue
         ra, rb = _row_offsets(a), _row_offsets(b)
         common = set(ra) & set(rb)
         assert len(common) >= 0.8 * len(ra)
@@ -87,3 +92,30 @@ def test_default_augmentations_keep_what_the_label_is_made_of():
         assert flipped or all(rb[r] == ra[r] for r in common)
         swap = {int(Action.LEFT): int(Action.RIGHT), int(Action.RIGHT): int(Action.LEFT)}
         assert int(ya[i]) == (swap.get(int(y[i]), int(y[i])) if flipped else int(y[i]))
+
+
+def test_pasted_stop_disc_is_the_renderers_disc_and_its_label_is_the_images():
+    """The disc paste draws what the renderer draws, anywhere in the frame, and labels the frame stop:
+    the expert's rule read off the augmented image agrees on every frame."""
+    import numpy as np
+
+    from edgebc.bc.augment import stop_disc_stencil
+    from edgebc.simharness.drivers.expert import label_from_image
+    from edgebc.simharness.world.render import PathRenderer
+
+    r = PathRenderer()
+    img = np.zeros((64, 64), np.uint8)
+    r.draw_stop(img, 0.0, 0.0, 0.0, (3.0, 0.0))
+    ys, xs = np.nonzero(img == 128)
+    drawn = img[ys.min() : ys.max() + 1, xs.min() : xs.max() + 1] == 128
+    assert np.array_equal(stop_disc_stencil(64).numpy(), drawn)
+
+    x, y = _batch()
+    go = y != Action.STOP
+    cfg = AugmentConfig(p_hflip=0, p_thicken=0, p_thin=0, p_stop_disc=1.0)
+    xa, ya = augment_batch(x[go], y[go], cfg, torch.Generator().manual_seed(1))
+    assert (ya == Action.STOP).all()
+    rows = [int(np.nonzero((im[0] == 128).any(1))[0].mean()) for im in xa.numpy()]
+    assert max(rows) > 52 and min(rows) < 16  # low in the frame too, where an expert's data never has it
+    for im, label in zip(xa.numpy().astype(np.uint8), ya.tolist()):
+        assert label_from_image(im[0], r) == label

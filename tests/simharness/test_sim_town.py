@@ -98,3 +98,78 @@ def test_a_hand_written_layout_with_a_curved_street_drives(tmp_path):
     assert info["termination"] == "goal"
     on_arc = [v for v, y in speeds if y > 15]  # well into the curved street, limited to 12 km/h
     assert on_arc and max(on_arc) <= 12 / 3.6 + 0.05
+
+
+@pytest.mark.parametrize("spec,expected", [
+    ("lights=0.25,stop=0.25,all_way=0.5", {"lights": 3, "stop": 3, "all_way": 6, "none": 0}),
+    ("all", {"lights": 3, "stop": 2, "all_way": 7, "none": 0}),  # 2.4 / 2.4 / 7.2 of 12: the tie goes to lights
+    ("lights=0.5", {"lights": 6, "stop": 0, "all_way": 0, "none": 6}),
+    ("stop=1", {"lights": 0, "stop": 12, "all_way": 0, "none": 0}),
+])
+def test_control_mix_gives_the_shares_asked_for(spec, expected):
+    town = generate_town(1, "town01", controls=spec)
+    assert len(town.junctions) == 12
+    lit = {t.junction for t in town.traffic_lights}
+    signs: dict[int, int] = {}
+    for s in town.stop_signs:
+        signs[s.junction] = signs.get(s.junction, 0) + 1
+    all_way = {j for j, n in signs.items() if n == town.degree(j)}
+    two_way = set(signs) - all_way
+    got = {"lights": len(lit), "stop": len(two_way), "all_way": len(all_way),
+           "none": len(town.junctions) - len(lit) - len(signs)}
+    assert got == expected
+    assert not lit & set(signs)
+    for j in two_way:  # a two-way stop: the through road goes on, the side road(s) stop
+        assert signs[j] == town.degree(j) - 2
+    assert town.params["controls"] == generate_town(1, "town01", controls=spec).params["controls"]
+    if spec == "stop=1":  # at a four-way junction the east-west road is the major one on a tie
+        roads = {r.id: r for r in town.roads}
+        four_way = [j.id for j in town.junctions if town.degree(j.id) == 4]
+        assert four_way
+        for s in (s for s in town.stop_signs if s.junction in four_way):
+            dx, dy = roads[s.road].outward(s.junction)
+            assert abs(dy) > abs(dx)
+
+
+def test_a_bad_control_mix_is_one_line():
+    with pytest.raises(SimError, match="add up to"):
+        generate_town(0, controls="lights=0.8,all_way=0.5")
+    with pytest.raises(SimError, match="preset"):
+        generate_town(0, controls="lots")
+    with pytest.raises(SimError, match="unknown control share"):
+        generate_town(0, controls="lights=0.2,stops=0.2")
+
+
+def test_layout_files_are_strict_about_keys_and_version(tmp_path):
+    d = generate_town(0).to_dict()
+    assert d["format_version"] == 1 and "version" not in d
+    typo = dict(d, stop_sings=d.pop("stop_signs"))
+    with pytest.raises(SimError, match="unknown key 'stop_sings' \\(did you mean 'stop_signs'\\?\\)"):
+        TownLayout.from_dict(typo)
+    d = generate_town(0).to_dict()
+    with pytest.raises(SimError, match="format_version 99 is not supported"):
+        TownLayout.from_dict(dict(d, format_version=99))
+    old = {k: v for k, v in d.items() if k != "format_version"} | {"version": 1}  # written before the rename
+    assert TownLayout.from_dict(old) == generate_town(0)
+    with pytest.raises(SimError, match="format_version 99"):
+        TownLayout.from_dict({k: v for k, v in old.items()} | {"version": 99})
+
+
+def test_conflicting_greens_at_one_junction_are_refused():
+    from edgebc.simharness.world.layout import TrafficLight
+    from edgebc.simharness.world.town import t_junction
+
+    base = t_junction()
+    west, east, north = 0, 1, 2  # roads of the T: west and east run straight through, north crosses them
+
+    def with_lights(*lights):
+        return TownLayout(base.nodes, base.roads, tuple(lights))
+
+    a = dict(green_s=10.0, yellow_s=3.0, red_s=15.0)
+    with_lights(TrafficLight(0, 1, west, **a), TrafficLight(1, 1, east, **a))  # opposite approaches: fine
+    with_lights(TrafficLight(0, 1, west, **a), TrafficLight(1, 1, north, green_s=10, yellow_s=3, red_s=15,
+                                                                  offset_s=14.0))  # north goes while west is red
+    with pytest.raises(SimError, match="lights 0 and 1 on crossing approaches to junction 1.*green or yellow"):
+        with_lights(TrafficLight(0, 1, west, **a), TrafficLight(1, 1, north, **a))
+    with pytest.raises(SimError, match="different cycles"):
+        with_lights(TrafficLight(0, 1, west, **a), TrafficLight(1, 1, north, green_s=5, yellow_s=3, red_s=15))
