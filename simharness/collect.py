@@ -208,6 +208,7 @@ def collect(
         "collect_version": VERSION,
         "image_spec": spec.to_dict(),
         "seed": seed,
+        "controls": mix.to_dict(),
         "town_seeds": town_seeds,
         "towns": towns,
         "dart_prob": dart_prob,

@@ -67,13 +67,20 @@ def _aggregate_rows(agg: Mapping) -> list[tuple[str, object]]:
     return [(name, key(agg) if callable(key) else agg.get(key)) for name, key in AGGREGATE_ROWS]
 
 
+def _controls_line(results: Mapping) -> list[str]:
+    """Which junction control mix(es) the suite's generated towns used (nothing for layout files only)."""
+    mixes = sorted({", ".join(f"{k} {v:g}" for k, v in e["controls"].items())
+                    for e in results.get("suite", {}).get("episodes", []) if e.get("controls")})
+    return [f"junction controls (share of junctions): {'; '.join(mixes)}", ""] if mixes else []
+
+
 def summary_markdown(results: Mapping) -> str:
     """The human summary of a results.json dict: config line, aggregate table, one row per episode."""
     cfg, agg = results.get("config", {}), results.get("aggregate", {})
     who = "expert" if cfg.get("expert") else cfg.get("bundle", "?")
     lines = [f"# edge-run: {who} on suite {cfg.get('suite', '?')}", "",
              f"latency in the loop: {_fmt(cfg.get('latency_ms'))} ms ({cfg.get('latency_source', '?')}), "
-             f"control {_fmt(cfg.get('control_hz'))} Hz", "",
+             f"control {_fmt(cfg.get('control_hz'))} Hz", "", *_controls_line(results),
              markdown_table(("metric", "value"), _aggregate_rows(agg)), ""]
     eps = results.get("episodes", [])
     if eps:

@@ -64,6 +64,17 @@ def test_collect_from_a_layout_file(tmp_path):
     assert meta["image_spec"]["view"] == "bev" and meta["frames"] == 60
 
 
+def test_collect_in_towns_with_every_junction_controlled(tmp_path):
+    out = tmp_path / "ds"
+    assert main(["--out", str(out), "--frames", "40", "--workers", "1", "--controls", "all"]) == 0
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["controls"] == meta["towns"][0]["controls"] == {"lights": 0.2, "stop": 0.2, "all_way": 0.6}
+    town = generate_town(0, controls="all")
+    assert {t.junction for t in town.traffic_lights} | {s.junction for s in town.stop_signs} == {
+        j.id for j in town.junctions
+    }
+
+
 @pytest.mark.parametrize("bad", [
     ["--layout", "no/such/town.json"],
     ["--size", "4"],
@@ -71,6 +82,7 @@ def test_collect_from_a_layout_file(tmp_path):
     ["--frames", "0"],
     ["--town-seed", "abc"],
     ["--workers", "0"],
+    ["--controls", "lights=0.9,all_way=0.9"],
 ])
 def test_bad_arguments_give_one_line_and_exit_2(tmp_path, capsys, bad):
     out = tmp_path / "ds"
