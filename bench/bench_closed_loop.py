@@ -29,6 +29,8 @@ PAPER_CPU_LATENCY_MS = 45.0  # ResNet50+MLP per frame on a CPU, reference paper
 # estimate (~35 ms p50 on this host, bench_side_by_side, / relative_speed 0.4 = ~87 ms).
 SLOW_DEVICE_LATENCY_MS = 100.0
 #: The aggregate figures the result's summary table keeps per suite and run.
+SUITES = ("default", "all_controlled")
+RUNS = ("expert", "expert_100ms", "policy", "policy_45ms", "policy_100ms")
 SUMMARY = ("success_rate_pct", "driving_score_mean", "collisions", "stop_signs", "stop_sign_approaches",
            "stop_sign_violation_pct", "red_lights", "light_approaches", "red_light_violation_pct", "km_driven")
 
@@ -58,6 +60,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--work", help="keep the built dataset, run and bundle in this folder (default: a temp folder)")
     ap.add_argument("--name", default="closed_loop", help="result name: bench/results/NAME.json")
+    ap.add_argument("--suites", default=",".join(SUITES), help=f"comma list of suites ({', '.join(SUITES)})")
+    ap.add_argument("--runs", default=",".join(RUNS), help=f"comma list of drivers ({', '.join(RUNS)})")
     a = ap.parse_args(argv)
     routes = a.routes or (3 if a.quick else 50)
 
@@ -65,13 +69,19 @@ def main(argv: list[str] | None = None) -> int:
     from edgebc.simharness.judge.evaluate import RunConfig, median_latency_ms, run_suite
     from edgebc.simharness.judge.suite import default_suite
 
-    suites = {"default": default_suite(routes), "all_controlled": default_suite(routes, controls="all")}
+    pick_suites, pick_runs = a.suites.split(","), a.runs.split(",")
+    unknown = sorted(set(pick_suites) - set(SUITES)) + sorted(set(pick_runs) - set(RUNS))
+    if unknown:
+        ap.error(f"unknown suite or run: {', '.join(unknown)}")
+    mixes = {"default": "eval", "all_controlled": "all"}  # the default is edge-run's own default suite
+    suites = {k: default_suite(routes, controls=mixes[k]) for k in pick_suites}  # in the order asked for
     with tempfile.TemporaryDirectory(prefix="bench-closed-loop-") as tmp:
         t0 = time.perf_counter()
         work = Path(a.work or tmp)
         work.mkdir(parents=True, exist_ok=True)
         bundle = Path(a.bundle) if a.bundle else build_bundle(work, a.quick)
         build_s = time.perf_counter() - t0
+        bundle_desc = str(a.bundle) if a.bundle else "built: edge-collect -> edgecnn+mlp -> int8"
         policy = load(bundle, threads=1)
         median = median_latency_ms(policy)
 
@@ -86,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
             "policy_45ms": policy_run(PAPER_CPU_LATENCY_MS, "fixed (paper CPU)"),
             "policy_100ms": policy_run(SLOW_DEVICE_LATENCY_MS, "fixed (a ResNet50-class model on a Pi-class CPU)"),
         }
+        runs = {k: runs[k] for k in pick_runs}
         out: dict[str, dict] = {}
         for suite_name, suite in suites.items():
             out[suite_name] = {}
@@ -99,27 +110,44 @@ def main(argv: list[str] | None = None) -> int:
                       f"stop signs run {agg['stop_signs']}/{agg['stop_sign_approaches']}  "
                       f"red lights run {agg['red_lights']}/{agg['light_approaches']}  "
                       f"{tim['realtime_factor_per_worker']}x real time", flush=True)
-    pol, hard = out["default"]["policy"], out["all_controlled"]
-    stop_pct = {k: hard[k]["aggregate"]["stop_sign_violation_pct"] or 0.0 for k in ("policy", "policy_100ms")}
-    targets = {
-        "expert_success_ge_99": out["default"]["expert"]["aggregate"]["success_rate_pct"] >= 99.0,
-        "policy_success_ge_95": pol["aggregate"]["success_rate_pct"] >= 95.0,
-        "policy_zero_collisions": pol["aggregate"]["collisions"] == 0,
-        "realtime_ge_50x_per_worker": (pol["timing"]["realtime_factor_per_worker"] or 0) >= 50.0,
-        "all_controlled_stop_signs_run_le_1pct_at_measured_latency": stop_pct["policy"] <= 1.0,
-        "all_controlled_stop_signs_run_le_5pct_at_100ms": stop_pct["policy_100ms"] <= 5.0,
+                _write(a, routes, pick_runs, suites, bundle_desc, build_s, median, out, complete=False)
+    _write(a, routes, pick_runs, suites, bundle_desc, build_s, median, out, complete=True)
+    return 0
+
+
+def _write(a, routes, pick_runs, suites, bundle_desc, build_s, median, out, complete) -> None:
+    """Write the result so far (after every run, so a long bench that is stopped keeps what it measured)."""
+
+    def agg(suite: str, run: str) -> dict | None:
+        return out.get(suite, {}).get(run, {}).get("aggregate")
+
+    checks = {
+        "expert_success_ge_99": lambda: agg("default", "expert")["success_rate_pct"] >= 99.0,
+        "policy_success_ge_95": lambda: agg("default", "policy")["success_rate_pct"] >= 95.0,
+        "policy_zero_collisions": lambda: agg("default", "policy")["collisions"] == 0,
+        "realtime_ge_50x_per_worker": lambda: (
+            out["default"]["policy"]["timing"]["realtime_factor_per_worker"] or 0) >= 50.0,
+        "all_controlled_stop_signs_run_le_1pct_at_measured_latency": lambda: (
+            agg("all_controlled", "policy")["stop_sign_violation_pct"] or 0.0) <= 1.0,
+        "all_controlled_stop_signs_run_le_5pct_at_100ms": lambda: (
+            agg("all_controlled", "policy_100ms")["stop_sign_violation_pct"] or 0.0) <= 5.0,
     }
+    targets = {}
+    for name, check in checks.items():
+        try:
+            targets[name] = check()
+        except (KeyError, TypeError):  # that suite or run was not selected
+            targets[name] = None
     table = {s: {k: {m: r["aggregate"].get(m) for m in SUMMARY} for k, r in v.items()} for s, v in out.items()}
     write_result(a.name, {
-        "quick": a.quick, "routes": routes, "workers": a.workers,
+        "quick": a.quick, "routes": routes, "workers": a.workers, "runs_selected": pick_runs,
         "suites": {k: {"name": v.name, "controls": v.cases[0].controls} for k, v in suites.items()},
-        "bundle": str(a.bundle) if a.bundle else "built: edge-collect -> edgecnn+mlp -> int8",
+        "bundle": bundle_desc, "complete": complete,
         "bundle_build_s": round(build_s, 1), "median_latency_ms": median,
         "summary": table, "runs": out, "targets": targets,
         "note": "success = goal reached without a collision; latency_ms is the fixed in-loop delay per action; "
         "*_violation_pct = violations / stop lines of that kind crossed",
     })
-    return 0
 
 
 if __name__ == "__main__":
