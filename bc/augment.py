@@ -7,11 +7,11 @@ a horizontal flip with left/right swapped (exact: the rule is mirror-symmetric; 
 path in view, labelled from the route geometry instead, are not flipped) and line-thickness
 jitter along rows (1x3 dilation/erosion: the median column of a row does not move), and a
 stop disc pasted at a random place with the label set to stop (exact: any 128 pixel means stop,
-and the renderer too draws the disc over the path). The disc paste is there for coverage: an
-expert that brakes the instant the disc appears halts 0.75-1.2 m before the line, so its data
-never shows the disc in the bottom rows of the frame. A policy whose action lands 45-100 ms late
-rolls into those rows while still moving; trained without the paste it read them as "go" and ran
-40 % of stop signs at 100 ms.
+and the renderer too draws the disc over the path). The paste is there for coverage: an expert
+that brakes the instant the disc appears halts 0.75-1.2 m before the line, so in its data the disc
+never sits below row 44 of 64 (and stop-sign frames are 0.3 % of a make-demo dataset). A policy
+whose action lands 45-100 ms late is still rolling when the disc reaches those rows; trained
+without the paste it read them as go and ran 44 % of stop signs on all-controlled towns at 100 ms.
 Rotations, shifts, square dilation, pixel dropout and speckle are available but off: on an
 edge-collect dataset they changed the expert's label on 4.0% (1 degree rotation), 5.6% (2 px
 vertical shift), 3.3% (3x3 dilation), 1.4% (5% dropout) and 2.1% (speckle) of frames, which caps
