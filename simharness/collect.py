@@ -11,10 +11,11 @@ evaluation, so a policy is judged in towns it never saw.
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import sys
 import time
-from collections import Counter, deque
+from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,6 +26,7 @@ from edgebc.runtime.dataset import DatasetWriter
 from edgebc.runtime.imagespec import ImageSpec
 
 from .errors import SimError
+from .pool import Backend, add_backend_args, backend_from_args, run_tasks
 from .world.layout import TownLayout
 from .world.town import SCALES, generate_town
 
@@ -48,33 +50,43 @@ class Episode:
 
 
 # ---- worker side ---------------------------------------------------------------------------
-_ENVS: dict = {}
-_CFG: dict = {}
+@dataclass
+class _CollectWorker:
+    """A worker's state: the collection settings and the envs it built, one per town seed."""
+
+    cfg: dict
+    envs: dict = field(default_factory=dict)
+
+    def env_for(self, town_seed: int):
+        from .env import DrivingEnv
+
+        if town_seed not in self.envs:
+            cfg = self.cfg
+            layout = TownLayout.from_dict(cfg["layout"]) if cfg.get("layout") else generate_town(
+                town_seed, cfg["scale"], obstacles=cfg["obstacles"])
+            self.envs[town_seed] = DrivingEnv(layout, town_seed=town_seed,
+                                              image_spec=ImageSpec.from_dict(cfg["image_spec"]))
+        return self.envs[town_seed]
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
+        self.envs.clear()
 
 
-def _init_worker(cfg: dict) -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    _CFG.clear()
-    _CFG.update(cfg)
-    _ENVS.clear()
+def _init_worker(cfg: dict, files=None) -> _CollectWorker:
+    return _CollectWorker(cfg)
 
 
-def _env_for(town_seed: int):
-    from .env import DrivingEnv
-
-    if town_seed not in _ENVS:
-        cfg = _CFG
-        layout = TownLayout.from_dict(cfg["layout"]) if cfg.get("layout") else generate_town(
-            town_seed, cfg["scale"], obstacles=cfg["obstacles"])
-        _ENVS[town_seed] = DrivingEnv(layout, town_seed=town_seed, image_spec=ImageSpec.from_dict(cfg["image_spec"]))
-    return _ENVS[town_seed]
+def _pair_task(worker, pair: int) -> list[Episode]:
+    return drive_pair(worker.state, pair)
 
 
-def drive_pair(pair: int) -> list[Episode]:
+def drive_pair(state: _CollectWorker, pair: int) -> list[Episode]:
     """Drive route pair ``pair`` (A->B then B->A) with the expert; deterministic in (seed, town, pair)."""
-    cfg = _CFG
+    cfg = state.cfg
     town_seed = cfg["town_seeds"][pair % len(cfg["town_seeds"])]
-    env = _env_for(town_seed)
+    env = state.env_for(town_seed)
     rng = np.random.default_rng(np.random.SeedSequence([cfg["seed"], town_seed, pair]))
     a, b = env.sample_endpoints(rng)
     out = []
@@ -112,25 +124,11 @@ def drive_pair(pair: int) -> list[Episode]:
 
 
 # ---- driver side ---------------------------------------------------------------------------
-def _pairs(cfg: dict, workers: int):
+def _pairs(cfg: dict, backend: Backend):
     """Yield route-pair results in pair order, ``workers + 1`` pairs in flight (little wasted work at the end)."""
-    if workers <= 1:
-        _init_worker(cfg)
-        j = 0
-        while True:
-            yield drive_pair(j)
-            j += 1
-    import multiprocessing as mp
-
-    ctx = mp.get_context("spawn" if sys.platform == "darwin" else "fork")
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(cfg,)) as pool:
-        pending: deque = deque()
-        j = 0
-        while True:
-            while len(pending) < workers + 1:
-                pending.append(pool.apply_async(drive_pair, (j,)))
-                j += 1
-            yield pending.popleft().get()
+    window = backend.workers + 1 if backend.kind == "process" else None
+    for outcome in run_tasks(_pair_task, itertools.count(), backend, init=_init_worker, init_arg=cfg, window=window):
+        yield outcome.value
 
 
 def parse_town_seeds(text: str) -> list[int]:
@@ -166,6 +164,8 @@ def collect(
     obstacles: int = 2,
     max_repeats: int = 3,
     show_progress: bool = True,
+    backend: str = "process",
+    ray_address: str | None = None,
 ) -> dict:
     """Collect a dataset into ``out``; returns its meta (class counts, episodes, timings)."""
     if (frames is None) == (routes is None):
@@ -219,7 +219,7 @@ def collect(
         bar = progress(
             total=total, desc="collect", unit="frame" if frames else "route", disable=None if show_progress else True
         )
-        pairs = _pairs(cfg, workers)
+        pairs = _pairs(cfg, Backend(backend, workers, ray_address))
         try:
             for pair_eps in pairs:
                 for ep in pair_eps:
@@ -301,6 +301,7 @@ def _main(argv=None) -> int:
     ap.add_argument("--size", type=int, default=64, help="image width and height in pixels")
     ap.add_argument("--dart-prob", type=float, default=0.0, help="probability that a step's steering is perturbed")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (one per core)")
+    add_backend_args(ap)
     ap.add_argument("--seed", type=int, default=0, help="route and noise seed")
     ap.add_argument("--max-repeats", type=int, default=3, help="keep at most this many identical consecutive frames")
     args = ap.parse_args(argv)
@@ -323,6 +324,8 @@ def _main(argv=None) -> int:
         size=args.size,
         dart_prob=args.dart_prob,
         workers=args.workers,
+        backend=backend_from_args(args, args.workers).kind,
+        ray_address=args.ray_address,
         seed=args.seed,
         obstacles=args.obstacles,
         max_repeats=args.max_repeats,

@@ -17,8 +17,9 @@ reproducible run to run).
 from __future__ import annotations
 
 import os
+import tempfile
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -29,6 +30,7 @@ from edgebc.runtime.atomic import atomic_write_json, atomic_write_text, staged_d
 from edgebc.runtime.cli import ArgumentParser, progress, run_cli
 from edgebc.runtime.errors import EdgeBCError
 
+from ..pool import Backend, add_backend_args, backend_from_args, run_tasks
 from . import report
 from .scoring import EpisodeResult, Trace, aggregate, score_episode
 from .suite import HELD_OUT_TOWN_SEED, ROUTES_PER_TOWN, RouteCase, Suite, SuiteError, default_suite, make_env, resolve
@@ -225,30 +227,59 @@ class EnvCache:
 
 # ---- workers ----------------------------------------------------------------------------------
 
-_WORKER: dict = {}
+
+@dataclass
+class _EpisodeWorker:
+    """A worker's state: the config with its local bundle path, the loaded driver, and its towns."""
+
+    cfg: RunConfig
+    driver: object
+    envs: EnvCache
+    keep_files: bool
+
+    def close(self) -> None:
+        self.envs.close()
 
 
-def _init_worker(cfg: RunConfig) -> None:
-    # One core per worker: parallelism comes from the episodes, not from thread pools inside each.
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    _WORKER["cfg"] = cfg
-    _WORKER["driver"] = make_driver(cfg)  # the bundle is loaded once per worker
-    _WORKER["envs"] = EnvCache(cfg)
+def _init_worker(arg: tuple[RunConfig, bool], files) -> _EpisodeWorker:
+    cfg, keep_files = arg
+    if cfg.bundle:
+        cfg = replace(cfg, bundle=files.get("bundle", cfg.bundle))  # the worker's copy on a Ray node
+    return _EpisodeWorker(cfg, make_driver(cfg), EnvCache(cfg), keep_files)  # the bundle is loaded once per worker
 
 
-def _run_in_worker(case: RouteCase, out_dir: str | None) -> dict:
-    return run_episode(
-        case, _WORKER["cfg"], _WORKER["driver"], Path(out_dir) if out_dir else None, env=_WORKER["envs"].get(case)
-    )
+def _episode_task(worker, case: RouteCase) -> dict:
+    """One episode on a worker. Its maps and videos are written to a local temp folder and returned as bytes,
+    so a worker on another machine never needs the caller's output folder."""
+    w = worker.state
+    if case.town_file:
+        case = replace(case, town_file=worker.path(case.town_file))
+    if not w.keep_files:
+        return run_episode(case, w.cfg, w.driver, None, env=w.envs.get(case)) | {"files": {}}
+    with tempfile.TemporaryDirectory(prefix="edge-run-") as tmp:
+        out = run_episode(case, w.cfg, w.driver, Path(tmp), env=w.envs.get(case))
+        out["files"] = {p.relative_to(tmp).as_posix(): p.read_bytes() for p in Path(tmp).rglob("*") if p.is_file()}
+    return out
 
 
 def run_suite(
-    suite: Suite, cfg: RunConfig, workers: int = 1, out_dir: Path | None = None, show_progress: bool | None = None
+    suite: Suite,
+    cfg: RunConfig,
+    workers: int = 1,
+    out_dir: Path | None = None,
+    show_progress: bool | None = None,
+    backend: Backend | str = "process",
 ) -> dict:
-    """Run every case of ``suite`` (in ``workers`` processes) and return the results dict of results.json."""
+    """Run every case of ``suite`` (on ``workers`` processes, or Ray) and return the results dict of results.json."""
     cases = list(suite.cases)
     workers = max(1, min(int(workers), len(cases)))
-    outs: dict[str, dict] = {}
+    if isinstance(backend, str):
+        backend = Backend(backend, workers)
+    elif backend.kind == "process":
+        backend = replace(backend, workers=workers)
+    files = {"bundle": cfg.bundle} if cfg.bundle else {}
+    files |= {c.town_file: c.town_file for c in cases if c.town_file}
+    outs: list[dict] = []
     bar = progress(
         total=len(cases),
         desc=f"edge-run {suite.name}",
@@ -257,36 +288,18 @@ def run_suite(
     )
     t0 = time.perf_counter()
     try:
-        if workers == 1:
-            driver, envs = make_driver(cfg), EnvCache(cfg)
-            try:
-                for c in cases:
-                    outs[c.id] = run_episode(c, cfg, driver, out_dir, env=envs.get(c))
-                    bar.update(1)
-            finally:
-                envs.close()
-        else:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor, as_completed
-
-            with ProcessPoolExecutor(
-                workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=(cfg,)
-            ) as pool:
-                futs = {pool.submit(_run_in_worker, c, str(out_dir) if out_dir else None): c.id for c in cases}
-                try:
-                    for f in as_completed(futs):
-                        outs[futs[f]] = f.result()
-                        bar.update(1)
-                except BaseException:
-                    for f in futs:  # one failed episode (or ^C) fails the run: do not drive the rest
-                        f.cancel()
-                    raise
+        # errors="raise": one failed episode (or ^C) fails the run, and the rest are not driven
+        for o in run_tasks(_episode_task, cases, backend, init=_init_worker, init_arg=(cfg, out_dir is not None),
+                           files=files, bar=bar):
+            for rel, data in o.value.pop("files").items():
+                (Path(out_dir) / rel).parent.mkdir(parents=True, exist_ok=True)
+                (Path(out_dir) / rel).write_bytes(data)
+            outs.append(o.value)
     finally:
         bar.close()
     wall = time.perf_counter() - t0
-    ordered = [outs[c.id] for c in cases]
-    episodes = [o["episode"] for o in ordered]
-    timings = [o["timing"] for o in ordered]
+    episodes = [o["episode"] for o in outs]
+    timings = [o["timing"] for o in outs]
     fields = EpisodeResult.__dataclass_fields__
     results = [EpisodeResult(**{k: e[k] for k in fields}) for e in episodes]
     steps = sum(t["steps"] for t in timings)
@@ -302,6 +315,7 @@ def run_suite(
         "timing": {
             "wall_s": round(wall, 3),
             "workers": workers,
+            "backend": backend.kind,
             "steps": steps,
             "steps_per_s_per_worker": round(steps / busy, 2) if busy > 0 else None,
             "realtime_factor_per_worker": round(sim / busy, 2) if busy > 0 else None,
@@ -317,10 +331,12 @@ def run_suite(
     }
 
 
-def evaluate(suite: Suite, cfg: RunConfig, out: str | os.PathLike, workers: int = 1) -> dict:
+def evaluate(
+    suite: Suite, cfg: RunConfig, out: str | os.PathLike, workers: int = 1, backend: Backend | str = "process"
+) -> dict:
     """Run the suite and write ``out/`` atomically: results.json, summary.md, maps/*.png, videos/*.mp4."""
     with staged_dir(out) as tmp:
-        results = run_suite(suite, cfg, workers, tmp)
+        results = run_suite(suite, cfg, workers, tmp, backend=backend)
         atomic_write_json(tmp / "results.json", results)
         atomic_write_text(tmp / "summary.md", report.summary_markdown(results))
     return results
@@ -390,6 +406,7 @@ def build_parser() -> ArgumentParser:
     )
     g = p.add_argument_group("execution and outputs")
     g.add_argument("--workers", type=int, default=min(4, os.cpu_count() or 1), help="parallel worker processes")
+    add_backend_args(g)
     g.add_argument("--out", metavar="DIR", help="output folder (default runs/edge-run-<name>)")
     g.add_argument("--no-plots", action="store_true", help="skip the per-episode PNG maps")
     g.add_argument("--video", action="store_true", help="also write an MP4 per episode (path images beside the map)")
@@ -468,7 +485,7 @@ def _main(argv: Sequence[str] | None) -> int:
         image_spec=policy.spec.to_dict() if policy else {},
     )
     out = Path(a.out or f"runs/edge-run-{name}")
-    results = evaluate(suite, cfg, out, workers=a.workers)
+    results = evaluate(suite, cfg, out, workers=a.workers, backend=backend_from_args(a, a.workers))
     lat = "measured per frame" if a.measured_latency else f"{latency:g} ms ({source})"
     print(f"edge-run {name}: {len(suite)} episodes, latency {lat}, control {control_hz:g} Hz")
     print(report.summary_terminal(results))

@@ -1,0 +1,406 @@
+"""Run many independent tasks (episodes, route pairs) on local worker processes or on a Ray cluster.
+
+The one home of the worker-pool code for ``edge-collect``, ``edge-run`` and ``edge-sweep``. A caller hands
+``run_tasks`` a task function, the tasks, and optionally a per-worker ``init``; it yields one ``Outcome``
+per task, in task order (or as they finish), while a bounded number are in flight.
+
+Backends:
+
+- ``process`` (default): a pool of *spawned* worker processes. Spawn, not fork: the parent may already
+  hold an onnxruntime session (edge-run measures the bundle's latency) or a PyBullet client, and neither
+  is safe to copy into a child. ``workers=1`` runs the tasks in this process, with no pool at all.
+- ``ray``: one Ray task per item (``num_cpus=1``). ``address`` (``--ray-address``, else ``RAY_ADDRESS``)
+  connects to a running cluster; without either a private local instance is started with
+  ``num_cpus=workers``, no dashboard, and quiet logs, and shut down at the end. A task whose worker
+  process dies is retried by Ray (``max_retries``) with the same task, hence the same seeds.
+
+Per-worker state: ``init(init_arg, files)`` runs once per worker process and its result reaches every
+task as ``worker.state``, so a worker loads a bundle and builds its towns once, not per episode. On the
+process backend that is the pool's initializer; on Ray, the state is cached in the worker process, keyed
+by a digest of ``init`` and ``init_arg`` (a few kept), so tasks of another run that reuse a Ray worker
+rebuild their own.
+
+Files (bundles, suite layouts): ``files={name: path}``. Tasks call ``worker.path(name)`` for a local
+path. On the process backend that is the path itself (same machine). On Ray each file or folder is
+tarred once, put in Ray's object store, and unpacked on first use into a per-node cache folder named by its
+content digest (``$TMPDIR/edgebc-ray-files/``); a path that every node sees is therefore never assumed.
+
+Errors: with ``errors="raise"`` the first task that raises stops the run and its exception is raised
+here; with ``errors="record"`` the outcome carries ``"ExceptionType: message"`` and the run goes on.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import logging
+import os
+import pickle
+import shutil
+import tarfile
+import tempfile
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, Mapping
+
+from edgebc.runtime.errors import EdgeBCError
+
+BACKENDS = ("process", "ray")
+#: Ray retries a task whose worker process died this many times (same task, same seeds).
+MAX_RETRIES = 2
+#: Per-worker states a Ray worker keeps (it may serve several runs, or a sweep's several policies).
+STATE_CACHE = 4
+#: Object store of a private local Ray instance: bundles and episode records are small, and the
+#: default (30 % of RAM) would take shared memory from every other process on a small host.
+LOCAL_OBJECT_STORE_BYTES = 256 * 2**20
+
+
+class PoolError(EdgeBCError):
+    """The execution backend cannot run: Ray missing or unreachable, a worker pool that broke."""
+
+
+@dataclass(frozen=True)
+class Backend:
+    """Where tasks run: ``kind`` 'process' or 'ray', ``workers`` in parallel, and a Ray cluster address."""
+
+    kind: str = "process"
+    workers: int = 1
+    address: str | None = None
+    max_retries: int = MAX_RETRIES
+
+    def __post_init__(self):
+        if self.kind not in BACKENDS:
+            raise PoolError(f"unknown backend {self.kind!r} (expected one of {', '.join(BACKENDS)})")
+        if int(self.workers) < 1:
+            raise PoolError(f"--workers must be >= 1, got {self.workers}")
+
+
+def add_backend_args(parser) -> None:
+    """The ``--backend`` and ``--ray-address`` flags, shared by edge-collect, edge-run and edge-sweep."""
+    parser.add_argument(
+        "--backend", choices=BACKENDS, default="process", help="where episodes run: local processes or a Ray cluster"
+    )
+    parser.add_argument(
+        "--ray-address",
+        metavar="ADDR",
+        default=None,
+        help="Ray cluster to connect to ('auto', or host:port; default: $RAY_ADDRESS, else a local instance)",
+    )
+
+
+def backend_from_args(a, workers: int) -> Backend:
+    if a.ray_address and a.backend != "ray":
+        raise PoolError("--ray-address needs --backend ray")
+    return Backend(a.backend, workers, a.ray_address)
+
+
+@dataclass
+class Outcome:
+    """One task's end: its index and task, the value it returned or the error it raised, and its wall time."""
+
+    index: int
+    task: Any
+    value: Any = None
+    error: str | None = None
+    wall_s: float = 0.0
+
+
+@dataclass
+class Worker:
+    """What a task sees of its worker: the state ``init`` built, and local paths of the shipped files."""
+
+    state: Any = None
+    files: dict[str, str] = field(default_factory=dict)
+
+    def path(self, name: str | None) -> str | None:
+        """The local path of shipped file ``name`` (a name not shipped is returned as it is)."""
+        if name is None:
+            return None
+        return self.files.get(name, name)
+
+
+def run_tasks(
+    fn: Callable[[Worker, Any], Any],
+    tasks: Iterable,
+    backend: Backend | str = "process",
+    *,
+    workers: int | None = None,
+    address: str | None = None,
+    init: Callable[[Any, Mapping[str, str]], Any] | None = None,
+    init_arg: Any = None,
+    files: Mapping[str, str | os.PathLike] | None = None,
+    ordered: bool = True,
+    window: int | None = None,
+    errors: str = "raise",
+    bar=None,
+) -> Iterator[Outcome]:
+    """Run ``fn(worker, task)`` for every task; yield an ``Outcome`` each, in task order when ``ordered``.
+
+    ``tasks`` may be endless (edge-collect stops when it has enough): at most ``window`` tasks are in
+    flight (default twice the workers). ``bar``, a progress bar, is advanced by one per finished task.
+    Closing the generator early stops the pool and cancels what is still queued.
+    """
+    if isinstance(backend, str):
+        backend = Backend(backend, workers or 1, address)
+    if errors not in ("raise", "record"):
+        raise ValueError(f"errors must be 'raise' or 'record', got {errors!r}")
+    files = {k: str(v) for k, v in (files or {}).items()}
+    runner = _run_ray if backend.kind == "ray" else (_run_inline if backend.workers == 1 else _run_processes)
+    for out in runner(fn, iter(tasks), backend, init, init_arg, files, ordered, window, errors):
+        if bar is not None:
+            bar.update(1)
+        yield out
+
+
+# ---- the task body, the same on every backend ------------------------------------------------
+
+
+def _call(fn, worker: Worker, index: int, task, errors: str) -> Outcome:
+    t0 = time.perf_counter()
+    try:
+        value = fn(worker, task)
+    except Exception as e:  # noqa: BLE001 - recorded for the caller, which decides
+        if errors == "raise":
+            raise
+        return Outcome(index, task, error=_one_line(e), wall_s=time.perf_counter() - t0)
+    return Outcome(index, task, value, wall_s=time.perf_counter() - t0)
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(f"{type(e).__name__}: {e}".split())
+
+
+def _run_inline(fn, tasks, backend, init, init_arg, files, ordered, window, errors):
+    worker = Worker(init(init_arg, files) if init else None, dict(files))
+    try:
+        for i, task in enumerate(tasks):
+            yield _call(fn, worker, i, task, errors)
+    finally:
+        _close_state(worker.state)
+
+
+def _close_state(state) -> None:
+    close = getattr(state, "close", None)
+    if callable(close):
+        close()
+
+
+# ---- process backend -------------------------------------------------------------------------
+
+_PROC_WORKER: Worker | None = None
+
+
+def _proc_init(init, init_arg, files) -> None:
+    global _PROC_WORKER
+    # One core per worker: parallelism comes from the tasks, not from thread pools inside each.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    _PROC_WORKER = Worker(init(init_arg, files) if init else None, dict(files))
+
+
+def _proc_call(fn, index, task, errors) -> Outcome:
+    return _call(fn, _PROC_WORKER, index, task, errors)
+
+
+def _run_processes(fn, tasks, backend, init, init_arg, files, ordered, window, errors):
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    n = int(backend.workers)
+    window = window or 2 * n
+    pool = ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=_proc_init,
+                               initargs=(init, init_arg, files))
+    pending: dict = {}  # future -> index
+    done: dict[int, Outcome] = {}
+    next_out = 0
+    source = enumerate(tasks)
+    exhausted = False
+    try:
+        while True:
+            while not exhausted and len(pending) + len(done) < window:
+                item = next(source, None)
+                if item is None:
+                    exhausted = True
+                    break
+                pending[pool.submit(_proc_call, fn, item[0], item[1], errors)] = item[0]
+            if not pending and not done:
+                return
+            if pending and (not ordered or next_out not in done):
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for f in finished:
+                    pending.pop(f)
+                    try:
+                        out = f.result()
+                    except BrokenProcessPool:
+                        raise PoolError("a worker process died (out of memory, or killed): run stopped") from None
+                    if not ordered:
+                        yield out
+                    else:
+                        done[out.index] = out
+            while ordered and next_out in done:
+                yield done.pop(next_out)
+                next_out += 1
+    finally:
+        for f in pending:
+            f.cancel()
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+# ---- Ray backend -----------------------------------------------------------------------------
+
+
+def _import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise PoolError("--backend ray needs Ray: pip install 'edgebc[ray]'") from None
+    return ray
+
+
+def ray_session(workers: int, address: str | None = None):
+    """Connect to ``address`` (or $RAY_ADDRESS), else start a private local Ray instance with ``workers`` CPUs.
+
+    Returns ``(ray, owned)``: ``owned`` says this call started Ray and the caller should shut it down.
+    """
+    ray = _import_ray()
+    if ray.is_initialized():
+        return ray, False
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    quiet = {"logging_level": logging.WARNING, "log_to_driver": False}
+    try:
+        if address:
+            ray.init(address=address, **quiet)
+        else:
+            # "local" forces a new instance: plain ray.init() would join any cluster left running on this host.
+            ray.init(address="local", num_cpus=int(workers), include_dashboard=False,
+                     object_store_memory=LOCAL_OBJECT_STORE_BYTES, **quiet)
+    except (ConnectionError, RuntimeError, ValueError) as e:
+        raise PoolError(f"cannot start or reach Ray at {address or 'a local instance'}: {' '.join(str(e).split())}") \
+            from None
+    return ray, True
+
+
+def _pack(path: str) -> bytes:
+    """A file or folder as tar bytes (gzip would cost more CPU than the object store saves on a bundle)."""
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w") as tar:
+        tar.add(path, arcname=Path(path).name)
+    return buf.getvalue()
+
+
+_RAY_FILES: dict[str, str] = {}  # digest -> local path, per Ray worker process
+_RAY_STATES: OrderedDict = OrderedDict()  # state key -> Worker
+
+
+def _unpacked(name: str, digest: str, data: bytes) -> str:
+    """Unpack shipped bytes once per node into a content-addressed cache folder and return the local path.
+
+    Ray ends its worker processes without running exit handlers, so a per-process temp folder would be
+    left behind by every run; one folder per distinct content is reused by every worker and run instead.
+    """
+    local = _RAY_FILES.get(digest)
+    if local is None:
+        root = Path(tempfile.gettempdir()) / "edgebc-ray-files" / digest
+        if not root.is_dir():
+            root.parent.mkdir(parents=True, exist_ok=True)
+            tmp = Path(tempfile.mkdtemp(prefix=f".{digest[:12]}-", dir=root.parent))
+            with tarfile.open(fileobj=io.BytesIO(data)) as tar:
+                tar.extractall(tmp, filter="data")
+            try:
+                os.rename(tmp, root)
+            except OSError:  # another worker on this node unpacked the same content first
+                shutil.rmtree(tmp, ignore_errors=True)
+        local = _RAY_FILES[digest] = str(root / Path(name).name)
+    return local
+
+
+def _ray_worker(state_key: str, init, init_arg, payload_ref: list) -> Worker:
+    w = _RAY_STATES.get(state_key)
+    if w is not None:
+        _RAY_STATES.move_to_end(state_key)
+        return w
+    import ray
+
+    os.environ["OMP_NUM_THREADS"] = "1"
+    shipped = ray.get(payload_ref[0])  # fetched once per worker process and state, not per task
+    files = {name: _unpacked(path, digest, data) for name, (path, digest, data) in shipped.items()}
+    w = Worker(init(init_arg, files) if init else None, files)
+    _RAY_STATES[state_key] = w
+    while len(_RAY_STATES) > STATE_CACHE:
+        _close_state(_RAY_STATES.popitem(last=False)[1].state)
+    return w
+
+
+def _ray_call(fn, state_key, init, init_arg, payload_ref, index, task, errors) -> Outcome:
+    return _call(fn, _ray_worker(state_key, init, init_arg, payload_ref), index, task, errors)
+
+
+def _run_ray(fn, tasks, backend, init, init_arg, files, ordered, window, errors):
+    ray, owned = ray_session(backend.workers, backend.address)
+    try:
+        cpus = int(ray.cluster_resources().get("CPU", backend.workers))
+        window = window or 2 * max(cpus, 1)
+        shipped = {}
+        for name, path in files.items():
+            if not Path(path).exists():
+                raise FileNotFoundError(2, "No such file or directory", path)
+            data = _pack(path)
+            shipped[name] = (path, hashlib.sha256(data).hexdigest(), data)
+        key = hashlib.sha256(pickle.dumps((getattr(init, "__qualname__", None), init_arg))
+                             + "".join(d for _, d, _ in shipped.values()).encode()).hexdigest()
+        # One put for the files: each task carries a reference (in a list, so Ray does not resolve it for
+        # every task) and a worker fetches the bytes only when it builds its state.
+        payload = [ray.put(shipped)]
+        remote = ray.remote(num_cpus=1, max_retries=backend.max_retries, retry_exceptions=False)(_ray_call)
+        pending: dict = {}  # ref -> index
+        done: dict[int, Outcome] = {}
+        next_out = 0
+        source = enumerate(tasks)
+        exhausted = False
+        try:
+            while True:
+                while not exhausted and len(pending) + len(done) < window:
+                    item = next(source, None)
+                    if item is None:
+                        exhausted = True
+                        break
+                    ref = remote.remote(fn, key, init, init_arg, payload, item[0], item[1], errors)
+                    pending[ref] = item
+                if not pending and not done:
+                    return
+                if pending and (not ordered or next_out not in done):
+                    ready, _ = ray.wait(list(pending), num_returns=1)
+                    for ref in ready:
+                        index, task = pending.pop(ref)
+                        out = _ray_result(ray, ref, index, task, errors)
+                        if not ordered:
+                            yield out
+                        else:
+                            done[out.index] = out
+                while ordered and next_out in done:
+                    yield done.pop(next_out)
+                    next_out += 1
+        finally:
+            for ref in pending:
+                ray.cancel(ref, force=False)
+    finally:
+        if owned:
+            ray.shutdown()
+
+
+
+def _ray_result(ray, ref, index, task, errors) -> Outcome:
+    from ray.exceptions import RayError, RayTaskError
+
+    try:
+        return ray.get(ref)
+    except RayTaskError as e:  # the task raised (only with errors="raise"): re-raise what it raised
+        cause = e.cause if isinstance(e.cause, BaseException) else e
+        raise cause from None
+    except RayError as e:  # retries used up, node lost, ...
+        msg = f"the worker died {MAX_RETRIES + 1} times on this task ({type(e).__name__})"
+        if errors == "raise":
+            raise PoolError(f"task {index}: {msg}") from None
+        return Outcome(index, task, error=f"WorkerDied: {msg}")
