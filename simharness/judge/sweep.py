@@ -1,0 +1,429 @@
+"""``edge-sweep SPEC.toml``: run every combination of policies x axes x seeds x routes, and tabulate it.
+
+The sweep file (see ``sweepspec``) expands to episodes; each runs as one task of ``simharness.pool``
+(local processes, or one Ray task per episode) and is scored exactly as ``edge-run`` scores it. The
+output folder holds:
+
+- ``episodes.jsonl``: every finished episode's record, appended (and synced) as it finishes, keyed by a
+  digest of its full configuration; an episode that raised is recorded with its error and the sweep goes on;
+- ``results.csv`` and ``results.md``: one row per policy x combination of swept axes: success rate, driving
+  score, collisions and infractions per km, each the mean over seed replicates with a 95 % confidence
+  interval from Student's t (``mean +- t(0.975, n-1) * sd / sqrt(n)``; none for one seed);
+- ``plots/<axis>.png``: those metrics against each swept axis;
+- ``sweep.json``: the resolved sweep, which also marks the folder as an edge-sweep output.
+
+``--resume`` keeps the finished episodes of ``episodes.jsonl`` and runs only the rest (errors are tried
+again), so a crash loses at most the episodes that were in flight. Changing the sweep file and resuming
+runs only the episodes whose configuration is new.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import sys
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+from edgebc.runtime.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
+from edgebc.runtime.cli import ArgumentParser, progress, run_cli
+
+from ..pool import Backend, add_backend_args, backend_from_args, run_tasks
+from .report import markdown_table
+from .scoring import EpisodeResult, aggregate
+from .suite import RouteCase, make_env
+from .sweepspec import AXES, PolicyRef, Sweep, SweepError, config_key, folder_digest, load_sweep
+
+OUTPUT_FORMAT = "edgebc.sweep_output"
+OUTPUT_FORMAT_VERSION = 1
+RECORDS = "episodes.jsonl"
+#: Metrics of a results row, each from one seed replicate's aggregate (edge-run's aggregate of its episodes).
+METRICS = (
+    ("success_pct", "success_rate_pct", "success %"),
+    ("driving_score", "driving_score_mean", "driving score"),
+    ("collisions_per_km", "collisions_per_km", "collisions / km"),
+    ("infractions_per_km", "infractions_per_km", "infractions / km"),
+)
+#: Envs a worker keeps (per town and control settings): building a town costs about a second.
+ENV_CACHE = 3
+
+
+@dataclass(frozen=True)
+class EpisodeTask:
+    """One episode as shipped to a worker: its key and everything that decides its result."""
+
+    key: str
+    policy: str | None  # bundle name among the shipped files, or None for the expert
+    case: RouteCase
+    run: dict  # RunConfig fields
+    env: dict  # extra DrivingEnv arguments from axes
+
+
+# ---- expansion -------------------------------------------------------------------------------
+
+
+def expand(sweep: Sweep) -> tuple[list[dict], dict[str, str]]:
+    """Every episode of the sweep as ``{"key", "config", "task"}``, and the bundle folders to ship by name."""
+    from edgebc.runtime import load
+
+    files, specs, digests = {}, {}, {}
+    for p in sweep.policies:
+        if not p.expert:
+            policy = load(p.bundle, threads=1)  # a broken bundle fails here, before any episode runs
+            specs[p.label] = policy.spec.to_dict()
+            digests[p.label] = folder_digest(p.bundle)
+            files[f"bundle:{digests[p.label]}"] = p.bundle
+    layouts = {}
+    episodes = []
+    for p in sweep.policies:
+        for combo in sweep.combos:
+            for seed in sweep.seeds:
+                cases, plan = sweep.cases(combo, seed)
+                for case in cases:
+                    run = {"control_hz": 10.0, "latency_ms": 0.0, "threads": sweep.run["threads"],
+                           "max_time_s": sweep.run["max_time_s"]} | plan.run
+                    run |= {"expert": p.expert, "image_spec": specs.get(p.label, {})}
+                    if case.town_file:
+                        layouts.setdefault(case.town_file, _file_digest(case.town_file))
+                    config = {
+                        "policy": {"expert": True} if p.expert else {"bundle_digest": digests[p.label]},
+                        "case": case.to_dict() | ({"town_file": layouts[case.town_file]} if case.town_file else {}),
+                        "seed": seed,
+                        "run": run,
+                        "env": plan.env,
+                    }
+                    key = config_key(config)
+                    name = None if p.expert else f"bundle:{digests[p.label]}"
+                    episodes.append({"key": key, "policy": p.label, "axes": combo, "seed": seed, "config": config,
+                                     "task": EpisodeTask(key, name, case, run, plan.env)})
+    seen = set()
+    unique = [e for e in episodes if not (e["key"] in seen or seen.add(e["key"]))]
+    files |= {f: f for f in layouts}
+    return unique, files
+
+
+def _file_digest(path: str) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:20]
+
+
+# ---- worker side -----------------------------------------------------------------------------
+
+
+class SweepWorker:
+    """A worker's caches: one loaded policy per bundle, and the last few envs (towns x control settings).
+
+    Reuse is safe: a policy's ``act`` keeps no state between frames, and ``reset`` rebuilds the PyBullet
+    world exactly, so a cached env gives the result a fresh one would (the backend test checks it)."""
+
+    def __init__(self, files):
+        self.files = files
+        self.drivers: dict[str, object] = {}
+        self.envs: OrderedDict = OrderedDict()
+
+    def driver(self, name: str | None, threads: int):
+        from .evaluate import ExpertDriver, PolicyDriver
+
+        if name is None:
+            return ExpertDriver()
+        if name not in self.drivers:
+            from edgebc.runtime import load
+
+            self.drivers[name] = PolicyDriver(load(self.files.get(name, name), threads=threads))
+        return self.drivers[name]
+
+    def env(self, case: RouteCase, kwargs: dict):
+        key = (case.town_key, json.dumps({k: str(v) for k, v in kwargs.items()}, sort_keys=True))
+        env = self.envs.pop(key, None)
+        if env is None:
+            env = make_env(case, **kwargs)
+        self.envs[key] = env
+        while len(self.envs) > ENV_CACHE:
+            self.envs.popitem(last=False)[1].close()
+        return env
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
+        self.envs.clear()
+
+
+def _init_worker(_arg, files) -> SweepWorker:
+    return SweepWorker(files)
+
+
+def _episode_task(worker, task: EpisodeTask) -> dict:
+    from .evaluate import RunConfig, env_kwargs, run_episode
+
+    w: SweepWorker = worker.state
+    cfg = RunConfig(bundle=worker.path(task.policy), latency_source="fixed (sweep)", plots=False, **task.run)
+    case = task.case if not task.case.town_file else _with_town_file(task.case, worker.path(task.case.town_file))
+    env = w.env(case, env_kwargs(cfg) | task.env)
+    return run_episode(case, cfg, w.driver(task.policy, cfg.threads), None, env=env)
+
+
+def _with_town_file(case: RouteCase, path: str) -> RouteCase:
+    from dataclasses import replace
+
+    return replace(case, town_file=path)
+
+
+# ---- the output folder -----------------------------------------------------------------------
+
+
+def open_output(out: Path, resume: bool) -> dict[str, dict]:
+    """Check that ``out`` may be written, and return the finished records already in it (by key)."""
+    marker = out / "sweep.json"
+    if out.exists() and not out.is_dir():
+        raise SweepError(f"--out {out} is a file, not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        try:
+            ours = json.loads(marker.read_text()).get("format") == OUTPUT_FORMAT
+        except (OSError, ValueError, AttributeError):
+            ours = False
+        if not ours:
+            raise SweepError(f"--out {out} is not empty and not an edge-sweep output: choose another folder")
+        if not resume:
+            raise SweepError(f"--out {out} holds a sweep already: pass --resume to continue it, or choose another")
+    out.mkdir(parents=True, exist_ok=True)
+    return read_records(out / RECORDS)
+
+
+def read_records(path: Path) -> dict[str, dict]:
+    """The records of ``episodes.jsonl`` by key (the last one of a key wins); a line cut short by a crash is
+    dropped from the file, so appending goes on from a clean line."""
+    if not path.is_file():
+        return {}
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        data = data[: data.rfind(b"\n") + 1]
+        atomic_write_bytes(path, data)
+    records = {}
+    for line in data.decode("utf-8").splitlines():
+        try:
+            r = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(r, dict) and "key" in r:
+            records[r["key"]] = r
+    return records
+
+
+class RecordLog:
+    """``episodes.jsonl``, appended one synced line per finished episode."""
+
+    def __init__(self, path: Path):
+        self.f = open(path, "a", encoding="utf-8")
+
+    def append(self, record: dict) -> None:
+        self.f.write(json.dumps(record, sort_keys=True, separators=(",", ":")) + "\n")
+        self.f.flush()
+        os.fsync(self.f.fileno())
+
+    def close(self) -> None:
+        self.f.close()
+
+
+# ---- tables and plots ------------------------------------------------------------------------
+
+
+def mean_ci(values: Sequence[float]) -> tuple[float | None, float | None, float | None]:
+    """Mean and 95 % Student-t confidence interval of ``values`` (None bounds for fewer than two)."""
+    xs = [float(v) for v in values if v is not None]
+    if not xs:
+        return None, None, None
+    m = sum(xs) / len(xs)
+    if len(xs) < 2:
+        return m, None, None
+    from scipy import stats
+
+    sd = math.sqrt(sum((x - m) ** 2 for x in xs) / (len(xs) - 1))
+    half = float(stats.t.ppf(0.975, len(xs) - 1)) * sd / math.sqrt(len(xs))
+    return m, m - half, m + half
+
+
+def results_rows(sweep: Sweep, episodes: list[dict], records: dict[str, dict]) -> list[dict]:
+    """One row per policy x combination: the mean and CI of each metric over seed replicates."""
+    fields = EpisodeResult.__dataclass_fields__
+    groups: dict[tuple, dict[int, list]] = OrderedDict()
+    errors: dict[tuple, int] = {}
+    for e in episodes:
+        gk = (e["policy"], json.dumps(e["axes"], sort_keys=True))
+        groups.setdefault(gk, {})
+        r = records.get(e["key"])
+        if r is None or "error" in r:
+            errors[gk] = errors.get(gk, 0) + (r is not None)
+            continue
+        groups[gk].setdefault(e["seed"], []).append(EpisodeResult(**{k: r["episode"][k] for k in fields}))
+    rows = []
+    for (policy, axes_json), by_seed in groups.items():
+        per_seed = [aggregate(v) for _, v in sorted(by_seed.items())]
+        row = {"policy": policy, **json.loads(axes_json), "seeds": len(per_seed),
+               "episodes": sum(a["episodes"] for a in per_seed), "errors": errors.get((policy, axes_json), 0)}
+        for name, key, _ in METRICS:
+            m, lo, hi = mean_ci([a.get(key) for a in per_seed])
+            row |= {name: _r(m), f"{name}_ci_low": _r(lo), f"{name}_ci_high": _r(hi)}
+        rows.append(row)
+    return rows
+
+
+def _r(v):
+    return None if v is None else round(v, 3)
+
+
+def results_csv(rows: list[dict], axes: list[str]) -> str:
+    cols = ["policy", *axes, "seeds", "episodes", "errors"]
+    cols += [c for name, _, _ in METRICS for c in (name, f"{name}_ci_low", f"{name}_ci_high")]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, cols, extrasaction="ignore", lineterminator="\n")
+    w.writeheader()
+    w.writerows({c: ("" if r.get(c) is None else r.get(c)) for c in cols} for r in rows)
+    return buf.getvalue()
+
+
+def results_markdown(sweep: Sweep, rows: list[dict], axes: list[str], backend: str) -> str:
+    def cell(r, name):
+        m, lo, hi = r[name], r[f"{name}_ci_low"], r[f"{name}_ci_high"]
+        if m is None:
+            return "-"
+        return f"{m:.1f}" if lo is None else f"{m:.1f} [{lo:.1f}, {hi:.1f}]"
+
+    header = ["policy", *axes, "seeds", "episodes", "errors", *(label for _, _, label in METRICS)]
+    body = [[r["policy"], *(r.get(a) for a in axes), r["seeds"], r["episodes"], r["errors"],
+             *(cell(r, name) for name, _, _ in METRICS)] for r in rows]
+    return (f"# edge-sweep {sweep.name}\n\n"
+            f"{len(rows)} rows; each metric is the mean over seed replicates with a 95 % confidence interval "
+            f"(Student's t) in brackets where there are two or more. Backend: {backend}.\n\n"
+            + markdown_table(header, body) + "\n")
+
+
+def axis_plots(rows: list[dict], axes: list[str]) -> dict[str, bytes]:
+    """One PNG per swept axis with more than one value: each metric against it, one line per other setting."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pngs = {}
+    for axis in axes:
+        values = sorted({r[axis] for r in rows}, key=lambda v: (isinstance(v, str), v))
+        if len(values) < 2:
+            continue
+        lines: dict[str, list[dict]] = OrderedDict()
+        for r in rows:
+            label = ", ".join([r["policy"]] + [f"{a}={r[a]}" for a in axes if a != axis])
+            lines.setdefault(label, []).append(r)
+        fig, axs = plt.subplots(1, len(METRICS), figsize=(4.2 * len(METRICS), 3.4), squeeze=False)
+        for ax, (name, _, label) in zip(axs[0], METRICS):
+            for line, rs in lines.items():
+                rs = sorted(rs, key=lambda r: values.index(r[axis]))
+                xs = [values.index(r[axis]) if isinstance(values[0], str) else r[axis] for r in rs]
+                ys = [r[name] if r[name] is not None else math.nan for r in rs]
+                lo = [(y - r[f"{name}_ci_low"]) if r[f"{name}_ci_low"] is not None else 0 for y, r in zip(ys, rs)]
+                hi = [(r[f"{name}_ci_high"] - y) if r[f"{name}_ci_high"] is not None else 0 for y, r in zip(ys, rs)]
+                ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=line)
+            ax.set_xlabel(axis)
+            ax.set_title(label)
+            if isinstance(values[0], str):
+                ax.set_xticks(range(len(values)), values)
+        axs[0][0].legend(fontsize=7)
+        fig.tight_layout()
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=90)
+        plt.close(fig)
+        pngs[f"plots/{axis}.png"] = buf.getvalue()
+    return pngs
+
+
+# ---- the sweep -------------------------------------------------------------------------------
+
+
+def run_sweep(sweep: Sweep, out: str | os.PathLike, backend: Backend, resume: bool = False,
+              show_progress: bool | None = None) -> dict:
+    """Run the sweep's unfinished episodes into ``out`` and write its tables and plots; returns a summary."""
+    out = Path(out)
+    episodes, files = expand(sweep)
+    records = open_output(out, resume)
+    axes = [a for a in AXES if a in sweep.axes]
+    marker = {"format": OUTPUT_FORMAT, "format_version": OUTPUT_FORMAT_VERSION, "sweep": sweep.to_dict(),
+              "episodes": len(episodes)}
+    atomic_write_json(out / "sweep.json", marker)
+    todo = [e for e in episodes if "episode" not in records.get(e["key"], {})]
+    by_key = {e["key"]: e for e in episodes}
+    bar = progress(total=len(episodes), initial=len(episodes) - len(todo), desc=f"edge-sweep {sweep.name}",
+                   unit="ep", disable=None if show_progress is None else not show_progress)
+    log = RecordLog(out / RECORDS)
+    ran = failed = 0
+    try:
+        for o in run_tasks(_episode_task, [e["task"] for e in todo], backend, init=_init_worker, files=files,
+                           ordered=False, errors="record", bar=bar):
+            e = by_key[o.task.key]
+            rec = {"key": e["key"], "policy": e["policy"], "axes": e["axes"], "seed": e["seed"], "config": e["config"]}
+            if o.error is not None:
+                rec["error"] = o.error
+                failed += 1
+            else:
+                rec |= {"episode": o.value["episode"], "timing": o.value["timing"]}
+            records[e["key"]] = rec
+            log.append(rec)
+            ran += 1
+    finally:
+        log.close()
+        bar.close()
+    rows = results_rows(sweep, episodes, records)
+    atomic_write_text(out / "results.csv", results_csv(rows, axes))
+    atomic_write_text(out / "results.md", results_markdown(sweep, rows, axes, backend.kind))
+    for rel, png in axis_plots(rows, axes).items():
+        atomic_write_bytes(out / rel, png)
+    return {"episodes": len(episodes), "ran": ran, "skipped": len(episodes) - len(todo), "errors": failed,
+            "rows": rows, "out": str(out)}
+
+
+# ---- CLI -------------------------------------------------------------------------------------
+
+
+def build_parser() -> ArgumentParser:
+    p = ArgumentParser(
+        prog="edge-sweep",
+        description="Run every combination of policies, axes (latency, control rate, towns) and seeds in a sweep "
+        "file, and write one results table (CSV, Markdown), plots against each axis and every episode's record.",
+    )
+    p.add_argument("spec", metavar="SPEC.toml", help="the sweep file")
+    p.add_argument("--out", metavar="DIR", help="output folder (default runs/edge-sweep-<name>)")
+    p.add_argument("--resume", action="store_true", help="keep the episodes already in --out and run the rest")
+    p.add_argument("--workers", type=int, default=min(4, os.cpu_count() or 1),
+                   help="parallel worker processes (with --backend ray and no address: the local instance's CPUs)")
+    add_backend_args(p)
+    return p
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    a = build_parser().parse_args(argv)
+    if a.workers < 1:
+        raise SweepError(f"--workers must be >= 1, got {a.workers}")
+    backend = backend_from_args(a, a.workers)
+    sweep = load_sweep(a.spec)
+    out = Path(a.out or f"runs/edge-sweep-{sweep.name}")
+    res = run_sweep(sweep, out, backend, resume=a.resume)
+    print(f"edge-sweep {sweep.name}: {res['episodes']} episodes ({res['skipped']} kept from before, {res['ran']} run, "
+          f"{res['errors']} errors) on {backend.kind}")
+    axes = [x for x in AXES if x in sweep.axes]
+    print(results_markdown(sweep, res["rows"], axes, backend.kind).split("\n\n", 2)[2], end="")
+    print(f"results: {out / 'results.csv'}  {out / 'results.md'}  records: {out / RECORDS}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_cli("edge-sweep", _main, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
+
+__all__ = ["EpisodeTask", "PolicyRef", "expand", "main", "run_sweep"]

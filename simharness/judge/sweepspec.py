@@ -1,0 +1,317 @@
+"""The ``edge-sweep`` file: which policies, which routes, which axes to vary; validated by one typed schema.
+
+A sweep file (TOML)::
+
+    name = "latency-vs-rate"            # optional: names the default output folder
+    policies = ["expert", "runs/edgecnn/bundle"]   # "expert" or bundle folders (relative to this file)
+    seeds = 3                           # replicates (0, 1, 2) or a list; the 95 % CI is over these
+
+    [suite]                             # either a saved suite (routes pinned) ...
+    # file = "suite.json"
+    town_seeds = "1000-1003"            # ... or generated towns (a list or a range), pooled in each row,
+    routes_per_town = 2                 #     this many routes in each, per seed replicate
+    # town_file = "layout.json"         #     or routes in one layout file
+
+    [axes]                              # every combination is one row of the results
+    latency_ms = [0, 100, 200]
+    control_hz = [10, 5]
+    # town_seed = [1000, 1001]          # one row per town instead of pooling them
+    # town_scale = ["small", "town01"]
+
+    [run]
+    max_time_s = 90                     # optional episode time limit
+    threads = 1                         # onnxruntime threads per episode
+
+Axes plug in by registration: ``register_axis(Axis(...))`` adds a typed key under ``[axes]`` and says how a
+value changes an episode (its suite, its ``RunConfig`` fields, or extra ``DrivingEnv`` arguments). Axes that
+arrive later (scenario, traffic density, noise, dynamics, device profile) are one registration each.
+
+A seed replicate is a fresh draw of everything random in an episode. With generated towns that includes
+its routes: replicate ``s`` drives route indices ``s*R .. s*R+R-1`` of every town (``R`` routes per town).
+With a suite file the routes stay pinned and only the episode's reset seed changes (replicate 0 keeps the
+suite's own seed); the world has no other randomness today, so such replicates repeat each other.
+"""
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import os
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Annotated, Any, Callable, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator
+
+from edgebc.runtime.errors import EdgeBCError
+
+from ..world.town import SCALES
+from .suite import HELD_OUT_TOWN_SEED, RouteCase, Suite, SuiteError, episode_seed
+
+
+class SweepError(EdgeBCError):
+    """A sweep file is missing or invalid, or its output folder cannot be used; the message names the key."""
+
+
+# ---- the episode a combination of axis values makes ------------------------------------------
+
+
+@dataclass
+class EpisodePlan:
+    """What the axes decide for one combination, before its routes are drawn.
+
+    ``suite``: how routes are drawn (town seeds, scale, ...); ``run``: ``RunConfig`` fields;
+    ``env``: extra ``DrivingEnv`` keyword arguments.
+    """
+
+    suite: dict[str, Any] = field(default_factory=dict)
+    run: dict[str, Any] = field(default_factory=dict)
+    env: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Axis:
+    """One dimension a sweep can vary: its key under ``[axes]``, the type of a value, and how a value applies."""
+
+    name: str
+    type: Any
+    apply: Callable[[EpisodePlan, Any], None]
+    help: str = ""
+    suite_level: bool = False  # it changes which routes are drawn (so it cannot vary a pinned suite file)
+
+
+AXES: dict[str, Axis] = {}
+
+
+def register_axis(axis: Axis) -> Axis:
+    """Add ``axis`` to the sweep schema (a later registration under the same name replaces it)."""
+    AXES[axis.name] = axis
+    return axis
+
+
+def _set(section: str, key: str) -> Callable[[EpisodePlan, Any], None]:
+    def apply(plan: EpisodePlan, value) -> None:
+        getattr(plan, section)[key] = value
+
+    return apply
+
+
+register_axis(Axis("latency_ms", Annotated[float, Field(ge=0.0)], _set("run", "latency_ms"),
+                   "fixed in-loop latency per action, ms"))
+register_axis(Axis("control_hz", Annotated[float, Field(gt=0.0, le=120.0)], _set("run", "control_hz"),
+                   "control rate, Hz"))
+register_axis(Axis("town_seed", Annotated[int, Field(ge=0)], lambda p, v: p.suite.update(town_seeds=[v]),
+                   "generated town seed (one row per town)", suite_level=True))
+register_axis(Axis("town_scale", Literal[tuple(sorted(SCALES))], _set("suite", "town_scale"),
+                   "town generator scale", suite_level=True))
+
+
+# ---- the schema ------------------------------------------------------------------------------
+
+
+def _seed_list(text: str) -> list[int]:
+    seeds: list[int] = []
+    for part in str(text).split(","):
+        part = part.strip()
+        if "-" in part[1:]:
+            lo, hi = part.split("-", 1)
+            seeds.extend(range(int(lo), int(hi) + 1))
+        else:
+            seeds.append(int(part))
+    return seeds
+
+
+class SuiteSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    file: str | None = None
+    town_seeds: list[int] = [HELD_OUT_TOWN_SEED]
+    routes_per_town: int = Field(2, ge=1)
+    town_scale: str | None = None
+    town_file: str | None = None
+
+    @field_validator("town_seeds", mode="before")
+    @classmethod
+    def _seeds(cls, v):
+        if isinstance(v, (str, int)):
+            try:
+                v = _seed_list(str(v))
+            except ValueError:
+                raise ValueError("expected a list of seeds, or a range such as \"1000-1003\"") from None
+        if isinstance(v, list) and (not v or any(isinstance(s, int) and s < 0 for s in v)):
+            raise ValueError("town seeds must be a non-empty list of seeds >= 0")
+        return v
+
+
+class RunSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    max_time_s: float | None = Field(None, gt=0)
+    threads: int = Field(1, ge=1)
+
+
+def _axes_model():
+    fields = {}
+    for a in AXES.values():
+        fields[a.name] = (list[a.type] | None, Field(None, min_length=1, description=a.help))
+    return create_model("Axes", __config__=ConfigDict(extra="forbid"), **fields)
+
+
+def _sweep_model():
+    return create_model(
+        "SweepFile",
+        __config__=ConfigDict(extra="forbid"),
+        name=(str | None, None),
+        policies=(list[str], Field(min_length=1)),
+        seeds=(int | list[int], 1),
+        suite=(SuiteSpec, SuiteSpec()),
+        axes=(_axes_model(), None),
+        run=(RunSpec, RunSpec()),
+    )
+
+
+def _error_line(where: str, err: ValidationError) -> str:
+    e = err.errors()[0]
+    key = "".join(f"[{p}]" if isinstance(p, int) else (f".{p}" if i else str(p)) for i, p in enumerate(e["loc"]))
+    msg = e["msg"]
+    if e["type"] == "extra_forbidden":
+        msg = "unknown key" + (f" (axes known: {', '.join(AXES)})" if e["loc"][:1] == ("axes",) else "")
+    elif e["type"] == "missing":
+        msg = "required key is missing"
+    more = f" (and {len(err.errors()) - 1} more)" if len(err.errors()) > 1 else ""
+    return f"{where}: {key or '(top level)'}: {msg}{more}"
+
+
+# ---- the loaded sweep ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PolicyRef:
+    """A policy of the sweep: the expert, or a bundle folder (absolute path)."""
+
+    label: str
+    bundle: str | None = None
+
+    @property
+    def expert(self) -> bool:
+        return self.bundle is None
+
+
+@dataclass
+class Sweep:
+    """A validated sweep file, with paths resolved against the file's folder."""
+
+    name: str
+    policies: list[PolicyRef]
+    seeds: list[int]
+    suite: dict
+    axes: dict[str, list]
+    run: dict
+    source: str = ""
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "policies": [p.__dict__ for p in self.policies], "seeds": self.seeds,
+                "suite": self.suite, "axes": self.axes, "run": self.run, "source": self.source}
+
+    @property
+    def combos(self) -> list[dict[str, Any]]:
+        """Every combination of the swept axis values, in registry order (axes not swept are absent)."""
+        names = [n for n in AXES if n in self.axes]
+        return [dict(zip(names, values)) for values in itertools.product(*(self.axes[n] for n in names))]
+
+    def cases(self, combo: dict[str, Any], seed: int) -> tuple[list[RouteCase], EpisodePlan]:
+        """The routes of one combination and seed replicate, and what its axes set for each episode."""
+        plan = EpisodePlan(suite={k: v for k, v in self.suite.items() if k != "file"})
+        for name, value in combo.items():
+            AXES[name].apply(plan, value)
+        if self.suite.get("file"):
+            pinned = Suite.load(self.suite["file"])
+            return [c if seed == 0 else replace(c, seed=_replicate_seed(c.seed, seed)) for c in pinned.cases], plan
+        s = plan.suite
+        per = int(s["routes_per_town"])
+        if s.get("town_file"):
+            cases = [RouteCase(f"{Path(s['town_file']).stem}-r{ri:02d}", route_index=ri, seed=ri,
+                               town_file=s["town_file"]) for ri in range(seed * per, (seed + 1) * per)]
+            return cases, plan
+        cases = [RouteCase(f"t{ts}-r{ri:02d}", town_seed=ts, route_index=ri, seed=episode_seed(ts, ri),
+                           town_scale=s.get("town_scale"))
+                 for ts in s["town_seeds"] for ri in range(seed * per, (seed + 1) * per)]
+        return cases, plan
+
+
+def _replicate_seed(seed: int, replicate: int) -> int:
+    import numpy as np
+
+    return int(np.random.SeedSequence([int(seed), int(replicate)]).generate_state(1)[0] & 0x7FFFFFFF)
+
+
+def load_sweep(path: str | os.PathLike) -> Sweep:
+    """Read and validate a sweep file; a bad one raises ``SweepError`` naming the file and the key."""
+    path = Path(path)
+    if not path.is_file():
+        raise SweepError(f"sweep file not found: {path}")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise SweepError(f"{path}: not valid TOML ({' '.join(str(e).split())})") from None
+    return sweep_from_dict(data, base=path.parent, where=str(path))
+
+
+def sweep_from_dict(data: dict, base: Path = Path("."), where: str = "sweep") -> Sweep:
+    try:
+        spec = _sweep_model().model_validate(data)
+    except ValidationError as e:
+        raise SweepError(_error_line(where, e)) from None
+    axes = {k: v for k, v in (spec.axes.model_dump() if spec.axes else {}).items() if v is not None}
+    suite = spec.suite.model_dump()
+    if suite["file"] and any(AXES[a].suite_level for a in axes):
+        bad = next(a for a in axes if AXES[a].suite_level)
+        raise SweepError(f"{where}: axes.{bad}: cannot vary the towns of a pinned suite.file")
+    for key in ("file", "town_file"):
+        if suite[key]:
+            p = Path(suite[key]) if Path(suite[key]).is_absolute() else (base / suite[key])
+            if not p.is_file():
+                raise SweepError(f"{where}: suite.{key}: file not found: {p}")
+            suite[key] = str(p.resolve())
+    if suite["file"]:
+        try:
+            Suite.load(suite["file"])
+        except SuiteError as e:
+            raise SweepError(f"{where}: suite.file: {e}") from None
+    if suite["town_scale"] is not None and suite["town_scale"] not in SCALES:
+        raise SweepError(f"{where}: suite.town_scale: expected one of {', '.join(sorted(SCALES))}")
+    seeds = list(range(spec.seeds)) if isinstance(spec.seeds, int) else list(spec.seeds)
+    if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
+        raise SweepError(f"{where}: seeds: give a count >= 1 or a list of distinct seeds >= 0")
+    policies, labels = [], set()
+    for i, p in enumerate(spec.policies):
+        if p == "expert":
+            ref = PolicyRef("expert")
+        else:
+            folder = Path(p) if Path(p).is_absolute() else base / p
+            if not (folder / "manifest.json").is_file():
+                raise SweepError(f"{where}: policies[{i}]: no bundle at {folder} (a folder written by edge-export)")
+            ref = PolicyRef(folder.name if folder.name not in labels else p, str(folder.resolve()))
+        if ref.label in labels:
+            raise SweepError(f"{where}: policies[{i}]: {p!r} is listed twice")
+        labels.add(ref.label)
+        policies.append(ref)
+    name = spec.name or Path(where).stem
+    return Sweep(name, policies, seeds, suite, axes, spec.run.model_dump(), source=where)
+
+
+def config_key(config: dict) -> str:
+    """The key of an episode: a digest of its full configuration (policy content, route, axes, seed, run)."""
+    text = json.dumps(config, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def folder_digest(path: str | os.PathLike) -> str:
+    """A digest of a bundle folder's files (names and bytes): a re-exported bundle is a new policy."""
+    h = hashlib.sha256()
+    root = Path(path)
+    for p in sorted(q for q in root.rglob("*") if q.is_file()):
+        h.update(p.relative_to(root).as_posix().encode() + b"\0")
+        h.update(hashlib.sha256(p.read_bytes()).digest())
+    return h.hexdigest()[:20]
