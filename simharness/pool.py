@@ -396,9 +396,11 @@ def _ray_result(ray, ref, index, task, errors) -> Outcome:
 
     try:
         return ray.get(ref)
-    except RayTaskError as e:  # the task raised (only with errors="raise"): re-raise what it raised
+    except RayTaskError as e:  # the task raised, or its arguments could not be unpacked on the worker
         cause = e.cause if isinstance(e.cause, BaseException) else e
-        raise cause from None
+        if errors == "raise":
+            raise cause from None
+        return Outcome(index, task, error=_one_line(cause))
     except RayError as e:  # retries used up, node lost, ...
         msg = f"the worker died {MAX_RETRIES + 1} times on this task ({type(e).__name__})"
         if errors == "raise":

@@ -81,3 +81,18 @@ def _group_alive(pgid: int) -> bool:
     # zombies still count for killpg(0); the group is done when only zombies are left
     out = subprocess.run(["ps", "-o", "stat=", "-g", str(pgid)], capture_output=True, text=True).stdout.split()
     return any(not s.startswith("Z") for s in out)
+
+
+def die_once(worker, x: int) -> int:
+    """A pool task that kills its worker process the first time it meets task 1 (a marker file in the folder
+    ``worker.state`` remembers), then returns ``10 * x``: for the test that a dead worker's task is retried.
+    It lives here, not in the test, because Ray workers import task functions by module name."""
+    marker = Path(worker.state) / f"died-{x}"
+    if x == 1 and not marker.exists():
+        marker.write_text("")
+        os._exit(1)
+    return x * 10
+
+
+def folder_state(arg, files):
+    return arg
