@@ -167,8 +167,9 @@ def _call(fn, worker: Worker, index: int, task, errors: str) -> Outcome:
     return Outcome(index, task, value, wall_s=time.perf_counter() - t0)
 
 
-def _one_line(e: BaseException) -> str:
-    return " ".join(f"{type(e).__name__}: {e}".split())
+def _one_line(e: BaseException, limit: int = 500) -> str:
+    text = " ".join(f"{type(e).__name__}: {e}".split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _run_inline(fn, tasks, backend, init, init_arg, files, ordered, window, errors):
@@ -271,6 +272,7 @@ def ray_session(workers: int, address: str | None = None):
     quiet = {"logging_level": logging.WARNING, "log_to_driver": False}
     try:
         if address:
+            _check_reachable(address)
             ray.init(address=address, **quiet)
         else:
             # "local" forces a new instance: plain ray.init() would join any cluster left running on this host.
@@ -280,6 +282,28 @@ def ray_session(workers: int, address: str | None = None):
         raise PoolError(f"cannot start or reach Ray at {address or 'a local instance'}: {' '.join(str(e).split())}") \
             from None
     return ray, True
+
+
+def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """Fail in seconds on a host:port nobody listens on (Ray itself retries for about a minute)."""
+    import socket
+
+    if address == "auto":
+        try:  # the address `ray start` left in this host's temp folder, possibly of a cluster long gone
+            from ray._private.services import canonicalize_bootstrap_address
+
+            address = canonicalize_bootstrap_address("auto") or address
+        except Exception:  # noqa: BLE001 - a private helper: without it Ray resolves "auto" itself
+            return
+    hostport = address.split("://", 1)[-1]
+    host, _, port = hostport.rpartition(":")
+    if not host or not port.isdigit():
+        return  # "auto" and the like: Ray resolves them itself, and fails fast when there is nothing
+    try:
+        socket.create_connection((host, int(port)), timeout_s).close()
+    except OSError as e:
+        raise PoolError(f"cannot reach a Ray cluster at {address} ({e.strerror or e}): start one with ray start") \
+            from None
 
 
 def _pack(path: str) -> bytes:
