@@ -30,9 +30,10 @@ def train_inline(root: Path, n: int, epochs: int) -> Path:
 
 
 def percentiles(samples_s: list[float], scale: float = 1e3) -> dict:
-    a = np.asarray(samples_s) * scale
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "mean": float(a.mean()),
-            "min": float(a.min()), "n": int(len(a))}
+    """The profiler's latency statistics of samples in seconds, scaled (1e3: ms, 1e6: us)."""
+    from edgebc.runtime.profiler import latency_stats
+
+    return latency_stats(np.asarray(samples_s) * scale)
 
 
 def time_policy(bundle: Path, threads: int, frames: np.ndarray, n: int, warmup: int) -> dict:

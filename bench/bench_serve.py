@@ -60,11 +60,13 @@ def start_server(bundle: Path, threads: int, workers: int = 1) -> tuple[subproce
 
 
 def _summary(concurrency: int, count: int, latencies: list[float], errors: dict[str, int], wall: float) -> dict:
-    lat = np.asarray(latencies) * 1e3
+    from edgebc.runtime.profiler import latency_stats
+
+    stats = latency_stats(np.asarray(latencies) * 1e3) if latencies else {}
     done = len(latencies) + sum(errors.values())
 
-    def pct(q: float):
-        return round(float(np.percentile(lat, q)), 3) if lat.size else None
+    def pct(key: str):
+        return round(stats[key], 3) if stats else None
 
     return {
         "concurrency": concurrency,
@@ -74,10 +76,10 @@ def _summary(concurrency: int, count: int, latencies: list[float], errors: dict[
         "error_kinds": errors,
         "seconds": round(wall, 3),
         "rps": round(len(latencies) / wall, 1) if wall else 0.0,
-        "p50_ms": pct(50),
-        "p90_ms": pct(90),
-        "p99_ms": pct(99),
-        "max_ms": round(float(lat.max()), 3) if lat.size else None,
+        "p50_ms": pct("p50"),
+        "p90_ms": pct("p90"),
+        "p99_ms": pct("p99"),
+        "max_ms": pct("max"),
         "time_capped": done < count,
     }
 

@@ -1,23 +1,18 @@
-"""Helpers shared by the benchmarks: where results go, and the host facts every result records."""
+"""Helpers shared by the benchmarks: where results go, and the host facts (the profiler's) every result records."""
 from __future__ import annotations
 
-import os
-import platform
 import time
 from pathlib import Path
 
 from edgebc.runtime.atomic import atomic_write_json
+from edgebc.runtime.profiler.stats import host_facts
 
 RESULTS = Path(__file__).parent / "results"
 
 
 def host_info() -> dict:
-    import psutil
-
-    return {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-            "load_avg_1min": round(os.getloadavg()[0], 2),
-            "ram_gb": round(psutil.virtual_memory().total / 2**30, 1), "python": platform.python_version(),
-            "when": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    """The profiler's host facts (one definition for every figure edgebc reports) and when the run happened."""
+    return host_facts() | {"when": time.strftime("%Y-%m-%dT%H:%M:%S")}
 
 
 def write_result(name: str, result: dict) -> Path:

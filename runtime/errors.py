@@ -20,3 +20,7 @@ class BundleError(EdgeBCError):
 
 class ProfileError(EdgeBCError):
     """A device profile TOML is missing or invalid."""
+
+
+class MissingExtra(EdgeBCError, ImportError):
+    """An optional part of edgebc is used but its extra (``pip install edgebc[NAME]``) is not installed."""

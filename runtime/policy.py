@@ -65,6 +65,7 @@ class Policy:
         self.kind = manifest["kind"]
         self.precision = manifest.get("precision", "fp32")
         self._buf = np.zeros((1, 1, *self.spec.shape), dtype=np.float32)  # reused by act(): no per-call allocation
+        self.last_stages_ns = (0, 0, 0)
 
     def __repr__(self) -> str:
         size = f"{self.spec.height}x{self.spec.width}"
@@ -76,10 +77,18 @@ class Policy:
         return self._buf
 
     def act(self, image: np.ndarray, *, resize: bool = False) -> Decision:
-        t0 = time.perf_counter()
-        probs = self.backend.predict_proba(self.preprocess(image, resize=resize))[0]
+        """Decide for one frame. The preprocess / inference / postprocess split (ns) is left on ``last_stages_ns``."""
+        clock = time.perf_counter_ns
+        t0 = clock()
+        x = self.preprocess(image, resize=resize)
+        t1 = clock()
+        probs = self.backend.predict_proba(x)[0]
+        t2 = clock()
         i = int(np.argmax(probs))
-        return Decision(ACTIONS[i], i, probs, (time.perf_counter() - t0) * 1e3)
+        t3 = clock()
+        # Three subtractions per frame: the profiler times exactly this code instead of a copy of it.
+        self.last_stages_ns = (t1 - t0, t2 - t1, t3 - t2)
+        return Decision(ACTIONS[i], i, probs, (t3 - t0) / 1e6)
 
     def median_act_ms(self, frames: int = 30, warmup: int = 3) -> float:
         """Median ``act`` latency (ms) on a path-like frame (one vertical line), after ``warmup`` calls."""

@@ -1,0 +1,93 @@
+"""edge-profile's command line: parse the flags, profile the bundle, write and print the report."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from ..cli import ArgumentParser, run_cli
+from ..device import load_profile, profile_names
+from ..errors import BundleError
+from .budget import profile_bundle
+from .report import summary_table, write_report
+
+DESCRIPTION = "Does a bundle fit a device? Latency, memory and size measured against a device profile."
+
+
+def _positive(kind):
+    def parse(s: str):
+        v = kind(s)
+        if v < 0:
+            raise ValueError(s)
+        return v
+
+    parse.__name__ = f"non-negative {kind.__name__}"
+    return parse
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    ap = ArgumentParser(prog="edge-profile", description=DESCRIPTION)
+    ap.add_argument("bundle", nargs="?", help="exported bundle folder (made by edge-export)")
+    ap.add_argument(
+        "--profile",
+        default="cpu-2core",
+        help="device profile: a packaged name (NAME or NAME:POWER_MODE, see --list) or a .toml path",
+    )
+    ap.add_argument(
+        "--images",
+        help="dataset folder or labels CSV whose path images are the inputs (default: the packaged sample frames)",
+    )
+    ap.add_argument("--frames", type=_positive(int), default=1000, help="timed frames (at least)")
+    ap.add_argument(
+        "--min-seconds",
+        type=_positive(float),
+        default=2.0,
+        help="timed duration (at least); the longer of the two wins",
+    )
+    ap.add_argument(
+        "--warmup", type=_positive(int), default=50, help="untimed warm-up frames after the first inference"
+    )
+    ap.add_argument(
+        "--max-frames", type=_positive(int), default=50_000, help="hard cap on timed frames (keeps profile.json small)"
+    )
+    ap.add_argument("--out", help="output folder; None = ./profile-<bundle>-<profile>")
+    ap.add_argument("--strict", action="store_true", help="exit 1 when any budget verdict fails")
+    ap.add_argument("--list", action="store_true", help="list the packaged device profiles and exit")
+    args = ap.parse_args(argv)
+    if args.list:
+        for n in profile_names():
+            p = load_profile(n)
+            modes = ", ".join(m.name for m in p.power_modes) or "-"
+            est = f"speed estimate {p.speed_estimate.relative_speed:g}" if p.speed_estimate else "no speed estimate"
+            print(
+                f"{n:17s} {p.threads} threads; {p.budget.derivation()}; {p.budget.memory_mb:g} MB; "
+                f"{p.budget.model_size_mb:g} MB on disk; power modes: {modes}; {est}\n{'':17s} {p.description}"
+            )
+        return 0
+    if not args.bundle:
+        ap.error("the bundle argument is required")
+    prof = load_profile(args.profile)
+    if not Path(args.bundle).exists():
+        raise BundleError(f"bundle not found: {args.bundle}")
+    report = profile_bundle(
+        args.bundle,
+        prof,
+        images=args.images,
+        frames=max(1, args.frames),
+        min_seconds=args.min_seconds,
+        warmup=args.warmup,
+        max_frames=max(1, args.max_frames),
+    )
+    out = Path(args.out or f"profile-{report['bundle']['name']}-{prof.name.replace(':', '-')}")
+    write_report(report, out)
+    print(f"{report['bundle']['name']} on {prof.name}: {report['emulation']['summary']}")
+    print(summary_table(report))
+    for w in report["warnings"]:
+        print(f"warning: {w}", file=sys.stderr)
+    print(f"verdict: {'PASS' if report['pass'] else 'FAIL'}; wrote {out}/profile.json, profile.md, latency_hist.png")
+    return 1 if args.strict and not report["pass"] else 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_cli("edge-profile", _main, argv)

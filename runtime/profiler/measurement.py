@@ -1,0 +1,107 @@
+"""Run one measurement of a bundle in a fresh process (``measure``), and the frames it is measured on."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from ..errors import EdgeBCError, ProfileError
+
+#: Frames handed to the subprocess (cycled): enough variety, and a buffer small next to the model (~1 MB at 64x64).
+MAX_UNIQUE_FRAMES = 256
+SAMPLE_FRAMES = "sample_frames.npz"
+
+
+def measure(
+    bundle: str | os.PathLike,
+    images: np.ndarray,
+    *,
+    threads: int | None = None,
+    frames: int = 1000,
+    min_seconds: float = 2.0,
+    warmup: int = 50,
+    max_frames: int = 50_000,
+    cpus: Sequence[int] | None = None,
+    timeout: float = 900.0,
+) -> dict:
+    """Run one measurement in a fresh subprocess and return its raw result.
+
+    ``images``: N x H x W uint8 path images (cycled; at most MAX_UNIQUE_FRAMES are sent).
+    Returns pid, import/load/first-inference ms, frames, seconds, CPU use, memory (kB, VmRSS/VmHWM at
+    start, after import, after load, end) and per-stage samples in ns. Errors in the subprocess are
+    re-raised here as the same edgebc error type.
+    """
+    images = np.ascontiguousarray(np.asarray(images)[:MAX_UNIQUE_FRAMES])
+    if images.dtype != np.uint8 or images.ndim != 3 or len(images) == 0:
+        raise ProfileError(f"frames must be a non-empty N x H x W uint8 array, got {images.shape} {images.dtype}")
+    if not np.any(images):
+        raise ProfileError("all frames are zero: profile on real path images (--images DATASET)")
+    with tempfile.TemporaryDirectory(prefix="edge-profile-") as tmp:
+        tmp = Path(tmp)
+        np.save(tmp / "frames.npy", images)
+        spec = {
+            "bundle": str(Path(bundle).resolve()),
+            "frames": str(tmp / "frames.npy"),
+            "result": str(tmp / "result.json"),
+            "threads": threads,
+            "frames_min": int(frames),
+            "min_seconds": float(min_seconds),
+            "warmup": int(warmup),
+            "max_frames": int(max(max_frames, 1)),
+            "cpus": list(cpus) if cpus else None,
+        }
+        (tmp / "spec.json").write_text(json.dumps(spec))
+        env = dict(os.environ)
+        if threads:
+            env["OMP_NUM_THREADS"] = str(threads)  # nothing else in the process may spawn more threads than the cap
+        cmd = [sys.executable, "-m", "edgebc.runtime.profiler.worker", str(tmp / "spec.json")]
+        try:
+            proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+        except subprocess.TimeoutExpired:
+            raise ProfileError(
+                f"measuring {bundle} took longer than {timeout:g} s; use fewer --frames or --min-seconds"
+            ) from None
+        rpath = tmp / "result.json"
+        if not rpath.exists():
+            tail = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+            raise ProfileError(f"the measuring process for {bundle} died (exit {proc.returncode}): {tail}")
+        result = json.loads(rpath.read_text())
+    if "error" in result:
+        err = result["error"]
+        from .. import errors
+
+        cls = getattr(errors, err["type"], ProfileError)
+        raise (cls if isinstance(cls, type) and issubclass(cls, EdgeBCError) else ProfileError)(err["message"])
+    return result
+
+
+# ---- inputs --------------------------------------------------------------------------------
+
+
+def sample_frames() -> tuple[np.ndarray, str]:
+    """The path images shipped with edgebc (``edgebc.profiles/sample_frames.npz``) and where they came from."""
+    from importlib import resources
+
+    res = resources.files("edgebc.profiles") / SAMPLE_FRAMES
+    if not res.is_file():
+        raise ProfileError(f"edgebc.profiles/{SAMPLE_FRAMES} is missing from this install; pass --images DATASET")
+    with res.open("rb") as f, np.load(f) as z:
+        return np.asarray(z["images"]), str(z["source"]) if "source" in z else "packaged sample"
+
+
+def load_frames(images: str | os.PathLike | None) -> tuple[np.ndarray, str]:
+    """Frames from a dataset folder / labels CSV, else the packaged sample."""
+    if images is None:
+        frames, source = sample_frames()
+        return frames, f"packaged sample ({source})"
+    from ..dataset import load_dataset
+
+    ds = load_dataset(images)
+    return ds.images, f"dataset {images}"
