@@ -47,7 +47,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 from edgebc.runtime.errors import EdgeBCError
 
 from ..world.town import SCALES
-from .suite import HELD_OUT_TOWN_SEED, RouteCase, Suite, SuiteError, episode_seed
+from .suite import HELD_OUT_TOWN_SEEDS_FROM, RouteCase, Suite, SuiteError, episode_seed
 
 
 class SweepError(EdgeBCError):
@@ -126,7 +126,7 @@ class SuiteSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     file: str | None = None
-    town_seeds: list[int] = [HELD_OUT_TOWN_SEED]
+    town_seeds: list[int] = [HELD_OUT_TOWN_SEEDS_FROM]
     routes_per_town: int = Field(2, ge=1)
     town_scale: str | None = None
     town_file: str | None = None

@@ -31,8 +31,7 @@ def without_timing(results: dict) -> str:
 
 def test_edge_run_results_are_identical_on_ray(tmp_path, cluster, toy_bundle):
     suite = default_suite(routes=3, routes_per_town=3)
-    cfg = RunConfig(bundle=str(toy_bundle), latency_ms=50.0, max_time_s=3.0, plots=True,
-                    image_spec={"height": 64, "width": 64, "view": "camera"})
+    cfg = RunConfig(bundle=str(toy_bundle), latency_ms=50.0, max_time_s=3.0, plots=True)
     local = evaluate(suite, cfg, tmp_path / "process", workers=2)
     remote = evaluate(suite, cfg, tmp_path / "ray", workers=2, backend=Backend("ray", 2, cluster))
     assert remote["timing"]["backend"] == "ray" and local["timing"]["backend"] == "process"
