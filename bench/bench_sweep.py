@@ -38,6 +38,7 @@ def _sweep_file(tmp: Path, episodes: int, max_time_s: float | None) -> Path:
 
 def _one(spec: Path, tmp: Path, backend: Backend) -> dict:
     out = tmp / f"out-{backend.kind}-{backend.workers}"
+    load = os.getloadavg()[0]  # other users of a shared host show here: the figures below are theirs too
     t0 = time.perf_counter()
     res = run_sweep(load_sweep(spec), out, backend, show_progress=False)
     wall = time.perf_counter() - t0
@@ -51,7 +52,8 @@ def _one(spec: Path, tmp: Path, backend: Backend) -> dict:
     n = res["episodes"]
     return {"backend": backend.kind, "workers": backend.workers, "episodes": n, "errors": res["errors"],
             "wall_s": round(wall, 2), "episodes_per_s": round(n / wall, 3), "steps": steps,
-            "episode_busy_s_mean": round(busy / n, 3), "steps_per_s_per_worker": round(steps / busy, 1)}
+            "episode_busy_s_mean": round(busy / n, 3), "steps_per_s_per_worker": round(steps / busy, 1),
+            "load_avg_1min_before": round(load, 2)}
 
 
 def ray_overhead(rounds: int, tasks: int) -> dict:

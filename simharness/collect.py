@@ -1,9 +1,10 @@
 """``edge-collect``: drive the expert over routes and write a behavior-cloning dataset.
 
 Routes come in pairs A->B and B->A so that left and right turns balance. Work is split by route
-pair over worker processes; every pair has its own seed, and results are written in pair order,
-so the dataset depends on ``--seed`` and the town, never on ``--workers``. With DART noise
-(``--dart-prob``) the executed steering is sometimes perturbed while the label stays the expert's.
+pair over worker processes or Ray tasks (``simharness.pool``); every pair has its own seed, and results
+are written in pair order, so the dataset depends on ``--seed`` and the town, never on ``--workers``
+or ``--backend``. With DART noise (``--dart-prob``) the executed steering is sometimes perturbed while
+the label stays the expert's.
 
 Town seeds 0..999 are for collection (the default is 0); 1000 and up are kept for closed-loop
 evaluation, so a policy is judged in towns it never saw.

@@ -398,7 +398,7 @@ def _run_ray(fn, tasks, backend, init, init_arg, files, ordered, window, errors)
                     ready, _ = ray.wait(list(pending), num_returns=1)
                     for ref in ready:
                         index, task = pending.pop(ref)
-                        out = _ray_result(ray, ref, index, task, errors)
+                        out = _ray_result(ray, ref, index, task, errors, backend.max_retries)
                         if not ordered:
                             yield out
                         else:
@@ -415,7 +415,7 @@ def _run_ray(fn, tasks, backend, init, init_arg, files, ordered, window, errors)
 
 
 
-def _ray_result(ray, ref, index, task, errors) -> Outcome:
+def _ray_result(ray, ref, index, task, errors, retries: int) -> Outcome:
     from ray.exceptions import RayError, RayTaskError
 
     try:
@@ -426,7 +426,7 @@ def _ray_result(ray, ref, index, task, errors) -> Outcome:
             raise cause from None
         return Outcome(index, task, error=_one_line(cause))
     except RayError as e:  # retries used up, node lost, ...
-        msg = f"the worker died {MAX_RETRIES + 1} times on this task ({type(e).__name__})"
+        msg = f"the worker died {retries + 1} times on this task ({type(e).__name__})"
         if errors == "raise":
             raise PoolError(f"task {index}: {msg}") from None
         return Outcome(index, task, error=f"WorkerDied: {msg}")
