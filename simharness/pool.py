@@ -79,20 +79,25 @@ class Backend:
 def add_backend_args(parser) -> None:
     """The ``--backend`` and ``--ray-address`` flags, shared by edge-collect, edge-run and edge-sweep."""
     parser.add_argument(
-        "--backend", choices=BACKENDS, default="process", help="where episodes run: local processes or a Ray cluster"
+        "--backend",
+        choices=BACKENDS,
+        default=None,
+        help="where episodes run: local processes, or Ray (default: process; ray when --ray-address is given)",
     )
     parser.add_argument(
         "--ray-address",
         metavar="ADDR",
         default=None,
-        help="Ray cluster to connect to ('auto', or host:port; default: $RAY_ADDRESS, else a local instance)",
+        help="Ray cluster to run on ('auto' finds the one on this node, or host:port; with --backend ray and "
+        "no address: $RAY_ADDRESS, else a private local instance)",
     )
 
 
 def backend_from_args(a, workers: int) -> Backend:
-    if a.ray_address and a.backend != "ray":
+    if a.ray_address and a.backend == "process":
         raise PoolError("--ray-address needs --backend ray")
-    return Backend(a.backend, workers, a.ray_address)
+    kind = a.backend or ("ray" if a.ray_address else "process")
+    return Backend(kind, workers, a.ray_address)
 
 
 @dataclass

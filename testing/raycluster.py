@@ -58,6 +58,18 @@ def ray_cluster(num_cpus: int = 2, timeout: float = 90.0) -> Iterator[str]:
         yield address
     finally:
         stop(proc)
+        _forget(address)
+
+
+def _forget(address: str) -> None:
+    """Drop the head's address from Ray's "current cluster" file (``ray stop`` would), so a later
+    ``--ray-address auto`` does not find this stopped cluster."""
+    import tempfile
+
+    current = Path(tempfile.gettempdir()) / "ray" / "ray_current_cluster"
+    with contextlib.suppress(OSError):
+        if current.read_text().strip() == address:
+            current.unlink()
 
 
 def stop(proc: subprocess.Popen, grace: float = 5.0) -> None:

@@ -163,3 +163,9 @@ def test_a_sweep_spec_names_its_axes_and_rejects_towns_on_a_pinned_suite(tmp_pat
     (c0, _), (c1, _) = s.cases({}, 0), s.cases({}, 1)
     assert [c.seed for c in c0] == [1000000, 1000001] and [c.start for c in c0] == [c.start for c in c1]
     assert [c.seed for c in c1] != [c.seed for c in c0]
+
+
+def test_a_ray_address_with_the_process_backend_is_one_line(tmp_path, capsys):
+    rc = main([str(write(tmp_path, SWEEP)), "--backend", "process", "--ray-address", "auto"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err == "edge-sweep: error: --ray-address needs --backend ray"
