@@ -27,6 +27,7 @@ content digest (``$TMPDIR/edgebc-ray-files/``); a path that every node sees is t
 
 Errors: with ``errors="raise"`` the first task that raises stops the run and its exception is raised
 here; with ``errors="record"`` the outcome carries ``"ExceptionType: message"`` and the run goes on.
+A worker process that dies stops a process-backend run (``PoolError``); Ray retries it instead.
 """
 from __future__ import annotations
 
@@ -377,7 +378,8 @@ def _run_ray(fn, tasks, backend, init, init_arg, files, ordered, window, errors)
                 raise FileNotFoundError(2, "No such file or directory", path)
             data = _pack(path)
             shipped[name] = (path, hashlib.sha256(data).hexdigest(), data)
-        key = hashlib.sha256(pickle.dumps((getattr(init, "__qualname__", None), init_arg))
+        init_name = f"{getattr(init, '__module__', '')}.{getattr(init, '__qualname__', '')}" if init else None
+        key = hashlib.sha256(pickle.dumps((init_name, init_arg))
                              + "".join(d for _, d, _ in shipped.values()).encode()).hexdigest()
         # One put for the files: each task carries a reference (in a list, so Ray does not resolve it for
         # every task) and a worker fetches the bytes only when it builds its state.
