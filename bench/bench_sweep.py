@@ -1,7 +1,7 @@
 """edge-sweep throughput on this host: episodes/s on the process and Ray backends at 1 and 2 workers, and Ray's
 per-task overhead (a no-op task's round trip, no-op tasks/s through the pool, and the extra wall time per episode).
 
-    python -m bench.bench_sweep [--quick] [--episodes 6]
+    python -m bench.bench_sweep [--quick] [--episodes 6] [--repeat 2]
 
 Each backend runs the same expert sweep (full-length routes in held-out towns) through ``run_sweep``, the code
 ``edge-sweep`` runs. The Ray runs use a private local instance (``num_cpus`` = workers), started before the
@@ -81,41 +81,50 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="2 short episodes per run instead of full routes")
     ap.add_argument("--episodes", type=int, default=6, help="episodes per backend run")
+    ap.add_argument("--repeat", type=int, default=2, help="runs of each backend (the best is summarised)")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     episodes = 2 if args.quick else args.episodes
     tmp = Path(tempfile.mkdtemp(prefix="bench_sweep."))
-    runs, ray_init = [], {}
+    runs, ray_init, overhead = [], [], {}
     try:
         spec = _sweep_file(tmp, episodes, 10.0 if args.quick else None)
-        for w in (1, 2):
-            runs.append(_one(spec, tmp, Backend("process", w)))
-            print(runs[-1], flush=True)
-        for w in (1, 2):
-            t0 = time.perf_counter()
-            ray, _ = ray_session(w)  # started before the clock; run_sweep reuses it
-            ray_init[str(w)] = round(time.perf_counter() - t0, 2)
-            try:
-                runs.append(_one(spec, tmp, Backend("ray", w)))
+        for rep in range(args.repeat):  # interleaved, so a change in the host's load hits every backend alike
+            for w in (1, 2):
+                runs.append(_one(spec, tmp, Backend("process", w)))
                 print(runs[-1], flush=True)
-                if w == 2:
-                    overhead = ray_overhead(rounds=50 if args.quick else 200, tasks=40 if args.quick else 200)
-            finally:
-                ray.shutdown()
+            for w in (1, 2):
+                t0 = time.perf_counter()
+                ray, _ = ray_session(w)  # started before the clock; run_sweep reuses it
+                ray_init.append(round(time.perf_counter() - t0, 2))
+                try:
+                    runs.append(_one(spec, tmp, Backend("ray", w)))
+                    print(runs[-1], flush=True)
+                    if w == 2 and rep == 0:
+                        overhead = ray_overhead(rounds=50 if args.quick else 200, tasks=40 if args.quick else 200)
+                finally:
+                    ray.shutdown()
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    by = {(r["backend"], r["workers"]): r for r in runs}
-    extra = {str(w): round(by[("ray", w)]["wall_s"] / episodes - by[("process", w)]["wall_s"] / episodes, 3)
+    best = {}
+    for r in runs:  # the least disturbed of the repeats
+        k = f"{r['backend']}_{r['workers']}w"
+        if k not in best or r["episodes_per_s"] > best[k]["episodes_per_s"]:
+            best[k] = r
+    summary = {k: {"episodes_per_s": r["episodes_per_s"], "episode_busy_s_mean": r["episode_busy_s_mean"],
+                   "wall_s": r["wall_s"]} for k, r in sorted(best.items())}
+    extra = {f"{w}w": round(best[f"ray_{w}w"]["wall_s"] / episodes - best[f"process_{w}w"]["wall_s"] / episodes, 3)
              for w in (1, 2)}
-    overhead |= {"ray_local_init_s": ray_init, "ray_minus_process_wall_s_per_episode": extra}
+    overhead |= {"ray_local_init_s": ray_init, "ray_minus_process_wall_s_per_episode_best": extra}
     # Projection: episodes split over N nodes x C cores, each costing the measured busy time plus Ray's
-    # per-task round trip; plus one startup. The busy time is from the process backend at 1 worker.
-    cost = by[("process", 1)]["episode_busy_s_mean"] + overhead["noop_round_trip_ms"] / 1e3
+    # per-task round trip; plus one startup. The busy time is the best process-backend run at 1 worker.
+    cost = best["process_1w"]["episode_busy_s_mean"] + overhead["noop_round_trip_ms"] / 1e3
     est = {f"{n}_nodes_x_2_cores_min": round(10_000 * cost / (n * 2) / 60, 1) for n in (1, 4, 16, 64)}
-    result = {"quick": args.quick, "episodes_per_run": episodes, "runs": runs, "ray_overhead": overhead,
+    result = {"quick": args.quick, "episodes_per_run": episodes, "best": summary, "runs": runs,
+              "ray_overhead": overhead,
               "estimate_10k_episodes": {"episode_cost_s": round(cost, 3), **est,
                                         "formula": "10000 * (episode busy s + Ray round trip) / (nodes * cores)"}}
-    print(result["ray_overhead"], result["estimate_10k_episodes"])
+    print(result["best"], result["ray_overhead"], result["estimate_10k_episodes"], sep="\n")
     write_result("sweep", result)
     return 0
 
