@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import hmac
+import ipaddress
 import json
 import logging
 import os
@@ -34,95 +36,43 @@ from fastapi import Depends, FastAPI, Header, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from pydantic import BaseModel, Field, TypeAdapter, ValidationError
+from pydantic import BaseModel, TypeAdapter, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 
-from edgebc.runtime.actions import ACTIONS, action_id
+from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.cli import ArgumentParser, run_cli
 from edgebc.runtime.errors import EdgeBCError
 
-from .decode import BODY_TYPES, JSON_TYPE, RAW_TYPE, ImageDecoder, RequestError, media_type
+from .decode import BODY_TYPES, JSON_TYPE, RAW_TYPE, ImageBody, ImageDecoder, RequestError, media_type
+from .docs import add_offline_docs
 from .metrics import Metrics
 from .recorder import ID_PATTERN, DemoRecorder
+from .schemas import (
+    ACT_PARAMS,
+    IMAGE_ERRORS,
+    ActionQuery,
+    ActJSON,
+    ActResponse,
+    DemoJSON,
+    DemoResponse,
+    body_doc,
+    error_responses,
+)
+from .server import DEFAULT_HEAD_TIMEOUT, ServerConfig
+from .server import run as run_server
 
 log = logging.getLogger("edgebc.serve")
 
 DEFAULT_MAX_BODY = 2_000_000
 DEFAULT_MAX_PIXELS = 2048 * 2048
 INLINE_MAX_MS = 2.0  # policies quicker than this decide on the event loop (see create_app) ...
-INLINE_MAX_BODY = 64_000
+INLINE_MAX_BODY = 64_000  # ... for bodies this small (parsing JSON and base64 is cheap) ...
+INLINE_MAX_FRAMES = 4  # ... declaring at most this many of the policy's frames in pixels (decoding is cheap)
 TOKEN_ENV = "EDGEBC_API_TOKEN"
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
-
-
-# ---------------------------------------------------------------------------- schemas
-class Probs(BaseModel):
-    forward: float
-    left: float
-    right: float
-    stop: float
-
-
-class ActResponse(BaseModel):
-    action: str = Field(description=f"one of {', '.join(ACTIONS)}")
-    action_id: int = Field(ge=0, le=len(ACTIONS) - 1)
-    probs: Probs
-    latency_ms: float = Field(description="time spent in Policy.act (decode and HTTP excluded)")
-    model: str
-    request_id: str
-
-
-class ActJSON(BaseModel):
-    """An image in a JSON body: base64 of a PNG/JPEG file, or of raw uint8 pixels when ``shape`` is given."""
-
-    image_b64: str
-    shape: str | None = Field(None, description="HxW or HxWxC for raw pixels, e.g. 64x64", examples=["64x64"])
-    resize: bool = False
-
-
-class DemoJSON(ActJSON):
-    action: str = Field(description=f"the human's action: {', '.join(ACTIONS)} (or fwd, or 0-3)")
-    session_id: str | None = Field(None, pattern=ID_PATTERN)
-    episode_id: str | None = Field(None, pattern=ID_PATTERN)
-    step: int | None = Field(None, ge=0, le=10**9)
-
-
-class DemoResponse(BaseModel):
-    file: str = Field(description="the image's path inside the record dir (chosen by the server)")
-    action: str
-    action_id: int
-    episode: str
-    frames: int = Field(description="rows in labels.csv after this one")
-    request_id: str
-
-
-class ErrorBody(BaseModel):
-    error: str = Field(description="stable machine-readable code, e.g. wrong_size")
-    message: str
-    status: int
-    request_id: str | None = None
-    expected_shape: list[int] | None = None
-    expected: list[str] | None = None
-    errors: list[Any] | None = None
-
-
-_ERRORS = {s: {"model": ErrorBody} for s in (400, 401, 404, 413, 415, 422)}
-
-
-def _body_doc(model: type[BaseModel]) -> dict:
-    binary = {"schema": {"type": "string", "format": "binary"}}
-    return {
-        "requestBody": {
-            "required": True,
-            "content": {
-                "image/png": binary,
-                "image/jpeg": binary,
-                RAW_TYPE: binary,
-                JSON_TYPE: {"schema": model.model_json_schema(ref_template="#/components/schemas/{model}")},
-            },
-        }
-    }
+#: Host headers a server without a token answers: loopback names, with or without a port.
+_LOOPBACK_HOST = re.compile(rb"^(localhost|127\.0\.0\.1|\[::1\])(:[0-9]{1,5})?$", re.IGNORECASE)
 
 
 # ------------------------------------------------------------------------- middleware
@@ -161,9 +111,39 @@ class RequestMetrics:
             self.metrics.observe(scope["method"], route, status, time.perf_counter() - t0)
 
 
+class LoopbackHostOnly:
+    """Pure ASGI middleware: refuse (403) a request whose Host is not a loopback name.
+
+    A server without a token trusts whoever reaches it, which on loopback means this machine. A web
+    page cannot reach it directly, but it can through DNS rebinding: its own name, re-resolved to
+    127.0.0.1, makes the browser send the page's requests here, with the page's name as the Host.
+    """
+
+    def __init__(self, app, metrics: Metrics):
+        self.app = app
+        self.metrics = metrics
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        host = next((v for k, v in scope["headers"] if k == b"host"), b"")
+        if _LOOPBACK_HOST.match(host):
+            return await self.app(scope, receive, send)
+        self.metrics.error("unmatched", "host_not_allowed")
+        body = {
+            "error": "host_not_allowed",
+            "message": "this server has no token and answers only loopback hosts (localhost, 127.0.0.1, [::1]); "
+            "start it with a token to serve other names",
+            "status": 403,
+            "request_id": scope.get("state", {}).get("request_id"),
+        }
+        await JSONResponse(body, status_code=403)(scope, receive, send)
+
+
 # --------------------------------------------------------------------------------- app
-async def read_body(request: Request, limit: int) -> bytes:
-    """The body, refused with 413 as soon as it passes ``limit`` bytes (checked while streaming, not after).
+async def read_body(request: Request, limit: int, timeout: float) -> bytes:
+    """The body, refused with 413 as soon as it passes ``limit`` bytes (checked while streaming, not after),
+    and with 408 when it has not all arrived ``timeout`` seconds after its head (a stalled client).
 
     Not FastAPI's ``max_body_size``: its 413 is plain text, and every refusal here is a JSON error.
     """
@@ -175,39 +155,19 @@ async def read_body(request: Request, limit: int) -> bytes:
             raise RequestError(413, "body_too_large", f"body is {declared} bytes, the limit is {limit}")
     chunks, size = [], 0
     try:
-        async for chunk in request.stream():
-            size += len(chunk)
-            if size > limit:
-                raise RequestError(413, "body_too_large", f"body is over the limit of {limit} bytes")
-            chunks.append(chunk)
+        async with asyncio.timeout(timeout):
+            async for chunk in request.stream():
+                size += len(chunk)
+                if size > limit:
+                    raise RequestError(413, "body_too_large", f"body is over the limit of {limit} bytes")
+                chunks.append(chunk)
     except ClientDisconnect:
         raise RequestError(400, "truncated_body", "client disconnected before the whole body arrived") from None
+    except TimeoutError:
+        raise RequestError(408, "body_timeout", f"the body did not arrive within {timeout:g} s") from None
     return b"".join(chunks)
 
 
-_ACT_PARAMS = [
-    {
-        "name": "resize",
-        "in": "query",
-        "required": False,
-        "description": "resize an image of another size instead of refusing it",
-        "schema": {"type": "boolean", "default": False},
-    },
-    {
-        "name": "shape",
-        "in": "query",
-        "required": False,
-        "description": "raw bodies: HxW or HxWxC",
-        "schema": {"type": "string", "examples": ["64x64"]},
-    },
-    {
-        "name": "x-image-shape",
-        "in": "header",
-        "required": False,
-        "description": "raw bodies: HxW or HxWxC",
-        "schema": {"type": "string"},
-    },
-]
 _BOOL = TypeAdapter(bool)  # pydantic's parsing, as FastAPI's Query(bool) does it
 
 
@@ -234,6 +194,14 @@ def _content_type(request: Request) -> str:
     return mtype
 
 
+def _invalid(errs: list[dict], message: str) -> RequestError:
+    """422 for failed validation; ``unknown_action`` when the action is all that is wrong."""
+    errs = [{k: err[k] for k in ("type", "loc", "msg")} for err in errs]
+    if errs and all(err["type"] == "unknown_action" for err in errs):
+        return RequestError(422, "unknown_action", errs[0]["msg"], expected=list(ACTIONS))
+    return RequestError(422, "invalid_request", message, errors=errs)
+
+
 def _parse_json(model: type[BaseModel], body: bytes) -> BaseModel:
     if not body:
         raise RequestError(400, "empty_body", "request body is empty; send a JSON object")
@@ -243,7 +211,23 @@ def _parse_json(model: type[BaseModel], body: bytes) -> BaseModel:
         errs = e.errors(include_url=False, include_context=False, include_input=False)
         if any(err["type"] == "json_invalid" for err in errs):
             raise RequestError(400, "bad_json", "body is not valid JSON") from None
-        raise RequestError(422, "invalid_request", "JSON body does not match the schema", errors=errs) from None
+        raise _invalid(errs, "JSON body does not match the schema") from None
+
+
+_HOST_PATH = re.compile(r"(?<![\w:/.~-])(?:~|[A-Za-z]:)?(?:[/\\][^\s/\\'\"(),;]+)+[/\\]?")
+
+
+def without_host_paths(value: Any) -> Any:
+    """``value`` (a manifest) with every absolute path cut to its last part: ``/home/me/runs/r1/policy.pt``
+    becomes ``policy.pt``. What a file was is in its name and hash; where it lay on the exporting host
+    (user names, folder layout) is nobody's business on an unauthenticated route."""
+    if isinstance(value, dict):
+        return {k: without_host_paths(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [without_host_paths(v) for v in value]
+    if isinstance(value, str):
+        return _HOST_PATH.sub(lambda m: re.split(r"[/\\]", m.group().rstrip("/\\"))[-1], value)
+    return value
 
 
 def create_app(
@@ -255,23 +239,32 @@ def create_app(
     max_body_bytes: int = DEFAULT_MAX_BODY,
     cors_origins: Sequence[str] = (),
     max_image_pixels: int = DEFAULT_MAX_PIXELS,
+    loopback_hosts_only: bool | None = None,
+    body_timeout: float = DEFAULT_HEAD_TIMEOUT,
 ) -> FastAPI:
     """The FastAPI app serving ``bundle``; loads it now, so a bad bundle fails here (BundleError), not on a request.
 
     ``threads`` is onnxruntime's intra-op thread count, default 1: concurrency comes from requests,
     and one 64x64 frame gains nothing from more threads on a 2-core board (they would spin on the
     core the event loop needs). An /act request is decoded and decided on the event loop itself when
-    the policy is quick (warm ``act`` under ``INLINE_MAX_MS``, as edgecnn's ~0.1 ms is) and the body
-    frame-sized (``INLINE_MAX_BODY``): a hop to a thread costs more than such a request and, through
-    the GIL's 5 ms switch interval, lengthens the latency tail. Otherwise it goes to one dedicated
-    thread, so a slow model or a big image to resize does not stall /healthz. ``Policy.act`` reuses
-    one input buffer, so a lock keeps two calls from overlapping. /demonstrations decode and write
-    on a small pool of their own, so disk fsyncs never delay an /act answer.
+    the policy is quick (warm ``act`` under ``INLINE_MAX_MS``, as edgecnn's ~0.1 ms is), the body
+    small (``INLINE_MAX_BODY``) and the image it *declares* small (``INLINE_MAX_FRAMES`` frames of
+    pixels, read from its header: a 32 kB PNG can declare 2048x2048, ~200 ms to decode): a hop to a
+    thread costs more than such a request and, through the GIL's 5 ms switch interval, lengthens the
+    latency tail. Otherwise it goes to one dedicated thread, so a slow model or a big image to resize
+    does not stall /healthz. ``Policy.act`` reuses one input buffer, so a lock keeps two calls from
+    overlapping. /demonstrations decode and write on a small pool of their own, so disk fsyncs never
+    delay an /act answer.
+
+    ``loopback_hosts_only`` (default: when there is no token) refuses requests whose Host header is
+    not a loopback name (DNS rebinding). ``body_timeout`` bounds how long a body may take to arrive.
     """
     from edgebc.runtime import load
 
     if max_body_bytes < 1:
         raise ValueError(f"max_body_bytes must be >= 1, got {max_body_bytes}")
+    if token is not None and not token:
+        raise ValueError("token must not be empty (None for no token)")
     policy = load(bundle, threads=threads or 1)
     recorder = (
         DemoRecorder(record_dir, meta={"image_spec": policy.manifest["image_spec"], "bundle": policy.name})
@@ -279,20 +272,30 @@ def create_app(
         else None
     )
     decoder = ImageDecoder(policy.spec.shape, max_image_pixels)
+    inline_pixels = INLINE_MAX_FRAMES * policy.spec.height * policy.spec.width
     infer_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="edgebc-infer")
     inline = policy.median_act_ms(frames=5) < INLINE_MAX_MS  # a few ms at start-up
     io_pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="edgebc-io")
     metrics = Metrics({"name": policy.name, "kind": policy.kind, "precision": policy.precision})
     token_bytes = token.encode() if token else None
+    manifest = without_host_paths(policy.manifest)
 
     @contextlib.asynccontextmanager
     async def lifespan(_app: FastAPI):
         yield
         infer_pool.shutdown(wait=True)
         io_pool.shutdown(wait=True)
+        if recorder is not None:
+            recorder.close()
 
     app = FastAPI(
-        title="edgebc serve", version="1", description=__doc__, lifespan=lifespan, responses={404: {"model": ErrorBody}}
+        title="edgebc serve",
+        version="1",
+        description=__doc__,
+        lifespan=lifespan,
+        responses=error_responses(404, 405),
+        docs_url=None,
+        redoc_url=None,
     )
     app.state.policy, app.state.recorder, app.state.metrics = policy, recorder, metrics
 
@@ -305,24 +308,29 @@ def create_app(
 
     guarded = [Depends(require_token)] if token_bytes else []
 
-    def decode(body: bytes, mtype: str, shape: str | None, resize: bool, model: type[BaseModel]):
-        """Body -> (image, parsed JSON or None), in a worker thread."""
+    def check(body: bytes, mtype: str, shape: str | None, resize: bool, model: type[BaseModel]):
+        """Body -> (ImageBody checked from its header, parsed JSON or None); nothing decoded yet."""
         if mtype == JSON_TYPE:
             req = _parse_json(model, body)
-            return decoder.base64(req.image_b64, req.shape, resize=req.resize or resize), req
+            return decoder.check_base64(req.image_b64, req.shape, resize=req.resize or resize), req
         if mtype == RAW_TYPE:
-            return decoder.raw(body, shape, resize=resize), None
-        return decoder.encoded(body, mtype, resize=resize), None
+            return decoder.check_raw(body, shape, resize=resize), None
+        return decoder.check_encoded(body, mtype, resize=resize), None
 
     act_lock = threading.Lock()  # inline and thread-pool requests can overlap; act() must not
 
-    def decide(body: bytes, mtype: str, shape: str | None, resize: bool):
-        image, _ = decode(body, mtype, shape, resize, ActJSON)
+    def decide(image: ImageBody):
+        pixels = decoder.decode(image)
         with act_lock:
-            return policy.act(image)
+            return policy.act(pixels)
+
+    def check_and_decide(body: bytes, mtype: str, shape: str | None, resize: bool):
+        return decide(check(body, mtype, shape, resize, ActJSON)[0])
 
     # -- errors: one JSON shape for every refusal ---------------------------------------
-    def error_response(request: Request, status: int, code: str, message: str, **extra) -> JSONResponse:
+    def error_response(
+        request: Request, status: int, code: str, message: str, headers: dict | None = None, **extra
+    ) -> JSONResponse:
         metrics.error(getattr(request.scope.get("route"), "path", "unmatched"), code)
         body = {
             "error": code,
@@ -331,8 +339,12 @@ def create_app(
             "request_id": request.scope.get("state", {}).get("request_id"),
             **extra,
         }
-        headers = {"WWW-Authenticate": "Bearer"} if status == 401 else None
-        return JSONResponse(body, status_code=status, headers=headers)
+        headers = dict(headers or {})
+        if status == 401:
+            headers["WWW-Authenticate"] = "Bearer"
+        if status == 408:
+            headers["Connection"] = "close"  # the rest of a stalled body may never come: do not wait for it
+        return JSONResponse(body, status_code=status, headers=headers or None)
 
     @app.exception_handler(RequestError)
     async def _request_error(request: Request, e: RequestError):
@@ -340,40 +352,44 @@ def create_app(
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, e: RequestValidationError):
-        errs = [{k: v for k, v in err.items() if k in ("type", "loc", "msg")} for err in e.errors()]
-        return error_response(request, 422, "invalid_request", "request parameters are invalid", errors=errs)
+        err = _invalid(list(e.errors()), "request parameters are invalid")
+        return error_response(request, err.status, err.code, err.message, **err.extra)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, e: StarletteHTTPException):
         code = {404: "not_found", 405: "method_not_allowed"}.get(e.status_code, "http_error")
-        return error_response(request, e.status_code, code, str(e.detail))
+        return error_response(request, e.status_code, code, str(e.detail), headers=e.headers)  # 405 keeps Allow
 
     @app.exception_handler(Exception)
     async def _internal_error(request: Request, e: Exception):
         log.exception("unhandled error on %s", request.url.path)
-        return error_response(request, 500, "internal_error", f"{type(e).__name__}: the server failed; see its log")
+        return error_response(request, 500, "internal_error", "the server failed on this request; see its log")
 
     # -- routes -------------------------------------------------------------------------
     @app.post(
         "/act",
         response_model=ActResponse,
         dependencies=guarded,
-        responses=_ERRORS,
-        openapi_extra={**_body_doc(ActJSON), "parameters": _ACT_PARAMS},
+        responses=IMAGE_ERRORS,
+        openapi_extra={**body_doc(ActJSON), "parameters": ACT_PARAMS},
         summary="The policy's action for one path image",
     )
     async def act(request: Request):
-        # The parameters in _ACT_PARAMS are read here rather than declared as Query()/Header() arguments:
+        # The parameters in ACT_PARAMS are read here rather than declared as Query()/Header() arguments:
         # FastAPI's per-request parameter solving was ~0.09 ms of the ~0.45 ms an /act took (bench_serve).
         resize = query_flag(request, "resize")
         shape = request.headers.get("x-image-shape") or request.query_params.get("shape")
         mtype = _content_type(request)
-        body = await read_body(request, max_body_bytes)
-        args = (body, mtype, shape, resize)
-        if inline and len(body) <= INLINE_MAX_BODY:
-            d = decide(*args)
+        body = await read_body(request, max_body_bytes, body_timeout)
+        loop = asyncio.get_running_loop()
+        if not inline or len(body) > INLINE_MAX_BODY:
+            d = await loop.run_in_executor(infer_pool, check_and_decide, body, mtype, shape, resize)
         else:
-            d = await asyncio.get_running_loop().run_in_executor(infer_pool, decide, *args)
+            image, _ = check(body, mtype, shape, resize, ActJSON)  # headers only: refusals cost no decoding
+            if image.pixels <= inline_pixels:
+                d = decide(image)
+            else:
+                d = await loop.run_in_executor(infer_pool, decide, image)
         metrics.observe_inference(d.latency_ms / 1e3)
         return {**d.to_dict(), "model": policy.name, "request_id": request.state.request_id}
 
@@ -382,13 +398,13 @@ def create_app(
         response_model=DemoResponse,
         status_code=201,
         dependencies=guarded,
-        responses=_ERRORS,
-        openapi_extra=_body_doc(DemoJSON),
+        responses={**IMAGE_ERRORS, **error_responses(507)},
+        openapi_extra=body_doc(DemoJSON),
         summary="Record the human's action for one path image",
     )
     async def demonstrations(
         request: Request,
-        action: str | None = Query(None, description="image bodies: the human's action"),
+        action: ActionQuery | None = Query(None),
         session_id: str | None = Query(None, pattern=ID_PATTERN),
         episode_id: str | None = Query(None, pattern=ID_PATTERN),
         step: int | None = Query(None, ge=0, le=10**9),
@@ -399,10 +415,10 @@ def create_app(
         if recorder is None:
             raise RequestError(404, "recording_disabled", "recording is off: start edge-serve with --record-dir DIR")
         mtype = _content_type(request)
-        body = await read_body(request, max_body_bytes)
+        body = await read_body(request, max_body_bytes, body_timeout)
 
         def record():
-            image, req = decode(body, mtype, x_image_shape or shape, resize, DemoJSON)
+            image, req = check(body, mtype, x_image_shape or shape, resize, DemoJSON)
             fields = (
                 req.model_dump()
                 if req is not None
@@ -410,20 +426,31 @@ def create_app(
             )
             if fields["action"] is None:
                 raise RequestError(422, "missing_action", "the human's action is required (?action=left, or in JSON)")
+            aid = fields["action"]
             try:
-                aid = action_id(fields["action"])
-            except ValueError as e:
-                raise RequestError(422, "unknown_action", str(e), expected=list(ACTIONS)) from None
-            name = recorder.add(
-                image, aid, session_id=fields["session_id"], episode_id=fields["episode_id"], step=fields["step"]
-            )
+                rec = recorder.add(
+                    decoder.decode(image),
+                    aid,
+                    session_id=fields["session_id"],
+                    episode_id=fields["episode_id"],
+                    step=fields["step"],
+                )
+            except OSError as e:
+                if e.errno in (errno.ENOSPC, errno.EDQUOT):
+                    raise RequestError(
+                        507, "insufficient_storage", "the record dir's disk is full; the frame was not recorded"
+                    ) from None
+                log.exception("recording into %s failed", recorder.root)
+                raise RequestError(
+                    500, "record_failed", f"the frame could not be recorded ({e.strerror or 'I/O error'})"
+                ) from None
             episode = "-".join(p for p in (fields["session_id"], fields["episode_id"]) if p) or "teleop"
             return {
-                "file": name,
+                "file": rec.file,
                 "action": ACTIONS[aid],
                 "action_id": aid,
                 "episode": episode,
-                "frames": recorder.frames,
+                "frames": rec.frames,
                 "request_id": request.state.request_id,
             }
 
@@ -433,13 +460,15 @@ def create_app(
     async def healthz():
         return {"status": "ok", "model": policy.name, "uptime_s": round(time.time() - metrics.started, 3)}
 
-    @app.get("/model", summary="The bundle manifest the server loaded")
+    @app.get("/model", summary="The bundle manifest the server loaded (absolute paths cut to file names)")
     async def model():
-        return policy.manifest
+        return manifest
 
     @app.get("/metrics", response_class=PlainTextResponse, summary="Prometheus text-format metrics")
     async def prom():
         return PlainTextResponse(metrics.render(), media_type="text/plain; version=0.0.4; charset=utf-8")
+
+    add_offline_docs(app)
 
     if cors_origins:
         from fastapi.middleware.cors import CORSMiddleware
@@ -451,24 +480,45 @@ def create_app(
             allow_headers=["Authorization", "Content-Type", "X-Image-Shape", "X-Request-ID"],
             expose_headers=["X-Request-ID"],
         )
+    if token is None if loopback_hosts_only is None else loopback_hosts_only:
+        app.add_middleware(LoopbackHostOnly, metrics=metrics)
     app.add_middleware(RequestMetrics, metrics=metrics)
 
     return app
 
 
 # --------------------------------------------------------------------------------- CLI
+def is_loopback(host: str) -> bool:
+    """Whether binding ``host`` keeps the server on this machine (localhost, 127.0.0.0/8, ::1)."""
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
 def build_parser() -> ArgumentParser:
     p = ArgumentParser(
         prog="edge-serve", description="Serve a bundle over HTTP: /act, /demonstrations, /metrics, /docs."
     )
     p.add_argument("bundle", type=Path, help="bundle folder written by edge-export")
-    p.add_argument("--host", default="127.0.0.1", help="address to bind; loopback unless you mean to expose it")
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to bind; loopback unless you mean to expose it (another address needs a token, or --insecure)",
+    )
     p.add_argument("--port", type=int, default=8000, help="TCP port to listen on")
     p.add_argument(
         "--token",
         default=None,
         help=f"require 'Authorization: Bearer TOKEN' on /act and /demonstrations; falls back to ${TOKEN_ENV} "
-        "(prefer the variable: a flag shows in ps)",
+        "(prefer the variable: a flag shows in ps). Without one, only loopback Host names are answered",
+    )
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="allow a non-loopback --host without a token: anyone who can reach it can drive and record",
     )
     p.add_argument(
         "--record-dir", type=Path, default=None, help="enable /demonstrations, appending to this dataset folder"
@@ -491,6 +541,13 @@ def build_parser() -> ArgumentParser:
         help="largest image (height*width) decoded at all, e.g. for ?resize=true (413 above)",
     )
     p.add_argument(
+        "--request-timeout",
+        type=float,
+        default=DEFAULT_HEAD_TIMEOUT,
+        metavar="SECONDS",
+        help="time a client has to send a request's headers, and again its body; a stalled connection is closed",
+    )
+    p.add_argument(
         "--cors-origin",
         action="append",
         default=[],
@@ -504,15 +561,33 @@ def build_parser() -> ArgumentParser:
     return p
 
 
-def _main(argv: Sequence[str] | None) -> int:
-    import uvicorn
+def _token(flag: str | None) -> str | None:
+    """--token, else $EDGEBC_API_TOKEN, else None; an empty one is an error, never "no token"."""
+    if flag is not None:
+        if not flag:
+            raise EdgeBCError("--token is empty; give a secret, or leave the flag out")
+        return flag
+    env = os.environ.get(TOKEN_ENV)
+    if env is not None and not env:
+        raise EdgeBCError(f"${TOKEN_ENV} is set but empty; give it a secret, or unset it")
+    return env
 
+
+def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     if not 0 <= args.port <= 65535:
         raise EdgeBCError(f"--port {args.port} is not a TCP port (0-65535)")
     if min(args.threads, args.workers, args.max_body_bytes, args.max_image_pixels) < 1:
         raise EdgeBCError("--threads, --workers, --max-body-bytes and --max-image-pixels must be >= 1")
-    token = args.token or os.environ.get(TOKEN_ENV) or None
+    if not 0 < args.request_timeout <= 3600:
+        raise EdgeBCError(f"--request-timeout {args.request_timeout:g} must be in (0, 3600] seconds")
+    token = _token(args.token)
+    loopback = is_loopback(args.host)
+    if token is None and not loopback and not args.insecure:
+        raise EdgeBCError(
+            f"--host {args.host} is reachable from other machines, and without a token anyone there could drive "
+            f"and record; set ${TOKEN_ENV} (or --token), or pass --insecure if that is what you mean"
+        )
     config = {
         "bundle": str(args.bundle),
         "token": token,
@@ -521,11 +596,14 @@ def _main(argv: Sequence[str] | None) -> int:
         "max_body_bytes": args.max_body_bytes,
         "cors_origins": list(args.cors_origin),
         "max_image_pixels": args.max_image_pixels,
+        # --insecure on a LAN address: clients name the server by whatever address they reach it at.
+        "loopback_hosts_only": token is None and loopback,
+        "body_timeout": args.request_timeout,
     }
     app = create_app(**config)  # a bad bundle fails here, before binding
-    if args.host not in ("127.0.0.1", "localhost", "::1") and token is None:
+    if token is None and not loopback:
         print(
-            f"edge-serve: warning: binding {args.host} without a token; anyone who can reach it can drive",
+            f"edge-serve: warning: --insecure: binding {args.host} without a token; anyone who can reach it can drive",
             file=sys.stderr,
         )
     print(
@@ -533,21 +611,22 @@ def _main(argv: Sequence[str] | None) -> int:
         file=sys.stderr,
         flush=True,
     )
-    options = dict(
-        host=args.host,
-        port=args.port,
-        log_level=args.log_level,
-        access_log=args.access_log,
-        server_header=False,
-        timeout_graceful_shutdown=5,
-    )
+    options = {
+        "host": args.host,
+        "port": args.port,
+        "log_level": args.log_level,
+        "access_log": args.access_log,
+        "server_header": False,
+        "timeout_graceful_shutdown": 5,
+        "head_timeout": args.request_timeout,
+    }
     if args.workers == 1:
-        uvicorn.run(app, **options)
+        run_server(ServerConfig(app, **options))
     else:
         # uvicorn starts each worker process from an import string; the config travels in the environment
         # (the recorder is safe for several writers, see recorder.py).
         os.environ[_CONFIG_ENV] = json.dumps(config)
-        uvicorn.run("edgebc.serve.app:app_from_env", factory=True, workers=args.workers, **options)
+        run_server(ServerConfig("edgebc.serve.app:app_from_env", factory=True, workers=args.workers, **options))
     return 0
 
 

@@ -4,16 +4,24 @@ The folder is the one ``edgebc.runtime.dataset`` defines (images/*.png, labels.c
 so ``edge-train RECORD_DIR`` trains on it directly. Guarantees:
 
 - an image is written to a temp file, fsynced and renamed into place *before* its row exists,
-  so a row never names a missing or partial image;
-- a row is appended with one ``write`` + flush + fsync under a thread lock and an ``flock``
-  (two servers on one folder are safe too), so rows never interleave or tear;
+  so a row never names a missing or partial image; if the row cannot be written (disk full),
+  the image is removed again;
+- a row is appended with one ``write`` + fsync under a thread lock and an ``flock`` (several
+  server processes on one folder are safe too), so rows never interleave or tear, and the frame
+  count each answer reports is the file's, whichever process wrote the other rows;
 - labels.csv is created with its header atomically (write temp, then ``link``, which fails if
-  another writer got there first); a torn last line left by a power cut is cut off on start-up;
+  another writer got there first), with the umask's mode like every other output;
+- on start-up a last line without its newline is repaired: completed if it is a whole row,
+  cut off if a power cut tore it; image temp files a killed server left are removed when no
+  other server is recording into the folder;
+- the dataset's image spec must be the policy's, every field of it;
 - file names are generated here; nothing from a request becomes a path.
 """
 from __future__ import annotations
 
+import contextlib
 import csv
+import errno
 import fcntl
 import io
 import json
@@ -24,18 +32,32 @@ import threading
 import time
 import uuid
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from edgebc.runtime.actions import ACTIONS
-from edgebc.runtime.atomic import atomic_write_bytes, atomic_write_json
-from edgebc.runtime.dataset import COLUMNS, FORMAT, FORMAT_VERSION, encode_png, format_row
+from edgebc.runtime.atomic import FILE_MODE, atomic_write_bytes, atomic_write_json
+from edgebc.runtime.dataset import (
+    COLUMNS,
+    FORMAT,
+    FORMAT_VERSION,
+    encode_png,
+    format_row,
+)
 from edgebc.runtime.errors import DatasetError
 
 #: What a client-chosen id may look like; anything else is refused, never "cleaned" into a path.
 ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
 _ID = re.compile(ID_PATTERN)
 HEADER = ",".join(COLUMNS) + "\n"
+#: Held shared by every live recorder on a folder; whoever gets it exclusively is alone and may clean up.
+LOCK_NAME = ".edge-serve.lock"
+
+
+class Recorded(NamedTuple):
+    file: str  #: the image's path relative to the record dir
+    frames: int  #: rows in labels.csv once this one was appended
 
 
 def valid_id(value: str | None) -> bool:
@@ -45,6 +67,8 @@ def valid_id(value: str | None) -> bool:
 class DemoRecorder:
     """One dataset folder that many request threads append frames to."""
 
+    _presence: int | None = None  # the presence-lock file descriptor while this recorder is open
+
     def __init__(self, root: str | os.PathLike, meta: dict | None = None):
         self.root = Path(root)
         self.images = self.root / "images"
@@ -52,20 +76,55 @@ class DemoRecorder:
         self._lock = threading.Lock()
         try:
             self.images.mkdir(parents=True, exist_ok=True)
+            self._presence = os.open(self.root / LOCK_NAME, os.O_RDWR | os.O_CREAT, FILE_MODE)
         except OSError as e:
             raise DatasetError(f"cannot create record dir {self.root}: {e.strerror}") from None
-        self._create_labels()
-        self._repair_torn_tail()
+        try:
+            self._check_spec((meta or {}).get("image_spec"))
+            self._create_labels()
+            self._repair_torn_tail()
+            self._remove_orphans()
+            self._write_meta(meta)
+        except BaseException:
+            self.close()
+            raise
+        self._counted_bytes = 0  # labels.csv bytes whose rows are in self.frames
+        self.frames = 0
+        with open(self.labels, "rb") as f:
+            self._count_new_rows(f.fileno(), os.fstat(f.fileno()).st_size)
+
+    def close(self) -> None:
+        """Let go of the folder (other recorders may then clean it up); the object must not be used after."""
+        if self._presence is not None:
+            os.close(self._presence)
+            self._presence = None
+
+    def __del__(self):
+        self.close()
+
+    def _check_spec(self, spec: dict | None) -> None:
         meta_path = self.root / "meta.json"
-        spec = (meta or {}).get("image_spec")
-        if meta_path.exists() and spec is not None:
-            old = json.loads(meta_path.read_text()).get("image_spec") or spec
-            if (old.get("height"), old.get("width")) != (spec.get("height"), spec.get("width")):
+        if spec is None or not meta_path.exists():
+            return
+        try:
+            old = json.loads(meta_path.read_text()).get("image_spec")
+        except (ValueError, AttributeError, UnicodeDecodeError):
+            raise DatasetError(
+                f"{meta_path} is not a JSON object; record into an empty folder or an edgebc dataset"
+            ) from None
+        if old is None:
+            return
+        if not isinstance(old, dict):
+            raise DatasetError(f"{meta_path}: image_spec is not an object; use another --record-dir")
+        for field in sorted(old.keys() | spec.keys(), key=lambda k: (k not in ("height", "width"), k)):
+            if old.get(field) != spec.get(field):
                 raise DatasetError(
-                    f"{meta_path}: recorded at {old.get('height')}x{old.get('width')}, this policy takes "
-                    f"{spec.get('height')}x{spec.get('width')}; one dataset holds one image size, "
-                    "use another --record-dir"
+                    f"{meta_path}: image_spec {field} is {old.get(field)!r} in the dataset but "
+                    f"{spec.get(field)!r} for this policy; one dataset holds one image spec, use another --record-dir"
                 )
+
+    def _write_meta(self, meta: dict | None) -> None:
+        meta_path = self.root / "meta.json"
         if not meta_path.exists():
             atomic_write_json(
                 meta_path,
@@ -78,7 +137,6 @@ class DemoRecorder:
                     "note": "frames and class counts: count the rows of labels.csv",
                 },
             )
-        self.frames = self._count_rows()
 
     def _create_labels(self) -> None:
         if self.labels.exists():
@@ -92,6 +150,7 @@ class DemoRecorder:
             return
         fd, tmp = tempfile.mkstemp(prefix=".labels.", suffix=".tmp", dir=self.root)
         try:
+            os.fchmod(fd, FILE_MODE)  # mkstemp makes it owner-only; the dataset is shared like its images
             with os.fdopen(fd, "w") as f:
                 f.write(HEADER)
                 f.flush()
@@ -104,18 +163,54 @@ class DemoRecorder:
             os.unlink(tmp)
 
     def _repair_torn_tail(self) -> None:
-        # A crash can only ever leave the *last* line partial (each row is one write); drop it.
+        # Rows are written whole, newline included, so only a crash mid-write (or an editor that drops
+        # the final newline) leaves a last line without one. A whole, valid row gets its newline back;
+        # anything else is the torn remains of a row and is cut off.
         with open(self.labels, "rb+") as f:
             fcntl.flock(f, fcntl.LOCK_EX)
             data = f.read()
-            if data and not data.endswith(b"\n"):
-                f.truncate(data.rfind(b"\n") + 1)
-                f.flush()
-                os.fsync(f.fileno())
+            if not data or data.endswith(b"\n"):
+                return
+            start = data.rfind(b"\n") + 1
+            if self._is_whole_row(data[start:]):
+                f.write(b"\n")
+            else:
+                f.truncate(start)
+            f.flush()
+            os.fsync(f.fileno())
 
-    def _count_rows(self) -> int:
-        with open(self.labels, newline="") as f:
-            return max(0, sum(1 for _ in csv.reader(f)) - 1)
+    def _is_whole_row(self, line: bytes) -> bool:
+        try:
+            fields = next(csv.reader([line.decode("utf-8")]))
+        except (UnicodeDecodeError, csv.Error, StopIteration):
+            return False
+        if len(fields) != len(COLUMNS) or not (self.root / fields[0]).is_file():
+            return False
+        return sorted(fields[1 : 1 + len(ACTIONS)]) == ["0"] * (len(ACTIONS) - 1) + ["1"]
+
+    def _remove_orphans(self) -> None:
+        # Every live recorder holds the presence lock shared; getting it exclusively means no other
+        # server is writing here, so any image temp file is a killed server's leftover.
+        try:
+            fcntl.flock(self._presence, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fcntl.flock(self._presence, fcntl.LOCK_SH)
+            return
+        try:
+            for tmp in self.images.glob(".*.tmp"):
+                with contextlib.suppress(FileNotFoundError):
+                    tmp.unlink()
+        finally:
+            fcntl.flock(self._presence, fcntl.LOCK_SH)
+
+    def _count_new_rows(self, fd: int, end: int) -> None:
+        """Bring ``frames`` up to date with labels.csv up to byte ``end`` (call holding the flock)."""
+        if end < self._counted_bytes:  # cut short by a torn-tail repair: count again from the start
+            self._counted_bytes, self.frames = 0, 0
+        new = os.pread(fd, end - self._counted_bytes, self._counted_bytes)
+        rows = new.count(b"\n") - (1 if self._counted_bytes == 0 and new.startswith(HEADER.encode()) else 0)
+        self.frames += rows
+        self._counted_bytes = end
 
     def add(
         self,
@@ -126,8 +221,8 @@ class DemoRecorder:
         episode_id: str | None = None,
         step: int | None = None,
         t: float | None = None,
-    ) -> str:
-        """Store one frame and its label; returns the image's path relative to the record dir."""
+    ) -> Recorded:
+        """Store one frame and its label; returns the image's path relative to the record dir and the row count."""
         if not (valid_id(session_id) and valid_id(episode_id)):
             raise DatasetError(f"session/episode ids must match {ID_PATTERN}")
         # The episode column is what edge-train splits train/val by: one teleop session's episode each.
@@ -142,19 +237,25 @@ class DemoRecorder:
         buf = io.StringIO()
         csv.writer(buf, lineterminator="\n").writerow(format_row(name, int(action_id), **ctx))
         line = buf.getvalue().encode("utf-8")
-        with self._lock:
-            fd = os.open(self.labels, os.O_WRONLY | os.O_APPEND)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX)
-                end = os.fstat(fd).st_size
+        try:
+            with self._lock:
+                fd = os.open(self.labels, os.O_RDWR | os.O_APPEND)
                 try:
-                    if os.write(fd, line) != len(line):
-                        raise OSError(f"short write to {self.labels} (disk full?)")
-                    os.fsync(fd)
-                except BaseException:
-                    os.ftruncate(fd, end)  # undo: never leave a torn row for the next append to follow
-                    raise
-            finally:
-                os.close(fd)  # closing releases the flock
-            self.frames += 1
-        return name
+                    fcntl.flock(fd, fcntl.LOCK_EX)
+                    end = os.fstat(fd).st_size
+                    try:
+                        if os.write(fd, line) != len(line):
+                            raise OSError(errno.ENOSPC, f"short write to {self.labels}")
+                        os.fsync(fd)
+                    except BaseException:
+                        os.ftruncate(fd, end)  # undo: never leave a torn row for the next append to follow
+                        raise
+                    self._count_new_rows(fd, end + len(line))  # other processes' rows since our last look
+                    frames = self.frames
+                finally:
+                    os.close(fd)  # closing releases the flock
+        except BaseException:
+            with contextlib.suppress(OSError):
+                (self.root / name).unlink()  # no row names it: an image without a label is only clutter
+            raise
+        return Recorded(name, frames)

@@ -1,12 +1,16 @@
-"""A real `edge-serve` process on a free loopback port, for the server tests and the load benchmark."""
+"""edge-serve on a free loopback port for the server tests and the load benchmark: a real process, or the
+uvicorn set-up in a thread of this process; and a TestClient that names the server as loopback."""
 from __future__ import annotations
 
+import contextlib
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
+from typing import Iterator
 
 import httpx
 
@@ -49,3 +53,34 @@ def stop_server(proc: subprocess.Popen) -> int:
     except subprocess.TimeoutExpired:
         proc.kill()
         return proc.wait()
+
+
+def local_client(app, **kwargs):
+    """FastAPI's TestClient addressed as http://localhost: a server without a token answers loopback names only."""
+    from fastapi.testclient import TestClient
+
+    return TestClient(app, base_url="http://localhost", **kwargs)
+
+
+@contextlib.contextmanager
+def running_app(app, **config) -> Iterator[str]:
+    """Serve ``app`` with edge-serve's uvicorn set-up on a free loopback port in a thread of this process
+    (so a test can monkeypatch it); yields the base URL. ``config``: ServerConfig options, e.g. head_timeout."""
+    import uvicorn
+
+    from edgebc.serve.server import ServerConfig
+
+    port = free_port()
+    server = uvicorn.Server(ServerConfig(app, host="127.0.0.1", port=port, log_level="warning", **config))
+    thread = threading.Thread(target=server.run, name="test-uvicorn", daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not server.started:
+        if not thread.is_alive() or time.monotonic() > deadline:
+            raise RuntimeError("in-process edge-serve did not start")
+        time.sleep(0.02)
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(timeout=15)

@@ -9,10 +9,10 @@ import base64
 import cv2
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 
 from edgebc.runtime.dataset import load_dataset
 from edgebc.serve.app import create_app
+from edgebc.testing.serveproc import local_client
 
 
 def line_image(x: int, size: int = 64) -> np.ndarray:
@@ -31,7 +31,7 @@ LEFT_PNG = png(line_image(2))
 
 @pytest.fixture(scope="module")
 def client(toy_bundle):
-    with TestClient(create_app(toy_bundle, max_body_bytes=100_000, max_image_pixels=100_000)) as c:
+    with local_client(create_app(toy_bundle, max_body_bytes=100_000, max_image_pixels=100_000)) as c:
         yield c
 
 
@@ -217,7 +217,7 @@ def test_oversized_image_dimensions_refused_before_decoding(toy_bundle):
     # A 4000x4000 black PNG is a few KB on the wire but 16 MB decoded: refused from its header.
     bomb = png(np.zeros((4000, 4000), np.uint8))
     assert len(bomb) < 100_000
-    with TestClient(create_app(toy_bundle, max_image_pixels=1_000_000)) as c:
+    with local_client(create_app(toy_bundle, max_image_pixels=1_000_000)) as c:
         r = c.post("/act", content=bomb, params={"resize": "true"}, headers={"content-type": "image/png"})
         assert r.status_code == 413 and r.json()["error"] == "image_too_large"
         assert_serving(c)
@@ -225,7 +225,7 @@ def test_oversized_image_dimensions_refused_before_decoding(toy_bundle):
 
 def test_token_required_and_checked(toy_bundle, tmp_path):
     app = create_app(toy_bundle, token="s3cret", record_dir=tmp_path / "rec")
-    with TestClient(app) as c:
+    with local_client(app) as c:
         for path, params in (("/act", {}), ("/demonstrations", {"action": "left"})):
             for headers in (
                 {},
@@ -292,7 +292,7 @@ def test_demonstrations_off_without_record_dir(client):
 
 
 def test_cors_origins_configurable(toy_bundle):
-    with TestClient(create_app(toy_bundle, cors_origins=["http://frontend.local"])) as c:
+    with local_client(create_app(toy_bundle, cors_origins=["http://frontend.local"])) as c:
         pre = {
             "origin": "http://frontend.local",
             "access-control-request-method": "POST",
@@ -302,7 +302,7 @@ def test_cors_origins_configurable(toy_bundle):
         assert r.status_code == 200 and r.headers["access-control-allow-origin"] == "http://frontend.local"
         r = c.options("/act", headers={**pre, "origin": "http://evil.example"})
         assert r.headers.get("access-control-allow-origin") != "http://evil.example"
-    with TestClient(create_app(toy_bundle)) as c:  # none configured: no CORS headers at all
+    with local_client(create_app(toy_bundle)) as c:  # none configured: no CORS headers at all
         r = c.post("/act", content=LEFT_PNG, headers={"content-type": "image/png", "origin": "http://frontend.local"})
         assert "access-control-allow-origin" not in r.headers
 
@@ -320,7 +320,7 @@ def test_server_never_imports_torch(toy_bundle):
 
     code = (
         "import sys; from fastapi.testclient import TestClient; from edgebc.serve.app import create_app; "
-        f"c = TestClient(create_app({str(toy_bundle)!r})); "
+        f"c = TestClient(create_app({str(toy_bundle)!r}), base_url='http://localhost'); "
         "assert c.post('/act', content=b'', headers={'content-type': 'image/png'}).status_code == 400; "
         "print('torch' in sys.modules)"
     )
@@ -355,7 +355,7 @@ def test_quick_policies_decide_on_the_event_loop_slow_ones_on_a_thread(
     policy, seen = app.state.policy, []
     act = policy.act
     monkeypatch.setattr(policy, "act", lambda *a, **k: seen.append(threading.current_thread().name) or act(*a, **k))
-    with TestClient(app) as c:
+    with local_client(app) as c:
         assert_serving(c)
         # A big image to resize is never decoded on the event loop, however quick the policy.
         noisy = png(np.random.default_rng(0).integers(0, 256, (400, 400), dtype=np.uint8))

@@ -8,13 +8,14 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.dataset import COLUMNS, load_dataset
 from edgebc.runtime.errors import DatasetError
+from edgebc.runtime.imagespec import ImageSpec
 from edgebc.serve.app import create_app
 from edgebc.serve.recorder import DemoRecorder
+from edgebc.testing.serveproc import local_client
 from edgebc.testing.synthpaths import path_image
 
 
@@ -29,7 +30,7 @@ def test_concurrent_demonstrations_all_land_and_load(toy_bundle, tmp_path):
     # Each frame's pixels encode who sent it, so a swapped or torn image/label pair would show.
     frames = {(c, k): path_image((c + k) % 4, rng) for c in range(n_clients) for k in range(per_client)}
 
-    with TestClient(create_app(toy_bundle, record_dir=rec)) as client:
+    with local_client(create_app(toy_bundle, record_dir=rec)) as client:
         def send(c: int) -> list[int]:
             codes = []
             for k in range(per_client):
@@ -64,7 +65,7 @@ def test_concurrent_demonstrations_all_land_and_load(toy_bundle, tmp_path):
 def test_bad_demonstrations_refused_and_nothing_written(toy_bundle, tmp_path):
     rec = tmp_path / "rec"
     good = _png(path_image(1, np.random.default_rng(1)))
-    with TestClient(create_app(toy_bundle, record_dir=rec)) as client:
+    with local_client(create_app(toy_bundle, record_dir=rec)) as client:
         cases = [
             ({"action": "jump"}, good, 422, "unknown_action"),
             ({}, good, 422, "missing_action"),
@@ -106,10 +107,16 @@ def test_recorder_survives_restart_and_torn_tail(tmp_path):
         assert next(csv.reader(f)) == list(COLUMNS)
 
 
-def test_recorder_refuses_another_image_size(tmp_path):
-    DemoRecorder(tmp_path, meta={"image_spec": {"height": 64, "width": 64}})
-    with pytest.raises(DatasetError, match="64x64"):
-        DemoRecorder(tmp_path, meta={"image_spec": {"height": 96, "width": 96}})
+def test_recorder_refuses_another_image_spec_naming_the_field(tmp_path):
+    spec = ImageSpec(64, 64, view="bev").to_dict()
+    DemoRecorder(tmp_path, meta={"image_spec": spec}).close()
+    with pytest.raises(DatasetError, match=r"image_spec height is 64 in the dataset but 96") as e:
+        DemoRecorder(tmp_path, meta={"image_spec": {**spec, "height": 96}})
+    assert "\n" not in str(e.value)
+    # Same size, other view: a camera-trained and a bev-trained policy must not share one dataset.
+    with pytest.raises(DatasetError, match=r"image_spec view is 'bev' in the dataset but 'camera'"):
+        DemoRecorder(tmp_path, meta={"image_spec": ImageSpec(64, 64, view="camera").to_dict()})
+    DemoRecorder(tmp_path, meta={"image_spec": dict(spec)}).close()  # the same spec is welcome
 
 
 def test_recorder_refuses_a_foreign_csv(tmp_path):
@@ -123,7 +130,7 @@ def test_recorded_demonstrations_train(toy_bundle, tmp_path):
     bc_train = pytest.importorskip("edgebc.bc.train", reason="edgebc.bc trainer not built yet")
     rec = tmp_path / "rec"
     rng = np.random.default_rng(3)
-    with TestClient(create_app(toy_bundle, record_dir=rec)) as client:
+    with local_client(create_app(toy_bundle, record_dir=rec)) as client:
         for i in range(48):
             r = client.post(
                 "/demonstrations",
