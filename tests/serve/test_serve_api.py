@@ -27,6 +27,7 @@ def png(img: np.ndarray) -> bytes:
 
 
 LEFT_PNG = png(line_image(2))
+PNG_TYPE = {"content-type": "image/png"}
 
 
 @pytest.fixture(scope="module")
@@ -362,5 +363,121 @@ def test_quick_policies_decide_on_the_event_loop_slow_ones_on_a_thread(
         assert len(noisy) > serve_app.INLINE_MAX_BODY
         r = c.post("/act", content=noisy, params={"resize": "true"}, headers={"content-type": "image/png"})
         assert r.status_code == 200, r.text
-    assert len(seen) == 2 and seen[0].startswith("edgebc-infer") == on_infer_thread, seen
-    assert seen[1].startswith("edgebc-infer"), seen
+        # A small body can declare a big image: what it costs to decode is its pixels, not its bytes.
+        flat = png(np.zeros((1024, 1024), np.uint8))
+        assert len(flat) < serve_app.INLINE_MAX_BODY
+        r = c.post("/act", content=flat, params={"resize": "true"}, headers={"content-type": "image/png"})
+        assert r.status_code == 200, r.text
+    assert len(seen) == 3 and seen[0].startswith("edgebc-infer") == on_infer_thread, seen
+    assert seen[1].startswith("edgebc-infer") and seen[2].startswith("edgebc-infer"), seen
+
+
+def test_wrong_bit_depth_or_alpha_refused_from_the_header_without_decoding(toy_bundle, monkeypatch):
+    decoded = []
+    real = cv2.imdecode
+    monkeypatch.setattr(cv2, "imdecode", lambda *a: decoded.append(1) or real(*a))
+    # 2048x2048 16-bit RGBA: ~36 kB on the wire, 32 MB and ~200 ms to decode.
+    big16 = png(np.zeros((2048, 2048, 4), np.uint16))
+    assert len(big16) < 64_000
+    cases = ((big16, "wrong_dtype"), (png(np.zeros((64, 64, 4), np.uint8)), "wrong_channels"))
+    with local_client(create_app(toy_bundle)) as client:  # the default 2048x2048 pixel limit
+        for body, code in cases:
+            for kw in (
+                dict(content=body, params={"resize": "true"}, headers=PNG_TYPE),
+                dict(json={"image_b64": base64.b64encode(body).decode(), "resize": True}),
+            ):
+                r = client.post("/act", **kw)
+                assert r.status_code == 422 and r.json()["error"] == code, r.text
+        assert decoded == []
+        assert_serving(client)
+
+
+def test_405_names_the_allowed_methods(client):
+    for method, path, allowed in (("get", "/act", "POST"), ("post", "/healthz", "GET"), ("put", "/model", "GET")):
+        r = client.request(method.upper(), path)
+        assert r.status_code == 405 and r.json()["error"] == "method_not_allowed"
+        assert allowed in r.headers["allow"], (path, r.headers)
+
+
+def test_model_shows_no_absolute_paths_of_the_exporting_host(toy_bundle, tmp_path):
+    import json
+    import shutil
+
+    bundle = tmp_path / "bundle"
+    shutil.copytree(toy_bundle, bundle)
+    manifest = json.loads((bundle / "manifest.json").read_text())
+    manifest["source"] = {
+        "checkpoint": "/home/alice/secret-project/runs/r1/policy.pt",
+        "xgboost_head": {"path": "/home/alice/secret-project/runs/r1/head.json", "sha256": "0" * 64},
+        "config": {"data": "/srv/private/datasets/town7", "windows": "C:\\Users\\alice\\runs\\r1"},
+        "held_out": "/home/alice/data (test split in /home/alice/secret-project/runs/r1/split.json)",
+        "docs": "https://example.org/edgebc/manual",
+    }
+    (bundle / "manifest.json").write_text(json.dumps(manifest))
+    with local_client(create_app(bundle)) as c:
+        text = c.get("/model").text
+        src = c.get("/model").json()["source"]
+    for leaked in ("alice", "/home", "/srv", "secret-project", "C:"):
+        assert leaked not in text, leaked
+    assert src["checkpoint"] == "policy.pt" and src["xgboost_head"]["path"] == "head.json"
+    assert src["held_out"] == "data (test split in split.json)"
+    assert src["docs"] == "https://example.org/edgebc/manual"  # a URL is not a host path
+
+
+def test_docs_work_offline(client):
+    import re
+
+    for page in ("/docs", "/redoc"):
+        html = client.get(page)
+        assert html.status_code == 200 and html.headers["content-type"].startswith("text/html")
+        # Nothing is fetched from another host: every src/href is a path on this server.
+        refs = re.findall(r"""(?:src|href)\s*=\s*["']([^"']+)""", html.text) + re.findall(r"url: '([^']+)'", html.text)
+        assert refs, page
+        assert not re.search(r"https?://", html.text), re.findall(r"https?://\S+", html.text)
+        for ref in refs:
+            assert ref.startswith("/"), (page, ref)
+            asset = client.get(ref)
+            assert asset.status_code == 200 and len(asset.content) > 100, (page, ref)
+    js = client.get("/docs-assets/swagger-ui-bundle.js")
+    assert "javascript" in js.headers["content-type"] and b"SwaggerUIBundle" in js.content
+
+
+def test_internal_errors_do_not_show_python_internals(toy_bundle, monkeypatch):
+    app = create_app(toy_bundle)
+
+    def broken(*_a, **_k):
+        raise ValueError("private detail at /home/alice/x.py")
+
+    monkeypatch.setattr(app.state.policy, "act", broken)
+    with local_client(app, raise_server_exceptions=False) as c:
+        r = c.post("/act", content=LEFT_PNG, headers={"content-type": "image/png"})
+    assert r.status_code == 500 and r.json()["error"] == "internal_error"
+    assert "ValueError" not in r.text and "alice" not in r.text and "Traceback" not in r.text
+
+
+@pytest.mark.parametrize("host", ["evil.example", "evil.example:8000", "127.0.0.1.evil.example", "localhost.evil"])
+def test_without_a_token_only_loopback_hosts_are_answered(toy_bundle, tmp_path, host):
+    app = create_app(toy_bundle, record_dir=tmp_path / "rec")
+    with local_client(app) as c:
+        for method, path, kw in (
+            ("POST", "/act", dict(content=LEFT_PNG, headers={"content-type": "image/png"})),
+            ("POST", "/demonstrations", dict(content=LEFT_PNG, params={"action": "left"}, headers=PNG_TYPE)),
+            ("GET", "/model", {}),
+            ("GET", "/docs", {}),
+        ):
+            r = c.request(method, path, **{**kw, "headers": {**kw.get("headers", {}), "host": host}})
+            assert r.status_code == 403 and r.json()["error"] == "host_not_allowed", (path, r.text)
+        for ok in ("localhost", "localhost:8000", "127.0.0.1:1234", "[::1]:8000", "LOCALHOST"):
+            r = c.post("/act", content=LEFT_PNG, headers={"content-type": "image/png", "host": ok})
+            assert r.status_code == 200, (ok, r.text)
+    assert not list((tmp_path / "rec" / "images").iterdir())  # the rebinding page recorded nothing
+
+
+def test_with_a_token_any_host_is_answered(toy_bundle):
+    from fastapi.testclient import TestClient
+
+    with TestClient(create_app(toy_bundle, token="tok"), base_url="http://robot.lan:8000") as c:
+        r = c.post("/act", content=LEFT_PNG, headers={"content-type": "image/png", "authorization": "Bearer tok"})
+        assert r.status_code == 200, r.text
+    with pytest.raises(ValueError):
+        create_app(toy_bundle, token="")

@@ -4,6 +4,7 @@ from __future__ import annotations
 import signal
 import socket
 import subprocess
+import time
 
 import cv2
 import httpx
@@ -96,17 +97,54 @@ def test_workers_serve_from_several_processes_with_the_parents_config(toy_bundle
     import psutil
 
     env = {**os.environ, "EDGEBC_API_TOKEN": "tok2"}
-    proc, url = start_server(toy_bundle, "--workers", "2", "--record-dir", str(tmp_path / "rec"), env=env)
+    proc, url = start_server(
+        toy_bundle, "--workers", "2", "--record-dir", str(tmp_path / "rec"), "--request-timeout", "1", env=env
+    )
     try:
         assert len(psutil.Process(proc.pid).children()) >= 2  # uvicorn's worker processes
+        auth = {"authorization": "Bearer tok2", "connection": "close"}
         with httpx.Client(base_url=url, timeout=10) as c:
             for _ in range(6):  # new connections, so more than one worker is likely to answer
-                r = c.post(
-                    "/act",
-                    content=_png(61),
-                    headers={"content-type": "image/png", "authorization": "Bearer tok2", "connection": "close"},
-                )
+                r = c.post("/act", content=_png(61), headers={"content-type": "image/png", **auth})
                 assert r.status_code == 200 and r.json()["action"] == "right"
             assert c.post("/act", content=_png(61), headers={"content-type": "image/png"}).status_code == 401
+            # Each answer counts the dataset's rows, whichever worker wrote them.
+            frames = []
+            for i in range(8):
+                r = c.post("/demonstrations", content=_png(61), params={"action": "right", "step": i},
+                           headers={"content-type": "image/png", **auth})
+                assert r.status_code == 201, r.text
+                frames.append(r.json()["frames"])
+            assert frames == list(range(1, 9)), frames
+        # The workers got the parent's request timeout: a connection that sends nothing is closed.
+        with socket.create_connection(("127.0.0.1", int(url.rsplit(":", 1)[1])), timeout=10) as s:
+            t0 = time.monotonic()
+            assert s.recv(1) == b"" and time.monotonic() - t0 < 5
     finally:
         stop_server(proc)
+
+
+def _refused(*args: str, env: dict | None = None) -> str:
+    """Run edge-serve (no token unless ``env`` gives one) expecting a one-line error and exit 2 before
+    anything is bound; returns the line."""
+    import os
+
+    port = free_port()
+    env = {**{k: v for k, v in os.environ.items() if k != "EDGEBC_API_TOKEN"}, **(env or {})}
+    r = subprocess.run([*EDGE_SERVE, *args, "--port", str(port)], capture_output=True, text=True, timeout=60, env=env)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("edge-serve: error:"), r.stderr
+    with socket.socket() as s:
+        assert s.connect_ex(("127.0.0.1", port)) != 0
+    return lines[0]
+
+
+def test_exposed_host_needs_a_token_or_insecure_and_an_empty_token_is_an_error(toy_bundle, tmp_path):
+    assert "--insecure" in _refused(str(toy_bundle), "--host", "0.0.0.0")
+    assert "--insecure" in _refused(str(toy_bundle), "--host", "192.168.1.20")
+    assert "empty" in _refused(str(toy_bundle), "--token", "")
+    assert "empty" in _refused(str(toy_bundle), env={"EDGEBC_API_TOKEN": ""})
+    assert "--request-timeout" in _refused(str(toy_bundle), "--request-timeout", "0")
+    # --insecure gets past the check (a missing bundle then stops it, so nothing is exposed by the test).
+    missing = tmp_path / "missing"
+    assert str(missing) in _refused(str(missing), "--host", "0.0.0.0", "--insecure")

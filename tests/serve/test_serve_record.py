@@ -143,3 +143,110 @@ def test_recorded_demonstrations_train(toy_bundle, tmp_path):
         bc_train.TrainConfig(epochs=1, batch_size=16, threads=1), rec, tmp_path / "run", verbose=False
     )
     assert (tmp_path / "run").is_dir() and result is not None
+
+
+def _post_demo(client, action, as_json: bool, img=None):
+    img = path_image(1, np.random.default_rng(5)) if img is None else img
+    if as_json:
+        body = {"image_b64": base64.b64encode(_png(img)).decode(), "action": action}
+        return client.post("/demonstrations", json=body)
+    return client.post("/demonstrations", content=_png(img), params={"action": action},
+                       headers={"content-type": "image/png"})
+
+
+def test_action_takes_the_documented_forms_only(toy_bundle, tmp_path):
+    rec = tmp_path / "rec"
+    with local_client(create_app(toy_bundle, record_dir=rec)) as client:
+        accepted = [("right", 2, False), ("fwd", 0, False), ("3", 3, False), ("1", 1, True), (2, 2, True),
+                    ("stop", 3, True), ("0", 0, True)]
+        for action, aid, as_json in accepted:
+            r = _post_demo(client, action, as_json)
+            assert r.status_code == 201 and r.json()["action_id"] == aid, (action, as_json, r.text)
+        refused = [("\u0663", False), ("\u0663", True), ("LEFT", True), (" left", False), (7, True), ("4", False),
+                   (True, True), (2.0, True), (-1, True), ([1], True), ({"a": 1}, True), (None, True), ("", False)]
+        for action, as_json in refused:
+            r = _post_demo(client, action, as_json)
+            assert r.status_code == 422, (action, as_json, r.text)
+            body = r.json()
+            assert body["error"] in ("unknown_action", "missing_action", "invalid_request"), body
+            # Messages a client can read: no Python type names, validator internals or tracebacks.
+            for internal in ("Traceback", "ValueError", "<class", "function-", "pydantic", "int_parsing", "literal["):
+                assert internal not in r.text, (action, r.text)
+        assert _post_demo(client, "\u0663", False).json()["error"] == "unknown_action"
+        assert _post_demo(client, 7, True).json()["error"] == "unknown_action"
+    assert load_dataset(rec, progress=False).actions.tolist() == [aid for _, aid, _ in accepted]
+
+
+def test_frames_count_every_writers_rows(tmp_path):
+    """Two recorders on one folder (as two --workers processes are): each answer counts the file's rows."""
+    img = path_image(0, np.random.default_rng(6))
+    a, b = DemoRecorder(tmp_path), DemoRecorder(tmp_path)
+    counts = [a.add(img, 0).frames, b.add(img, 1).frames, a.add(img, 2).frames, b.add(img, 3).frames]
+    assert counts == [1, 2, 3, 4]
+    assert DemoRecorder(tmp_path).frames == 4
+
+
+def test_labels_csv_follows_the_umask_like_the_images(tmp_path):
+    import os
+    import stat
+
+    from edgebc.runtime.atomic import FILE_MODE
+
+    rec = DemoRecorder(tmp_path / "rec")
+    name = rec.add(path_image(0, np.random.default_rng(7)), 0).file
+    labels_mode = stat.S_IMODE(os.stat(tmp_path / "rec" / "labels.csv").st_mode)
+    image_mode = stat.S_IMODE(os.stat(tmp_path / "rec" / name).st_mode)
+    assert labels_mode == image_mode == FILE_MODE
+
+
+def test_a_whole_last_row_missing_its_newline_is_kept(tmp_path):
+    rec = tmp_path / "rec"
+    img = path_image(2, np.random.default_rng(8))
+    r1 = DemoRecorder(rec)
+    r1.add(img, 2, session_id="s", episode_id="1", step=0)
+    r1.add(img, 1, session_id="s", episode_id="1", step=1)
+    r1.close()
+    labels = rec / "labels.csv"
+    labels.write_bytes(labels.read_bytes().rstrip(b"\n"))  # e.g. an editor that drops the final newline
+    r2 = DemoRecorder(rec)
+    assert r2.frames == 2
+    r2.add(img, 3, session_id="s", episode_id="2", step=0)
+    assert load_dataset(rec, progress=False).actions.tolist() == [2, 1, 3]
+    assert labels.read_bytes().endswith(b"\n")
+
+
+def test_image_temp_files_of_a_killed_server_are_removed_at_start(tmp_path):
+    rec = tmp_path / "rec"
+    live = DemoRecorder(rec)  # a running server, writing an image...
+    orphan = rec / "images" / ".0000000000001-abc.png.k2j3h4.tmp"
+    orphan.write_bytes(b"half an image")
+    keep = rec / "images" / "mine.txt"  # not ours: never touched
+    keep.write_text("user file")
+    other = DemoRecorder(rec)  # ...and a second one starting beside it: the temp file may be the first's
+    assert orphan.exists()
+    live.close(), other.close()
+    DemoRecorder(rec).close()  # the next start alone on the folder cleans up
+    assert not orphan.exists() and keep.read_text() == "user file"
+
+
+def test_disk_full_on_the_row_leaves_neither_row_nor_image(tmp_path, monkeypatch):
+    import errno
+    import os
+
+    rec = DemoRecorder(tmp_path / "rec")
+    img = path_image(0, np.random.default_rng(9))
+    rec.add(img, 0)
+    real = os.write
+
+    def write(fd, data):
+        if bytes(data).startswith(b"images/"):  # the labels.csv row
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(fd, data)
+
+    monkeypatch.setattr(os, "write", write)
+    with pytest.raises(OSError):
+        rec.add(img, 1)
+    monkeypatch.undo()
+    assert len(list((tmp_path / "rec" / "images").glob("*.png"))) == 1
+    assert rec.add(img, 2).frames == 2
+    assert load_dataset(tmp_path / "rec", progress=False).actions.tolist() == [0, 2]
