@@ -23,28 +23,25 @@ import ipaddress
 import json
 import logging
 import os
-import re
 import sys
 import threading
 import time
-import uuid
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 from fastapi import Depends, FastAPI, Header, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from pydantic import BaseModel, TypeAdapter, ValidationError
+from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.requests import ClientDisconnect
 
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.cli import ArgumentParser, run_cli
 from edgebc.runtime.errors import EdgeBCError
 
-from .decode import BODY_TYPES, JSON_TYPE, RAW_TYPE, ImageBody, ImageDecoder, RequestError, media_type
+from .decode import JSON_TYPE, RAW_TYPE, ImageBody, ImageDecoder, RequestError
 from .docs import add_offline_docs
 from .metrics import Metrics
 from .recorder import ID_PATTERN, DemoRecorder
@@ -61,6 +58,16 @@ from .schemas import (
 )
 from .server import DEFAULT_HEAD_TIMEOUT, ServerConfig
 from .server import run as run_server
+from .web import (
+    LoopbackHostOnly,
+    RequestMetrics,
+    content_type,
+    invalid,
+    parse_json,
+    query_flag,
+    read_body,
+    without_host_paths,
+)
 
 log = logging.getLogger("edgebc.serve")
 
@@ -70,164 +77,6 @@ INLINE_MAX_MS = 2.0  # policies quicker than this decide on the event loop (see 
 INLINE_MAX_BODY = 64_000  # ... for bodies this small (parsing JSON and base64 is cheap) ...
 INLINE_MAX_FRAMES = 4  # ... declaring at most this many of the policy's frames in pixels (decoding is cheap)
 TOKEN_ENV = "EDGEBC_API_TOKEN"
-_REQUEST_ID = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
-#: Host headers a server without a token answers: loopback names, with or without a port.
-_LOOPBACK_HOST = re.compile(rb"^(localhost|127\.0\.0\.1|\[::1\])(:[0-9]{1,5})?$", re.IGNORECASE)
-
-
-# ------------------------------------------------------------------------- middleware
-class RequestMetrics:
-    """Pure ASGI middleware: a request id on every response, counts and latency per route into Metrics."""
-
-    def __init__(self, app, metrics: Metrics):
-        self.app = app
-        self.metrics = metrics
-
-    async def __call__(self, scope, receive, send):
-        if scope["type"] != "http":
-            return await self.app(scope, receive, send)
-        t0 = time.perf_counter()
-        rid = None
-        for k, v in scope["headers"]:
-            if k == b"x-request-id":
-                rid = v.decode("latin-1")
-                break
-        if rid is None or not _REQUEST_ID.match(rid):
-            rid = uuid.uuid4().hex
-        scope.setdefault("state", {})["request_id"] = rid
-        status = 500
-
-        async def send_wrapper(message):
-            nonlocal status
-            if message["type"] == "http.response.start":
-                status = message["status"]
-                message["headers"] = [*message.get("headers", []), (b"x-request-id", rid.encode())]
-            await send(message)
-
-        try:
-            await self.app(scope, receive, send_wrapper)
-        finally:
-            route = getattr(scope.get("route"), "path", "unmatched")
-            self.metrics.observe(scope["method"], route, status, time.perf_counter() - t0)
-
-
-class LoopbackHostOnly:
-    """Pure ASGI middleware: refuse (403) a request whose Host is not a loopback name.
-
-    A server without a token trusts whoever reaches it, which on loopback means this machine. A web
-    page cannot reach it directly, but it can through DNS rebinding: its own name, re-resolved to
-    127.0.0.1, makes the browser send the page's requests here, with the page's name as the Host.
-    """
-
-    def __init__(self, app, metrics: Metrics):
-        self.app = app
-        self.metrics = metrics
-
-    async def __call__(self, scope, receive, send):
-        if scope["type"] != "http":
-            return await self.app(scope, receive, send)
-        host = next((v for k, v in scope["headers"] if k == b"host"), b"")
-        if _LOOPBACK_HOST.match(host):
-            return await self.app(scope, receive, send)
-        self.metrics.error("unmatched", "host_not_allowed")
-        body = {
-            "error": "host_not_allowed",
-            "message": "this server has no token and answers only loopback hosts (localhost, 127.0.0.1, [::1]); "
-            "start it with a token to serve other names",
-            "status": 403,
-            "request_id": scope.get("state", {}).get("request_id"),
-        }
-        await JSONResponse(body, status_code=403)(scope, receive, send)
-
-
-# --------------------------------------------------------------------------------- app
-async def read_body(request: Request, limit: int, timeout: float) -> bytes:
-    """The body, refused with 413 as soon as it passes ``limit`` bytes (checked while streaming, not after),
-    and with 408 when it has not all arrived ``timeout`` seconds after its head (a stalled client).
-
-    Not FastAPI's ``max_body_size``: its 413 is plain text, and every refusal here is a JSON error.
-    """
-    declared = request.headers.get("content-length")
-    if declared is not None:
-        if not declared.isdigit():
-            raise RequestError(400, "bad_content_length", f"Content-Length {declared!r} is not a number")
-        if int(declared) > limit:
-            raise RequestError(413, "body_too_large", f"body is {declared} bytes, the limit is {limit}")
-    chunks, size = [], 0
-    try:
-        async with asyncio.timeout(timeout):
-            async for chunk in request.stream():
-                size += len(chunk)
-                if size > limit:
-                    raise RequestError(413, "body_too_large", f"body is over the limit of {limit} bytes")
-                chunks.append(chunk)
-    except ClientDisconnect:
-        raise RequestError(400, "truncated_body", "client disconnected before the whole body arrived") from None
-    except TimeoutError:
-        raise RequestError(408, "body_timeout", f"the body did not arrive within {timeout:g} s") from None
-    return b"".join(chunks)
-
-
-_BOOL = TypeAdapter(bool)  # pydantic's parsing, as FastAPI's Query(bool) does it
-
-
-def query_flag(request: Request, name: str) -> bool:
-    """A boolean query parameter, False when absent; 422 (as FastAPI's own validation) when not a boolean."""
-    value = request.query_params.get(name)
-    if value is None:
-        return False
-    try:
-        return _BOOL.validate_python(value)
-    except ValidationError as e:
-        errs = [{"type": err["type"], "loc": ["query", name], "msg": err["msg"]} for err in e.errors(include_url=False)]
-        raise RequestError(422, "invalid_request", "request parameters are invalid", errors=errs) from None
-
-
-def _content_type(request: Request) -> str:
-    mtype = media_type(request.headers.get("content-type"))
-    if mtype not in BODY_TYPES:
-        raise RequestError(
-            415,
-            "unsupported_media_type",
-            f"content type {mtype or '(none)'!r} is not accepted; send one of {', '.join(BODY_TYPES)}",
-        )
-    return mtype
-
-
-def _invalid(errs: list[dict], message: str) -> RequestError:
-    """422 for failed validation; ``unknown_action`` when the action is all that is wrong."""
-    errs = [{k: err[k] for k in ("type", "loc", "msg")} for err in errs]
-    if errs and all(err["type"] == "unknown_action" for err in errs):
-        return RequestError(422, "unknown_action", errs[0]["msg"], expected=list(ACTIONS))
-    return RequestError(422, "invalid_request", message, errors=errs)
-
-
-def _parse_json(model: type[BaseModel], body: bytes) -> BaseModel:
-    if not body:
-        raise RequestError(400, "empty_body", "request body is empty; send a JSON object")
-    try:
-        return model.model_validate_json(body)
-    except ValidationError as e:
-        errs = e.errors(include_url=False, include_context=False, include_input=False)
-        if any(err["type"] == "json_invalid" for err in errs):
-            raise RequestError(400, "bad_json", "body is not valid JSON") from None
-        raise _invalid(errs, "JSON body does not match the schema") from None
-
-
-_HOST_PATH = re.compile(r"(?<![\w:/.~-])(?:~|[A-Za-z]:)?(?:[/\\][^\s/\\'\"(),;]+)+[/\\]?")
-
-
-def without_host_paths(value: Any) -> Any:
-    """``value`` (a manifest) with every absolute path cut to its last part: ``/home/me/runs/r1/policy.pt``
-    becomes ``policy.pt``. What a file was is in its name and hash; where it lay on the exporting host
-    (user names, folder layout) is nobody's business on an unauthenticated route."""
-    if isinstance(value, dict):
-        return {k: without_host_paths(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [without_host_paths(v) for v in value]
-    if isinstance(value, str):
-        return _HOST_PATH.sub(lambda m: re.split(r"[/\\]", m.group().rstrip("/\\"))[-1], value)
-    return value
 
 
 def create_app(
@@ -311,7 +160,7 @@ def create_app(
     def check(body: bytes, mtype: str, shape: str | None, resize: bool, model: type[BaseModel]):
         """Body -> (ImageBody checked from its header, parsed JSON or None); nothing decoded yet."""
         if mtype == JSON_TYPE:
-            req = _parse_json(model, body)
+            req = parse_json(model, body)
             return decoder.check_base64(req.image_b64, req.shape, resize=req.resize or resize), req
         if mtype == RAW_TYPE:
             return decoder.check_raw(body, shape, resize=resize), None
@@ -352,7 +201,7 @@ def create_app(
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, e: RequestValidationError):
-        err = _invalid(list(e.errors()), "request parameters are invalid")
+        err = invalid(list(e.errors()), "request parameters are invalid")
         return error_response(request, err.status, err.code, err.message, **err.extra)
 
     @app.exception_handler(StarletteHTTPException)
@@ -379,7 +228,7 @@ def create_app(
         # FastAPI's per-request parameter solving was ~0.09 ms of the ~0.45 ms an /act took (bench_serve).
         resize = query_flag(request, "resize")
         shape = request.headers.get("x-image-shape") or request.query_params.get("shape")
-        mtype = _content_type(request)
+        mtype = content_type(request)
         body = await read_body(request, max_body_bytes, body_timeout)
         loop = asyncio.get_running_loop()
         if not inline or len(body) > INLINE_MAX_BODY:
@@ -414,7 +263,7 @@ def create_app(
     ):
         if recorder is None:
             raise RequestError(404, "recording_disabled", "recording is off: start edge-serve with --record-dir DIR")
-        mtype = _content_type(request)
+        mtype = content_type(request)
         body = await read_body(request, max_body_bytes, body_timeout)
 
         def record():
