@@ -148,6 +148,15 @@ BAD_INPUTS = {
         400,
         "bad_shape",
     ),
+    "raw shape in arabic-indic digits": (
+        dict(
+            content=b"\0" * 4096,
+            params={"shape": "\u0666\u0664x\u0666\u0664"},
+            headers={"content-type": "application/octet-stream"},
+        ),
+        400,
+        "bad_shape",
+    ),
     "raw wrong size": (
         dict(content=b"\0" * 1024, headers={"content-type": "application/octet-stream", "x-image-shape": "32x32"}),
         422,
