@@ -4,6 +4,11 @@ A real `edge-serve` uvicorn process on a free 127.0.0.1 port (loopback only), PN
 synthetic path images, an asyncio httpx load generator bounded in request count and in time.
 Target (issue 7): >= 500 req/s and p99 <= 10 ms at concurrency 8 on 2 cores, zero errors.
 
+Then the same load at concurrency 8 beside one hostile client sending, back to back, a small PNG
+that declares a big image (?resize=true): a 2048x2048 16-bit RGBA one (refused from its header)
+and a 2048x2048 RGB one (decoded off the event loop). The good requests' p99 says whether such a
+neighbour stalls them.
+
     python -m bench.bench_serve [--quick] [--bundle DIR] [--concurrency 1 8 32]
 """
 from __future__ import annotations
@@ -168,6 +173,54 @@ async def _load_raw(url: str, bodies: list[bytes], concurrency: int, count: int,
 CLIENTS = {"raw": _load_raw, "httpx": _load_httpx}
 
 
+def _hostile_bodies() -> dict[str, bytes]:
+    """Small PNGs declaring 2048x2048: one the server must refuse, one it must decode and resize."""
+    import cv2
+
+    stripes = np.zeros((2048, 2048, 3), np.uint8)
+    stripes[::7] = 200
+    return {
+        "2048x2048 16-bit RGBA PNG (refused)": cv2.imencode(".png", np.zeros((2048, 2048, 4), np.uint16))[1].tobytes(),
+        "2048x2048 RGB PNG (resized)": cv2.imencode(".png", stripes)[1].tobytes(),
+    }
+
+
+async def _with_hostile(url: str, bodies: list[bytes], hostile: bytes, count: int, max_seconds: float) -> dict:
+    """The raw load at concurrency 8 while one more connection sends ``hostile`` with ?resize=true in a loop."""
+    host, port = url.removeprefix("http://").split(":")
+    req = (
+        f"POST /act?resize=true HTTP/1.1\r\nHost: {host}\r\nContent-Type: image/png\r\n"
+        f"Content-Length: {len(hostile)}\r\n\r\n"
+    ).encode() + hostile
+    stop = asyncio.Event()
+    sent: dict[str, int] = {}
+
+    async def neighbour() -> None:
+        reader, writer = await asyncio.open_connection(host, int(port))
+        try:
+            while not stop.is_set():
+                writer.write(req)
+                head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), 30)
+                length = int(head.lower().split(b"content-length:", 1)[1].split(b"\r\n", 1)[0])
+                await reader.readexactly(length)
+                key = head[9:12].decode()
+                sent[key] = sent.get(key, 0) + 1
+        finally:
+            writer.close()
+
+    async def good() -> dict:
+        await asyncio.sleep(0.05)  # the neighbour's first request is in flight
+        try:
+            return await _load_raw(url, bodies, TARGET["concurrency"], count, max_seconds)
+        finally:
+            stop.set()
+
+    task = asyncio.create_task(neighbour())
+    result = await good()
+    await task
+    return {**result, "hostile_responses": sent}
+
+
 def _plot(levels: list[dict], path: Path) -> None:
     """req/s and p50/p99 against concurrency, the target marked."""
     import matplotlib
@@ -241,6 +294,11 @@ def main(argv: list[str] | None = None) -> int:
                 lv["server_cpu_ms_per_request"] = round((server_cpu() - s0) * 1e3 / n, 3)
                 lv["client_cpu_ms_per_request"] = round((sum(client.cpu_times()[:2]) - c0) * 1e3 / n, 3)
                 levels.append(lv)
+            hostile = []
+            if args.client == "raw":
+                for name, body in _hostile_bodies().items():
+                    lv = asyncio.run(_with_hostile(url, bodies, body, count, cap))
+                    hostile.append({"hostile": name, "hostile_bytes": len(body), **lv})
         finally:
             from edgebc.testing.serveproc import stop_server
 
@@ -270,7 +328,13 @@ def main(argv: list[str] | None = None) -> int:
         f"{TARGET['max_p99_ms']:g} ms, "
         f"0 errors): {'met' if meets else 'NOT met' if meets is not None else 'not measured'}"
     )
-    _plot(levels, RESULTS / "serve.png")
+    for h in hostile:
+        print(
+            f"beside a client sending a {h['hostile_bytes'] // 1000} kB {h['hostile']} ({h['hostile_responses']}): "
+            f"{h['rps']} req/s, p50 {h['p50_ms']} ms, p99 {h['p99_ms']} ms, {h['errors']} errors"
+        )
+    plot = "serve_quick.png" if args.quick else "serve.png"  # a smoke run never overwrites the full run's plot
+    _plot(levels, RESULTS / plot)
     write_result(
         "serve",
         {
@@ -280,13 +344,14 @@ def main(argv: list[str] | None = None) -> int:
             "server": {"threads": args.threads, "workers": args.workers, **_uvicorn_impl()},
             "client": {"raw": "asyncio streams, keep-alive", "httpx": "httpx.AsyncClient, keep-alive"}[args.client],
             "levels": levels,
+            "with_hostile_neighbour": hostile,
             "target": TARGET,
             "meets_target": meets,
-            "plot": "bench/results/serve.png",
+            "plot": f"bench/results/{plot}",
             "note": "load generator and server share the same cores; client cost is inside the latencies",
         },
     )
-    return 0 if all(lv["errors"] == 0 for lv in levels) else 1
+    return 0 if all(lv["errors"] == 0 for lv in (*levels, *hostile)) else 1
 
 
 if __name__ == "__main__":
