@@ -75,7 +75,7 @@ DEFAULT_MAX_BODY = 2_000_000
 DEFAULT_MAX_PIXELS = 2048 * 2048
 INLINE_MAX_MS = 2.0  # policies quicker than this decide on the event loop (see create_app) ...
 INLINE_MAX_BODY = 64_000  # ... for bodies this small (parsing JSON and base64 is cheap) ...
-INLINE_MAX_FRAMES = 4  # ... declaring at most this many of the policy's frames in pixels (decoding is cheap)
+INLINE_MAX_FRAMES = 4  # ... declaring at most this many frames of pixels (128x128 RGB PNG: ~0.13 ms to decode)
 TOKEN_ENV = "EDGEBC_API_TOKEN"
 
 
@@ -98,12 +98,13 @@ def create_app(
     core the event loop needs). An /act request is decoded and decided on the event loop itself when
     the policy is quick (warm ``act`` under ``INLINE_MAX_MS``, as edgecnn's ~0.1 ms is), the body
     small (``INLINE_MAX_BODY``) and the image it *declares* small (``INLINE_MAX_FRAMES`` frames of
-    pixels, read from its header: a 32 kB PNG can declare 2048x2048, ~200 ms to decode): a hop to a
-    thread costs more than such a request and, through the GIL's 5 ms switch interval, lengthens the
-    latency tail. Otherwise it goes to one dedicated thread, so a slow model or a big image to resize
-    does not stall /healthz. ``Policy.act`` reuses one input buffer, so a lock keeps two calls from
-    overlapping. /demonstrations decode and write on a small pool of their own, so disk fsyncs never
-    delay an /act answer.
+    pixels, read from its header; the body size says nothing here: a 36 kB PNG can declare
+    2048x2048 16-bit RGBA, 32 MB to decode): a hop to a thread costs more than such a request and,
+    through the GIL's 5 ms switch interval, lengthens the latency tail. Otherwise it goes to one
+    dedicated thread, so a slow model or a big image to resize does not stall /healthz.
+    ``Policy.act`` reuses one input buffer, so a lock keeps two calls from overlapping.
+    /demonstrations decode and write on a small pool of their own, so disk fsyncs never delay an
+    /act answer.
 
     ``loopback_hosts_only`` (default: when there is no token) refuses requests whose Host header is
     not a loopback name (DNS rebinding). ``body_timeout`` bounds how long a body may take to arrive.

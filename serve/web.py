@@ -95,7 +95,7 @@ async def read_body(request: Request, limit: int, timeout: float) -> bytes:
     """
     declared = request.headers.get("content-length")
     if declared is not None:
-        if not declared.isdigit():
+        if not (declared.isascii() and declared.isdigit()):
             raise RequestError(400, "bad_content_length", f"Content-Length {declared!r} is not a number")
         if int(declared) > limit:
             raise RequestError(413, "body_too_large", f"body is {declared} bytes, the limit is {limit}")
