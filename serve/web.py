@@ -71,12 +71,14 @@ class LoopbackHostOnly:
         self.metrics = metrics
 
     async def __call__(self, scope, receive, send):
-        if scope["type"] != "http":
+        if scope["type"] not in ("http", "websocket"):
             return await self.app(scope, receive, send)
         host = next((v for k, v in scope["headers"] if k == b"host"), b"")
         if _LOOPBACK_HOST.match(host):
             return await self.app(scope, receive, send)
         self.metrics.error("unmatched", "host_not_allowed")
+        if scope["type"] == "websocket":  # closing before accepting makes the server answer the handshake 403
+            return await send({"type": "websocket.close", "code": 1008})
         body = {
             "error": "host_not_allowed",
             "message": "this server has no token and answers only loopback hosts (localhost, 127.0.0.1, [::1]); "

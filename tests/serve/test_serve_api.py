@@ -9,6 +9,7 @@ import base64
 import cv2
 import numpy as np
 import pytest
+from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from edgebc.runtime.dataset import load_dataset
 from edgebc.serve.app import create_app
@@ -480,6 +481,25 @@ def test_without_a_token_only_loopback_hosts_are_answered(toy_bundle, tmp_path, 
             r = c.post("/act", content=LEFT_PNG, headers={"content-type": "image/png", "host": ok})
             assert r.status_code == 200, (ok, r.text)
     assert not list((tmp_path / "rec" / "images").iterdir())  # the rebinding page recorded nothing
+
+
+def test_without_a_token_websockets_from_other_hosts_are_refused(toy_bundle):
+    app = create_app(toy_bundle)
+
+    async def echo(ws: WebSocket):
+        await ws.accept()
+        await ws.send_text(await ws.receive_text())
+        await ws.close()
+
+    app.add_api_websocket_route("/echo", echo)
+    with local_client(app) as c:
+        with c.websocket_connect("/echo", headers={"host": "localhost:8000"}) as ws:
+            ws.send_text("hi")
+            assert ws.receive_text() == "hi"
+        with pytest.raises(WebSocketDisconnect):
+            with c.websocket_connect("/echo", headers={"host": "evil.example"}) as ws:
+                ws.send_text("hi")
+                ws.receive_text()
 
 
 def test_with_a_token_any_host_is_answered(toy_bundle):
