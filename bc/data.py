@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 from edgebc.runtime.atomic import atomic_write_bytes
-from edgebc.runtime.dataset import Dataset, load_dataset, read_labels
+from edgebc.runtime.dataset import Dataset, load_dataset, read_labels, read_meta
 from edgebc.runtime.errors import DatasetError
 
 SPLITS = ("route", "random")
@@ -50,8 +50,7 @@ def load_training_data(path: str | os.PathLike, images_dir: str | os.PathLike | 
             with np.load(cache_path) as z:
                 images = z["images"]
             if len(images) == len(files):
-                meta_path = csv_path.parent / "meta.json"
-                meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+                meta = read_meta(csv_path.parent)
                 return Dataset(root=root, files=files, images=images, actions=actions, context=ctx, meta=meta)
         except (OSError, ValueError, KeyError):
             pass  # a corrupt cache is rebuilt below

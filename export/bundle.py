@@ -10,11 +10,15 @@ Bundle layouts (file names fixed, roles in the manifest):
   ``head.xgb.json`` (role reference: the XGBoost model it came from) and, with --int8,
   ``backbone.fp32.onnx`` (role reference).
 
-The bundle is built in a staged folder and only appears at ``out_dir`` once parity passed.
+With a signing key, the manifest names its signer and ``manifest.sig`` holds an Ed25519 signature
+over the manifest's bytes (see ``edgebc.runtime.signing``); devices load ``head.so`` only from
+bundles signed by a key they trust. The bundle is built in a staged folder and only appears at
+``out_dir`` once parity passed.
 """
 from __future__ import annotations
 
 import hashlib
+import os
 import shutil
 import sys
 import tempfile
@@ -24,7 +28,9 @@ from pathlib import Path
 
 import numpy as np
 from edgebc.runtime.actions import ACTIONS
-from edgebc.runtime.atomic import atomic_write_json, staged_dir
+from edgebc.runtime import signing
+from edgebc.runtime.atomic import atomic_write_bytes, atomic_write_json, staged_dir
+from edgebc.runtime.errors import BundleError
 from edgebc.runtime.manifest import FORMAT, FORMAT_VERSION, MANIFEST, artifact_entry, sha256_file
 
 from . import onnx_export, quantize, trees
@@ -93,12 +99,14 @@ def export_bundle(
     opset: int = 17,
     parity_size: int = 1000,
     name: str | None = None,
+    sign_key=None,
     on_step=None,
 ) -> dict:
     """Export the checkpoint ``ckpt`` (run folder or policy.pt) as a bundle folder ``out_dir``; returns the manifest.
 
     Raises ExportError (and leaves nothing at ``out_dir``) when any parity check agrees on fewer than
-    ``min_agreement`` of the held-out frames. ``on_step(label)`` is called as each stage starts.
+    ``min_agreement`` of the held-out frames. ``sign_key``: an Ed25519 private-key file (or key) that
+    signs the manifest. ``on_step(label)`` is called as each stage starts.
     """
     from edgebc.bc.checkpoint import load_checkpoint
     from edgebc.bc.model import EmbeddingOutput, ProbsOutput
@@ -110,6 +118,11 @@ def export_bundle(
         )
     if not 0.0 <= min_agreement <= 1.0:
         raise ExportError(f"min_agreement must be within 0..1, got {min_agreement}")
+    if isinstance(sign_key, (str, os.PathLike)):
+        try:
+            sign_key = signing.load_private_key(sign_key)  # a bad key fails now, not after the export's work
+        except BundleError as e:
+            raise ExportError(f"--sign: {e}") from None
     step("load checkpoint")
     ck = load_checkpoint(ckpt)
     if ck.head not in ("mlp", "xgboost"):
@@ -254,6 +267,11 @@ def export_bundle(
                 f"on {len(held.images)} frames of {held.source}; nothing was written to {out_dir} "
                 "(try another --calib-method or a larger --calib-size, or lower --min-agreement)"
             )
+        if sign_key is not None:
+            step("sign")
+            manifest["signer"] = signing.signer_entry(sign_key)
+            atomic_write_json(tmp / MANIFEST, manifest)
+            atomic_write_bytes(tmp / signing.SIGNATURE, signing.sign((tmp / MANIFEST).read_bytes(), sign_key))
     return manifest
 
 
@@ -276,7 +294,8 @@ def _parity(
     from edgebc.runtime.policy import load
 
     x = held.images
-    policy = load(bundle)  # the real runtime path, hashes and all
+    # The real runtime path, hashes and all; its native library is the one this export just compiled.
+    policy = load(bundle, allow_native=True)
     shipped = policy.predict_proba(x)
     checks = {}
     if not hybrid:

@@ -1,4 +1,7 @@
-"""`edge-export CKPT --out BUNDLE`: turn a training checkpoint into a bundle the runtime loads."""
+"""`edge-export CKPT --out BUNDLE`: turn a training checkpoint into a bundle the runtime loads.
+
+``edge-export keygen --out DIR`` makes the Ed25519 key pair that ``--sign`` uses.
+"""
 from __future__ import annotations
 
 import json
@@ -14,7 +17,8 @@ def build_parser() -> ArgumentParser:
     p = ArgumentParser(prog="edge-export", description=(
         "Export a checkpoint (run folder or policy.pt) as a bundle: an MLP head gives an 'onnx' bundle, "
         "an XGBoost head (head.xgb.json beside policy.pt) a 'hybrid' one (ONNX backbone + Treelite/TL2cgen trees). "
-        "The export fails, leaving nothing behind, when the bundle decides differently from the checkpoint."))
+        "The export fails, leaving nothing behind, when the bundle decides differently from the checkpoint. "
+        "(Make a signing key with: edge-export keygen --out DIR.)"))
     p.add_argument("ckpt", help="run folder or policy.pt written by edge-train")
     p.add_argument("--out", required=True, help="bundle folder to write (replaced atomically if it exists)")
     p.add_argument("--name", default=None, help="bundle name in the manifest (default: the folder name)")
@@ -45,11 +49,43 @@ def build_parser() -> ArgumentParser:
         action="store_true",
         help="hybrid: ship the Treelite checkpoint only (runtime uses treelite.gtil)",
     )
+    p.add_argument(
+        "--sign",
+        metavar="KEY",
+        default=None,
+        help="sign the manifest with this Ed25519 private key (from edge-export keygen); devices that trust the "
+        "public key load the bundle's compiled tree library",
+    )
     p.add_argument("--json", action="store_true", help="print the manifest as JSON instead of the summary table")
     return p
 
 
+def _keygen_parser() -> ArgumentParser:
+    from edgebc.runtime.signing import PRIVATE_KEY, PUBLIC_KEY
+
+    p = ArgumentParser(
+        prog="edge-export keygen",
+        description=f"Make an Ed25519 key pair for edge-export --sign: DIR/{PRIVATE_KEY} (private, mode 0600, keep it "
+        f"on the exporting host) and DIR/{PUBLIC_KEY} (hand it to devices: --trusted-keys or $EDGEBC_TRUSTED_KEYS). "
+        "An existing key is never overwritten.",
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for the key pair (created if missing)")
+    return p
+
+
+def _keygen(argv: Sequence[str]) -> int:
+    from edgebc.runtime import signing
+
+    a = _keygen_parser().parse_args(argv)
+    priv, pub = signing.generate_keypair(a.out)
+    print(f"wrote {priv} (private, 0600) and {pub} (public); fingerprint {signing.fingerprint(signing.load_public_key(pub))}")
+    return 0
+
+
 def _main(argv: Sequence[str] | None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["keygen"]:
+        return _keygen(argv[1:])
     args = build_parser().parse_args(argv)
     from .bundle import export_bundle
 
@@ -75,6 +111,7 @@ def _main(argv: Sequence[str] | None) -> int:
             compile_trees=not args.no_compile,
             opset=args.opset,
             name=args.name,
+            sign_key=args.sign,
             on_step=on_step,
         )
     if args.json:
@@ -90,6 +127,7 @@ def summary(m: dict, out) -> str:
     par = m["parity"]
     lines = [
         f"wrote {out}: kind {m['kind']}, {m['precision']}, input {m['image_spec']['height']}x{m['image_spec']['width']}",
+        f"signed by {m['signer']['fingerprint']}" if m.get("signer") else "unsigned (edge-export --sign KEY signs it)",
         "",
         "| artifact | role | bytes |",
         "|---|---|---:|",

@@ -3,11 +3,11 @@ from __future__ import annotations
 
 import contextlib
 import io
-import platform
 import shutil
 from pathlib import Path
 
 import numpy as np
+from edgebc.runtime.manifest import host_platform
 
 from .errors import ExportError
 
@@ -33,11 +33,6 @@ def convert_xgboost(xgb_json: Path, dst: Path):
 def compiler() -> str | None:
     """The C compiler TL2cgen will use, or None when there is none (the bundle then ships gtil only)."""
     return shutil.which("gcc")
-
-
-def host_platform() -> dict:
-    """What a compiled library is tied to: the runtime loads it only on the same OS and CPU architecture."""
-    return {"system": platform.system().lower(), "machine": platform.machine().lower()}
 
 
 def compile_lib(model, dst: Path, *, threads: int | None = None) -> dict:

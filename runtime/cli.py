@@ -28,6 +28,29 @@ class ArgumentParser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
 
 
+def add_trust_args(parser: argparse.ArgumentParser) -> None:
+    """``--trusted-keys`` and ``--allow-native``: which bundles may run native code here (see runtime.signing)."""
+    g = parser.add_argument_group("native code in bundles")
+    g.add_argument(
+        "--trusted-keys",
+        metavar="FILE[,FILE]",
+        type=lambda s: [p for p in s.split(",") if p],
+        default=None,
+        help="public keys (edge-export keygen's .pub) whose signed bundles may load their compiled tree library "
+        "(default: $EDGEBC_TRUSTED_KEYS, files separated by ':'); other bundles run the portable tree engine",
+    )
+    g.add_argument(
+        "--allow-native",
+        action="store_true",
+        help="load a bundle's compiled library even if no trusted key signed it (it runs native code as you)",
+    )
+
+
+def trust_kwargs(args: argparse.Namespace) -> dict:
+    """The ``trusted_keys``/``allow_native`` keywords of ``runtime.load`` from ``add_trust_args``'s flags."""
+    return {"trusted_keys": args.trusted_keys, "allow_native": bool(args.allow_native)}
+
+
 def run_cli(prog: str, main: Callable[[Sequence[str] | None], int | None], argv: Sequence[str] | None = None) -> int:
     """Run ``main(argv)``; a user error (EdgeBCError, missing file, bad value) becomes one line on stderr and exit 2.
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 import csv
 import hashlib
 import io
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,8 +22,10 @@ from pathlib import Path
 import numpy as np
 
 from .actions import ACTIONS, LABEL_COLUMNS, NUM_ACTIONS
+from . import versioned
 from .atomic import atomic_write_json, atomic_write_text, staged_dir
 from .errors import DatasetError
+from .imagespec import ImageSpec
 
 FORMAT = "edgebc.dataset"
 FORMAT_VERSION = 1
@@ -132,6 +133,32 @@ class Dataset:
         return h.hexdigest()
 
 
+META = "meta.json"
+META_FIX = "repair or delete it (edge-collect writes it; a dataset loads without one)"
+
+
+def read_meta(folder: str | os.PathLike) -> dict:
+    """``folder/meta.json`` as a dict ({} when there is none); a corrupt or non-object file, another
+    format, a newer version or a bad ``image_spec`` is one DatasetError line naming the file."""
+    path = Path(folder) / META
+    if not os.path.lexists(path):
+        return {}
+    meta = versioned.parse_object(
+        versioned.read_bytes(path, error=DatasetError, fix=META_FIX), path, error=DatasetError, fix=META_FIX
+    )
+    if "format" in meta:  # written by edgebc; hand-made metas without one are accepted as they are
+        versioned.check_format(
+            meta, path, format=FORMAT, versions=range(1, FORMAT_VERSION + 1), error=DatasetError,
+            fix="re-collect it with this edgebc", version_key="version",
+        )
+    if "image_spec" in meta:
+        try:
+            ImageSpec.from_dict(meta["image_spec"])
+        except ValueError as e:
+            raise DatasetError(f"{path}: {e}; {META_FIX}") from None
+    return meta
+
+
 def _resolve_csv(path: Path) -> Path:
     if path.is_dir():
         csv_path = path / "labels.csv"
@@ -191,8 +218,7 @@ def load_dataset(
 
     csv_path, files, actions, ctx = read_labels(path)
     root = Path(images_dir) if images_dir is not None else csv_path.parent
-    meta_path = csv_path.parent / "meta.json"
-    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    meta = read_meta(csv_path.parent)
     first = None
     images = None
     for i, name in enumerate(bar(files, desc="decode images", disable=None if progress else True)):

@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Annotated, Literal
 
+import msgspec
 import numpy as np
 
 from .errors import InputError
@@ -12,6 +14,29 @@ BACKGROUND = 0
 PATH_VALUE = 255
 STOP_VALUE = 128
 VIEWS = ("camera", "bev")
+#: Side lengths a path image may have, in pixels. Below 8 a polyline is no longer readable; above 1024
+#: one frame alone is 1 MB of uint8 and a batch buffer grows into gigabytes (100000 x 100000 asked for 37 GiB).
+MIN_SIDE, MAX_SIDE = 8, 1024
+MAX_WAYPOINTS = 256
+
+Side = Annotated[int, msgspec.Meta(ge=MIN_SIDE, le=MAX_SIDE)]
+
+
+class ImageSpecSchema(msgspec.Struct, forbid_unknown_fields=True):
+    """An image spec as it is written in JSON (manifest, checkpoint, dataset meta): integer sizes within
+    MIN_SIDE..MAX_SIDE, a known view, and the fixed pixel encoding this edgebc renders."""
+
+    height: Side = 64
+    width: Side = 64
+    view: Literal["camera", "bev"] = "camera"
+    n_waypoints: Annotated[int, msgspec.Meta(ge=1, le=MAX_WAYPOINTS)] = 10
+    dtype: Literal["uint8"] = "uint8"
+    background: Literal[0] = 0
+    path_value: Literal[255] = 255
+    stop_value: Literal[128] = 128
+
+    def to_spec(self) -> "ImageSpec":
+        return ImageSpec(self.height, self.width, self.view, self.n_waypoints)
 
 
 @dataclass(frozen=True)
@@ -25,8 +50,17 @@ class ImageSpec:
     n_waypoints: int = 10
 
     def __post_init__(self) -> None:
-        if self.height < 8 or self.width < 8:
-            raise ValueError(f"image size {self.height}x{self.width} is too small (min 8x8)")
+        for name in ("height", "width", "n_waypoints"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise ValueError(f"image {name} must be an integer, got {v!r}")
+            object.__setattr__(self, name, int(v))
+        if not (MIN_SIDE <= self.height <= MAX_SIDE and MIN_SIDE <= self.width <= MAX_SIDE):
+            raise ValueError(
+                f"image size {self.height}x{self.width} is outside {MIN_SIDE}..{MAX_SIDE} pixels per side"
+            )
+        if not 1 <= self.n_waypoints <= MAX_WAYPOINTS:
+            raise ValueError(f"n_waypoints {self.n_waypoints} is outside 1..{MAX_WAYPOINTS}")
         if self.view not in VIEWS:
             raise ValueError(f"unknown view {self.view!r} (expected one of {', '.join(VIEWS)})")
 
@@ -44,7 +78,13 @@ class ImageSpec:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ImageSpec":
-        return cls(**{k: d[k] for k in ("height", "width", "view", "n_waypoints") if k in d})
+        """Validate a JSON image spec (see ImageSpecSchema); anything else is a one-line ValueError."""
+        from .versioned import describe_validation_error
+
+        try:
+            return msgspec.convert(d, ImageSpecSchema).to_spec()
+        except msgspec.ValidationError as e:
+            raise ValueError(describe_validation_error(e, root="image_spec")) from None
 
 
 def as_gray(image: np.ndarray, shape: tuple[int, int], *, resize: bool = False) -> np.ndarray:

@@ -2,23 +2,31 @@
 
 A bundle is a folder holding ``manifest.json`` and the artifacts it lists. The manifest says
 what the bundle is (``kind``), what it expects as input, which preprocessing runs where, every
-artifact with its role, format and sha256, the parity figures of the export, and the tools that
-made it. Nothing about the input is implied.
+artifact with its role, format and sha256, the parity figures of the export, the tools that
+made it and, when signed, who signed it (``signer``; the signature is ``manifest.sig`` beside it).
+Nothing about the input is implied. ``Manifest`` is the one schema; ``read_bundle`` the one reader.
 """
 from __future__ import annotations
 
 import hashlib
-import json
 import os
+import platform
+import stat
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated, Any, Literal
 
+from msgspec import Meta, Struct
+
+from . import versioned
 from .actions import ACTIONS
 from .errors import BundleError
-from .imagespec import ImageSpec
+from .imagespec import ImageSpecSchema
 
 FORMAT = "edgebc.bundle"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
+FIX = "re-export the bundle with edge-export"
 
 #: Roles an artifact can play, and the formats each may have.
 ROLES = {
@@ -30,8 +38,76 @@ ROLES = {
 }
 #: Roles a device needs; "reference" artifacts ship for parity and debugging and are never loaded.
 RUNTIME_ROLES = ("policy", "backbone", "tree_head", "tree_head_lib")
-KINDS = ("onnx", "hybrid")
-REQUIRED = ("format", "format_version", "kind", "classes", "image_spec", "input", "preprocessing", "artifacts")
+#: The roles each bundle kind must have.
+KIND_ROLES = {"onnx": ("policy",), "hybrid": ("backbone", "tree_head")}
+KINDS = tuple(KIND_ROLES)
+
+Hex64 = Annotated[str, Meta(pattern="^[0-9a-f]{64}$")]
+Name = Annotated[str, Meta(min_length=1, max_length=256)]
+
+
+class Artifact(Struct, forbid_unknown_fields=True, frozen=True):
+    path: Name
+    role: Literal["policy", "backbone", "tree_head", "tree_head_lib", "reference"]
+    format: Literal["onnx", "treelite", "tl2cgen", "xgboost-json"]
+    sha256: Hex64
+    bytes: Annotated[int, Meta(ge=0)]
+    precision: Literal["fp32", "int8"] | None = None
+    graph: dict[str, Any] | None = None
+    treelite_version: str | None = None
+    toolchain: str | None = None  # a compiled library: what built it, and the platform it runs on
+    system: str | None = None
+    machine: str | None = None
+
+
+class InputSpec(Struct, forbid_unknown_fields=True):
+    name: Name
+    shape: list[Annotated[int, Meta(ge=1)] | None]
+    dtype: Literal["float32"] = "float32"
+    layout: Literal["NCHW"] = "NCHW"
+    encoding: str | None = None
+
+
+class OutputSpec(Struct, forbid_unknown_fields=True):
+    name: Name
+    shape: list[Annotated[int, Meta(ge=1)] | None] | None = None
+    meaning: str | None = None
+
+
+class Signer(Struct, forbid_unknown_fields=True):
+    algorithm: Literal["ed25519"]
+    public_key: Hex64  # the raw 32-byte Ed25519 public key, hex
+    fingerprint: Hex64  # sha256 of the raw public key
+
+
+class Manifest(Struct, forbid_unknown_fields=True):
+    format: Literal["edgebc.bundle"]
+    format_version: Literal[1]
+    kind: Literal["onnx", "hybrid"]
+    classes: list[str]
+    image_spec: ImageSpecSchema
+    input: InputSpec
+    output: OutputSpec
+    preprocessing: dict[str, Any]
+    artifacts: Annotated[list[Artifact], Meta(min_length=1)]
+    name: Name | None = None
+    precision: Literal["fp32", "int8"] = "fp32"
+    model: dict[str, Any] | None = None
+    backbone_output: OutputSpec | None = None
+    tree_head: dict[str, Any] | None = None
+    quantization: dict[str, Any] | None = None
+    parity: dict[str, Any] = {}
+    tools: dict[str, Any] = {}
+    source: dict[str, Any] = {}
+    signer: Signer | None = None
+
+    def artifact(self, role: str) -> Artifact | None:
+        return next((a for a in self.artifacts if a.role == role), None)
+
+
+def host_platform() -> dict:
+    """What a compiled library is tied to: the runtime loads it only on the same OS and CPU architecture."""
+    return {"system": platform.system().lower(), "machine": platform.machine().lower()}
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
@@ -48,68 +124,131 @@ def artifact_entry(bundle_dir: str | os.PathLike, rel_path: str, role: str, fmt:
     return {"path": rel_path, "role": role, "format": fmt, "sha256": sha256_file(p), "bytes": p.stat().st_size, **extra}
 
 
-def read_manifest(bundle_dir: str | os.PathLike, *, verify: bool = True) -> dict:
-    """Read and validate ``bundle_dir/manifest.json``; with ``verify`` every artifact's size and sha256 is checked."""
-    bundle_dir = Path(bundle_dir)
-    if not bundle_dir.exists():
-        raise BundleError(f"bundle not found: {bundle_dir}")
-    if not bundle_dir.is_dir():
-        raise BundleError(f"{bundle_dir} is not a bundle folder (expected a folder with {MANIFEST})")
-    mpath = bundle_dir / MANIFEST
-    if not mpath.exists():
-        raise BundleError(f"{bundle_dir} has no {MANIFEST}: not an edgebc bundle (make one with edge-export)")
-    try:
-        m = json.loads(mpath.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise BundleError(f"{mpath} is not valid JSON ({e}); re-export the bundle") from None
-    validate_manifest(m, where=str(mpath))
+@dataclass(frozen=True)
+class Bundle:
+    """A bundle folder whose manifest validated, whose signature (if any) verified and, with ``verify``,
+    whose every artifact is a regular file inside the folder with the size and sha256 the manifest says."""
+
+    dir: Path  # resolved
+    manifest: Manifest
+    raw: dict  # the manifest as read, for reports and /model
+    data: bytes = field(repr=False)  # the exact bytes of manifest.json: what a signature covers
+    signature: bytes | None = field(default=None, repr=False)
+
+    def path(self, role: str) -> Path | None:
+        """The checked file of the (runtime) artifact with ``role``, or None when the bundle has none."""
+        a = self.manifest.artifact(role)
+        return None if a is None else self.dir / a.path
+
+
+def read_bundle(bundle_dir: str | os.PathLike, *, verify: bool = True) -> Bundle:
+    """Read, validate and (with ``verify``) hash-check a bundle; every problem is a one-line BundleError."""
+    given = Path(bundle_dir)
+    if not given.exists():
+        raise BundleError(f"bundle not found: {given}")
+    if not given.is_dir():
+        raise BundleError(f"{given} is not a bundle folder (expected a folder with {MANIFEST})")
+    root = given.resolve()
+    mpath = given / MANIFEST
+    if not os.path.lexists(root / MANIFEST):
+        raise BundleError(f"{given} has no {MANIFEST}: not an edgebc bundle (make one with edge-export)")
+    _check_own_file(root, MANIFEST, str(given), what=MANIFEST)
+    data = versioned.read_bytes(root / MANIFEST, error=BundleError, fix=FIX)
+    raw = versioned.parse_object(data, mpath, error=BundleError, fix=FIX)
+    manifest = validate_manifest(raw, where=str(mpath))
+    from . import signing
+
+    sig_path = root / signing.SIGNATURE
+    signature = None
+    if os.path.lexists(sig_path):
+        _check_own_file(root, signing.SIGNATURE, str(mpath), what="signature")
+        signature = versioned.read_bytes(sig_path, error=BundleError, fix=FIX, limit=4096)
+    signing.verify(data, signature, manifest.signer, str(mpath))
+    for a in manifest.artifacts:  # all paths checked before any file is opened or hashed
+        _check_own_file(root, a.path, str(mpath), what=f"artifact {a.path} ({a.role})")
     if verify:
-        for a in m["artifacts"]:
-            p = bundle_dir / a["path"]
-            if not p.is_file():
-                raise BundleError(f"{mpath}: artifact {a['path']} ({a['role']}) is missing; re-export the bundle")
-            if p.stat().st_size != a["bytes"] or sha256_file(p) != a["sha256"]:
-                raise BundleError(
-                    f"{p}: sha256 does not match the manifest (tampered or truncated); re-export the bundle"
-                )
-    return m
+        for a in manifest.artifacts:
+            p = root / a.path
+            if p.stat().st_size != a.bytes or _sha256_regular(p) != a.sha256:
+                raise BundleError(f"{given / a.path}: sha256 does not match the manifest (tampered or truncated); {FIX}")
+    return Bundle(dir=root, manifest=manifest, raw=raw, data=data, signature=signature)
 
 
-def validate_manifest(m: dict, where: str = MANIFEST) -> None:
-    if not isinstance(m, dict):
-        raise BundleError(f"{where}: manifest must be a JSON object")
-    missing = [k for k in REQUIRED if k not in m]
-    if missing:
-        raise BundleError(f"{where}: missing field(s) {', '.join(missing)}")
-    if m["format"] != FORMAT:
-        raise BundleError(f"{where}: format is {m['format']!r}, expected {FORMAT!r}")
-    if m["format_version"] != FORMAT_VERSION:
-        raise BundleError(
-            f"{where}: format_version {m['format_version']!r} is not supported "
-            f"(this edgebc reads version {FORMAT_VERSION}); re-export with this edgebc"
-        )
-    if m["kind"] not in KINDS:
-        raise BundleError(f"{where}: unknown kind {m['kind']!r} (expected one of {', '.join(KINDS)})")
-    if list(m["classes"]) != list(ACTIONS):
-        raise BundleError(f"{where}: classes {m['classes']} differ from edgebc's action space {list(ACTIONS)}")
+def _check_own_file(root: Path, rel: str, where: str, *, what: str) -> None:
+    """``root/rel`` must be a regular file of the bundle itself: no symlink anywhere on its way, not outside
+    ``root`` once resolved, not a folder, FIFO or device. Checked with lstat, so nothing is opened."""
+    p = root / rel
     try:
-        ImageSpec.from_dict(m["image_spec"])
-    except (TypeError, ValueError) as e:
-        raise BundleError(f"{where}: bad image_spec: {e}") from None
-    arts = m["artifacts"]
-    if not isinstance(arts, list) or not arts:
-        raise BundleError(f"{where}: artifacts must be a non-empty list")
-    for a in arts:
-        for k in ("path", "role", "format", "sha256", "bytes"):
-            if k not in a:
-                raise BundleError(f"{where}: artifact {a.get('path', '?')} lacks {k!r}")
-        if a["role"] not in ROLES or a["format"] not in ROLES[a["role"]]:
-            raise BundleError(f"{where}: artifact {a['path']} has unknown role/format {a['role']}/{a['format']}")
-        if Path(a["path"]).is_absolute() or ".." in Path(a["path"]).parts:
-            raise BundleError(f"{where}: artifact path {a['path']!r} must stay inside the bundle")
+        st = os.lstat(p)
+    except FileNotFoundError:
+        raise BundleError(f"{where}: {what} is missing; {FIX}") from None
+    except OSError as e:  # a path through a regular file, a name too long
+        raise BundleError(f"{where}: {what} cannot be read ({e.strerror}); {FIX}") from None
+    resolved = p.resolve()
+    if not resolved.is_relative_to(root):
+        raise BundleError(f"{where}: {what} resolves to {resolved}, outside the bundle folder; refused")
+    if stat.S_ISLNK(st.st_mode) or resolved != Path(os.path.normpath(p)):
+        raise BundleError(f"{where}: {what} is a symlink (or lies under one); a bundle ships its own files. {FIX}")
+    if not stat.S_ISREG(st.st_mode):
+        kind = "folder" if stat.S_ISDIR(st.st_mode) else "FIFO" if stat.S_ISFIFO(st.st_mode) else "special file"
+        raise BundleError(f"{where}: {what} is a {kind}, not a regular file; {FIX}")
+
+
+def _sha256_regular(p: Path) -> str:
+    # O_NOFOLLOW|O_NONBLOCK: a file swapped for a symlink or FIFO since the lstat is refused, not followed or waited on.
+    fd = os.open(p, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    with os.fdopen(fd, "rb") as f:
+        if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+            raise BundleError(f"{p} is not a regular file; {FIX}")
+        h = hashlib.sha256()
+        while block := f.read(1 << 20):
+            h.update(block)
+    return h.hexdigest()
+
+
+def read_manifest(bundle_dir: str | os.PathLike, *, verify: bool = True) -> dict:
+    """The validated manifest of ``bundle_dir`` as a dict; with ``verify`` every artifact's size and sha256 is checked."""
+    return read_bundle(bundle_dir, verify=verify).raw
+
+
+def validate_manifest(m: Any, where: str = MANIFEST) -> Manifest:
+    """``m`` checked against the Manifest schema and the rules between its fields; one-line BundleError otherwise."""
+    if not isinstance(m, dict):
+        raise BundleError(f"{where}: manifest must be a JSON object; {FIX}")
+    versioned.check_format(m, where, format=FORMAT, versions=FORMAT_VERSION, error=BundleError, fix=FIX)
+    man = versioned.validate(m, Manifest, where, error=BundleError, fix=FIX)
+    if man.classes != list(ACTIONS):
+        raise BundleError(f"{where}: classes {man.classes} differ from edgebc's action space {list(ACTIONS)}")
+    roles: set[str] = set()
+    paths: set[str] = set()
+    for a in man.artifacts:
+        if a.format not in ROLES[a.role]:
+            raise BundleError(f"{where}: artifact {a.path} has unknown role/format {a.role}/{a.format}")
+        parts = Path(a.path).parts
+        if Path(a.path).is_absolute() or ".." in parts or "\x00" in a.path:
+            raise BundleError(f"{where}: artifact path {a.path!r} must stay inside the bundle")
+        if a.role != "reference" and a.role in roles:
+            raise BundleError(f"{where}: two artifacts have role {a.role!r}; a bundle has one of each. {FIX}")
+        norm = os.path.normpath(a.path)
+        if norm in paths or norm == MANIFEST:
+            raise BundleError(f"{where}: artifact path {a.path!r} is listed twice (or names the manifest). {FIX}")
+        roles.add(a.role)
+        paths.add(norm)
+    missing = [r for r in KIND_ROLES[man.kind] if r not in roles]
+    if missing:
+        raise BundleError(f"{where}: a {man.kind!r} bundle needs an artifact with role {missing[0]!r}; {FIX}")
+    shape = man.input.shape
+    want = [1, man.image_spec.height, man.image_spec.width]
+    if len(shape) != 4 or any(s is not None and s != w for s, w in zip(shape[1:], want)):
+        raise BundleError(
+            f"{where}: input.shape {shape} disagrees with image_spec {want[1]}x{want[2]} "
+            f"(expected [N, 1, {want[1]}, {want[2]}]); {FIX}"
+        )
+    return man
 
 
 def artifacts_by_role(m: dict) -> dict[str, dict]:
+    """Role -> artifact entry of a validated manifest dict (which has one artifact per runtime role)."""
     return {a["role"]: a for a in m["artifacts"]}
 
 

@@ -6,7 +6,8 @@ from pathlib import Path
 import numpy as np
 
 from .errors import BundleError
-from .manifest import artifacts_by_role
+from .imagespec import ImageSpec
+from .manifest import FIX, Bundle
 from .policy import register_backend
 
 
@@ -30,16 +31,32 @@ def make_session(path: Path, threads: int | None):
         ) from None
 
 
+def check_graph(session, path: Path, spec: ImageSpec, output: str | None) -> tuple[str, str]:
+    """(input name, output name) of a loaded graph, after checking that it takes the manifest's image spec
+    (N x 1 x H x W) and has the output the manifest names: a mismatch is refused at load, not at the first act."""
+    inputs = session.get_inputs()
+    shape = list(inputs[0].shape)
+    want = [1, spec.height, spec.width]
+    if len(inputs) != 1 or len(shape) != 4 or any(isinstance(d, int) and d != w for d, w in zip(shape[1:], want)):
+        got = ", ".join(f"{i.name} {list(i.shape)}" for i in inputs)
+        raise BundleError(
+            f"{path}: the graph takes {got}, but the manifest's image_spec is {spec.height}x{spec.width} "
+            f"(expected one input [N, 1, {spec.height}, {spec.width}]); {FIX}"
+        )
+    names = [o.name for o in session.get_outputs()]
+    if output is not None and output not in names:
+        raise BundleError(f"{path}: the manifest names output {output!r}, the graph has {', '.join(names)}; {FIX}")
+    return inputs[0].name, output or names[0]
+
+
 class OnnxBackend:
     engine = "onnxruntime"
 
-    def __init__(self, bundle_dir: Path, manifest: dict, threads: int | None):
-        art = artifacts_by_role(manifest).get("policy")
-        if art is None:
-            raise BundleError(f"{bundle_dir}: an 'onnx' bundle needs an artifact with role 'policy'")
-        self.session = make_session(bundle_dir / art["path"], threads)
-        self.input_name = self.session.get_inputs()[0].name
-        self.output_name = manifest.get("output", {}).get("name") or self.session.get_outputs()[0].name
+    def __init__(self, bundle: Bundle, threads: int | None, trust=None):
+        path = bundle.path("policy")
+        self.session = make_session(path, threads)
+        spec = bundle.manifest.image_spec.to_spec()
+        self.input_name, self.output_name = check_graph(self.session, path, spec, bundle.manifest.output.name)
 
     def predict_proba(self, x: np.ndarray) -> np.ndarray:
         return self.session.run([self.output_name], {self.input_name: x})[0]

@@ -2,7 +2,8 @@
 
 Backends are registered by bundle ``kind`` (see ``register_backend``): a backend turns a batch of
 float32 N x 1 x H x W raw pixel values (0..255) into N x 4 action probabilities. Everything else
-— input checks, buffers, timing, the Decision — is done here once.
+— manifest and signature checks, input checks, buffers, timing, the Decision — is done here once.
+Native code in a bundle (a compiled tree library) runs only when ``Policy.trust`` allows it.
 """
 from __future__ import annotations
 
@@ -16,8 +17,9 @@ import numpy as np
 
 from .actions import ACTIONS
 from .errors import BundleError, InputError
-from .imagespec import ImageSpec, as_gray
-from .manifest import read_manifest
+from .imagespec import as_gray
+from .manifest import Bundle, read_bundle
+from .signing import Trust, assess
 
 
 @dataclass(frozen=True)
@@ -38,12 +40,13 @@ class Backend(Protocol):
     def predict_proba(self, x: np.ndarray) -> np.ndarray: ...
 
 
-BackendFactory = Callable[[Path, dict, "int | None"], Backend]
+#: ``(bundle, threads, trust) -> Backend``; a backend may load native code only when ``trust.native_ok``.
+BackendFactory = Callable[[Bundle, "int | None", Trust], Backend]
 _BACKENDS: dict[str, BackendFactory] = {}
 
 
 def register_backend(kind: str):
-    """Register a factory ``(bundle_dir, manifest, threads) -> Backend`` for a manifest ``kind``."""
+    """Register a factory ``(bundle, threads, trust) -> Backend`` for a manifest ``kind``."""
 
     def deco(factory: BackendFactory) -> BackendFactory:
         _BACKENDS[kind] = factory
@@ -55,19 +58,46 @@ def register_backend(kind: str):
 class Policy:
     """A loaded bundle. ``act(image)`` for one frame, ``act_batch(images)`` for many."""
 
-    def __init__(self, bundle_dir: Path, manifest: dict, backend: Backend, threads: int | None):
+    def __init__(self, bundle_dir: Path, bundle: Bundle, backend: Backend, threads: int | None, trust: Trust):
         self.bundle_dir = bundle_dir
-        self.manifest = manifest
+        self.bundle = bundle
+        self.manifest = bundle.raw
         self.backend = backend
         self.threads = threads
-        self.spec = ImageSpec.from_dict(manifest["image_spec"])
-        self.name = manifest.get("name", bundle_dir.name)
-        self.kind = manifest["kind"]
-        self.precision = manifest.get("precision", "fp32")
+        self.trust = trust
+        self.spec = bundle.manifest.image_spec.to_spec()
+        self.name = bundle.manifest.name or bundle_dir.name
+        self.kind = bundle.manifest.kind
+        self.precision = bundle.manifest.precision
         self._buf = np.zeros((1, 1, *self.spec.shape), dtype=np.float32)  # reused by act(): no per-call allocation
 
     def __repr__(self) -> str:
         return f"Policy({self.name!r}, kind={self.kind}, precision={self.precision}, input={self.spec.height}x{self.spec.width})"
+
+    @property
+    def signed(self) -> bool:
+        return self.trust.signed
+
+    @property
+    def signer(self) -> str | None:
+        """Fingerprint (sha256 of the raw Ed25519 public key) of the key that signed the bundle."""
+        return self.trust.signer
+
+    @property
+    def trusted(self) -> bool:
+        return self.trust.trusted
+
+    @property
+    def engine(self) -> str:
+        return getattr(self.backend, "engine", "onnxruntime")
+
+    @property
+    def engine_reason(self) -> str:
+        return getattr(self.backend, "engine_reason", "")
+
+    def provenance(self) -> dict:
+        """Signature, trust and engine of the loaded bundle, as reports record them."""
+        return self.trust.to_dict() | {"engine": self.engine, "engine_reason": self.engine_reason}
 
     def preprocess(self, image: np.ndarray, *, resize: bool = False) -> np.ndarray:
         """uint8 image -> the backend's float32 1 x 1 x H x W input (the shared buffer)."""
@@ -111,17 +141,30 @@ class Policy:
         return self.backend.predict_proba(images[:, None].astype(np.float32))
 
 
-def load(bundle: str | os.PathLike, threads: int | None = None) -> Policy:
-    """Load an exported bundle folder (any kind) after validating its manifest and every artifact hash."""
-    bundle_dir = Path(bundle)
-    manifest = read_manifest(bundle_dir, verify=True)
-    _ensure_backends()
-    factory = _BACKENDS.get(manifest["kind"])
-    if factory is None:
-        raise BundleError(f"{bundle_dir}: no runtime backend for bundle kind {manifest['kind']!r}")
+def load(
+    bundle: str | os.PathLike,
+    threads: int | None = None,
+    *,
+    trusted_keys=None,
+    allow_native: bool = False,
+) -> Policy:
+    """Load an exported bundle folder (any kind) after validating its manifest, signature and every artifact hash.
+
+    ``trusted_keys``: public-key files (or Ed25519 public keys) whose signatures this caller trusts; None
+    reads ``$EDGEBC_TRUSTED_KEYS`` (files separated by os.pathsep). A compiled library in the bundle is
+    loaded only when a trusted key signed it or ``allow_native`` is true; otherwise the portable engine
+    runs and ``policy.engine_reason`` says why. A signature that does not verify is a BundleError.
+    """
     if threads is not None and threads < 1:
         raise ValueError(f"threads must be >= 1, got {threads}")
-    return Policy(bundle_dir, manifest, factory(bundle_dir, manifest, threads), threads)
+    bundle_dir = Path(bundle)
+    b = read_bundle(bundle_dir, verify=True)
+    trust = assess(b.manifest.signer, trusted_keys, allow_native)
+    _ensure_backends()
+    factory = _BACKENDS.get(b.manifest.kind)
+    if factory is None:
+        raise BundleError(f"{bundle_dir}: no runtime backend for bundle kind {b.manifest.kind!r}")
+    return Policy(bundle_dir, b, factory(b, threads, trust), threads, trust)
 
 
 def _ensure_backends() -> None:

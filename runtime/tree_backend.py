@@ -1,38 +1,40 @@
 """The ``hybrid`` bundle kind: ONNX backbone (image -> embedding) + tree head (embedding -> probs).
 
-The tree head runs the TL2cgen-compiled library when the bundle has one built for this OS and CPU
-and it loads; otherwise the portable Treelite checkpoint through ``treelite.gtil``. Which engine
-runs, and why, is on ``backend.engine`` / ``backend.engine_reason``. ``threads`` caps onnxruntime's
+The tree head runs the TL2cgen-compiled library when the bundle has one built for this OS and CPU,
+the bundle's trust allows native code (signed by a trusted key, or ``allow_native``) and it loads;
+otherwise the portable Treelite checkpoint through ``treelite.gtil``. Which engine runs, and why, is
+on ``backend.engine`` / ``backend.engine_reason``. ``threads`` caps onnxruntime's
 intra-op pool and the tree engine's threads for batches; a single frame's trees run on one thread.
 """
 from __future__ import annotations
 
-import platform
 from pathlib import Path
 
 import numpy as np
 
 from .errors import BundleError
-from .manifest import artifacts_by_role
-from .onnx_backend import make_session
+from .manifest import Artifact, Bundle, host_platform
+from .onnx_backend import check_graph, make_session
 from .policy import register_backend
+from .signing import Trust
 
 
 class HybridBackend:
-    def __init__(self, bundle_dir: Path, manifest: dict, threads: int | None):
-        arts = artifacts_by_role(manifest)
-        for role in ("backbone", "tree_head"):
-            if role not in arts:
-                raise BundleError(f"{bundle_dir}: a 'hybrid' bundle needs an artifact with role {role!r}")
-        self.session = make_session(bundle_dir / arts["backbone"]["path"], threads)
-        self.input_name = self.session.get_inputs()[0].name
-        self.embedding_name = self.session.get_outputs()[0].name
+    def __init__(self, bundle: Bundle, threads: int | None, trust: Trust):
+        m = bundle.manifest
+        path = bundle.path("backbone")
+        self.session = make_session(path, threads)
+        out = m.backbone_output.name if m.backbone_output is not None else None
+        self.input_name, self.embedding_name = check_graph(self.session, path, m.image_spec.to_spec(), out)
         self.nthread = int(threads) if threads else -1  # -1: the libraries' default, all cores
         self.predictor = self.predictor1 = self.model = None
-        lib = arts.get("tree_head_lib")
+        lib = m.artifact("tree_head_lib")
         self.engine_reason = "the bundle has no compiled tree library"
-        if lib is not None:
-            self.engine_reason = self._try_lib(bundle_dir / lib["path"], lib)
+        if lib is not None and not trust.native_ok:
+            # dlopen runs the library's constructors: no check after it could undo what they did.
+            self.engine_reason = f"compiled library {lib.path} not loaded: {trust.reason}"
+        elif lib is not None:
+            self.engine_reason = self._try_lib(bundle.path("tree_head_lib"), lib, trust.reason)
         if self.predictor is not None:
             import tl2cgen
 
@@ -41,11 +43,11 @@ class HybridBackend:
             import treelite.gtil
 
             self.engine, self._gtil = "gtil", treelite.gtil
-            self.model = _load_treelite(bundle_dir / arts["tree_head"]["path"])
+            self.model = _load_treelite(bundle.path("tree_head"))
 
-    def _try_lib(self, path: Path, art: dict) -> str:
-        here = {"system": platform.system().lower(), "machine": platform.machine().lower()}
-        built = {k: art.get(k) for k in here}
+    def _try_lib(self, path: Path, art: Artifact, why: str) -> str:
+        here = host_platform()
+        built = {k: getattr(art, k) for k in here}
         if built != here:
             return f"head library built for {built['system']}/{built['machine']}, this is {here['system']}/{here['machine']}"
         try:
@@ -58,7 +60,7 @@ class HybridBackend:
         except Exception as e:  # a library that does not load here (libc, corrupt) falls back, it does not crash
             return f"cannot load {path.name} ({type(e).__name__}: {str(e).splitlines()[0][:120] if str(e) else ''})"
         self.predictor, self.predictor1 = batch, single
-        return f"compiled library {path.name}"
+        return f"compiled library {path.name} ({why})"
 
     def embed(self, x: np.ndarray) -> np.ndarray:
         return self.session.run([self.embedding_name], {self.input_name: x})[0]

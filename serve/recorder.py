@@ -16,7 +16,6 @@ from __future__ import annotations
 import csv
 import fcntl
 import io
-import json
 import os
 import re
 import tempfile
@@ -28,7 +27,7 @@ from pathlib import Path
 import numpy as np
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import atomic_write_bytes, atomic_write_json
-from edgebc.runtime.dataset import COLUMNS, FORMAT, FORMAT_VERSION, encode_png, format_row
+from edgebc.runtime.dataset import COLUMNS, FORMAT, FORMAT_VERSION, encode_png, format_row, read_meta
 from edgebc.runtime.errors import DatasetError
 
 #: What a client-chosen id may look like; anything else is refused, never "cleaned" into a path.
@@ -58,7 +57,7 @@ class DemoRecorder:
         meta_path = self.root / "meta.json"
         spec = (meta or {}).get("image_spec")
         if meta_path.exists() and spec is not None:
-            old = json.loads(meta_path.read_text()).get("image_spec") or spec
+            old = read_meta(self.root).get("image_spec") or spec
             if (old.get("height"), old.get("width")) != (spec.get("height"), spec.get("width")):
                 raise DatasetError(
                     f"{meta_path}: recorded at {old.get('height')}x{old.get('width')}, this policy takes "

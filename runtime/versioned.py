@@ -1,0 +1,120 @@
+"""Versioned JSON files, read one way: one reader, one version key, one typed schema per format.
+
+Every edgebc file format that is a JSON object (the bundle manifest, a dataset's meta.json, and the
+formats that follow them) names itself with ``format`` and its version with ``format_version``, and is
+validated against one msgspec Struct. A bad file becomes one error line that names the file, what is
+wrong and the fix, raised as the stage's EdgeBCError subclass.
+
+msgspec rather than pydantic: it is the runtime that validates manifests, and msgspec is one 0.7 MB
+wheel with no dependencies (pydantic 2 is ~10 MB in three packages), while its errors already name
+the offending field (``$.artifacts[0].path``).
+"""
+from __future__ import annotations
+
+import json
+import os
+import stat
+from pathlib import Path
+from typing import Any, Collection, TypeVar
+
+import msgspec
+
+from .errors import EdgeBCError
+
+VERSION_KEY = "format_version"
+#: A format file is a few kB; refusing anything huge before reading it keeps a hostile file from filling memory.
+MAX_BYTES = 16 << 20
+
+T = TypeVar("T")
+
+
+def describe_validation_error(e: msgspec.ValidationError, root: str = "") -> str:
+    """msgspec's ``Expected `int`, got `str` - at `$.a[0].b``` as ``a[0].b: expected `int`, got `str```."""
+    msg = str(e)
+    where = ""
+    if " - at `$" in msg:
+        msg, _, loc = msg.rpartition(" - at `$")
+        where = loc.rstrip("`").lstrip(".")
+    where = ".".join(p for p in (root, where) if p).replace(".[", "[")
+    msg = msg[:1].lower() + msg[1:]
+    return f"{where}: {msg}" if where else msg
+
+
+def read_bytes(path: str | os.PathLike, *, error: type[EdgeBCError], fix: str, limit: int = MAX_BYTES) -> bytes:
+    """The bytes of a regular file, refusing FIFOs, devices and folders before opening (a FIFO would block)."""
+    path = Path(path)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise error(f"{path} not found; {fix}") from None
+    except OSError as e:
+        raise error(f"{path}: cannot read ({e.strerror}); {fix}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise error(f"{path} is not a regular file; {fix}")
+    if st.st_size > limit:
+        raise error(f"{path} is {st.st_size:,} bytes, more than the {limit:,} a {path.name} may have; {fix}")
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)  # swapped for a FIFO since the stat: still no block
+        with os.fdopen(fd, "rb") as f:
+            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+                raise error(f"{path} is not a regular file; {fix}")
+            return f.read(limit + 1)[:limit]
+    except OSError as e:
+        raise error(f"{path}: cannot read ({e.strerror}); {fix}") from None
+
+
+def parse_object(data: bytes, path: str | os.PathLike, *, error: type[EdgeBCError], fix: str) -> dict:
+    """``data`` parsed as a JSON object (not a list, string or number)."""
+    try:
+        obj = json.loads(data)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise error(f"{path} is not valid JSON ({e}); {fix}") from None
+    if not isinstance(obj, dict):
+        raise error(f"{path} must hold a JSON object, not {type(obj).__name__}; {fix}")
+    return obj
+
+
+def check_format(
+    obj: dict,
+    path: str | os.PathLike,
+    *,
+    format: str,
+    versions: int | Collection[int],
+    error: type[EdgeBCError],
+    fix: str,
+    version_key: str = VERSION_KEY,
+) -> int:
+    """Check ``obj[format]`` and ``obj[version_key]``; returns the version. Run before the schema, so an
+    old or future file says so instead of listing the fields that changed."""
+    versions = (versions,) if isinstance(versions, int) else tuple(versions)
+    if obj.get("format") != format:
+        raise error(f"{path}: format is {obj.get('format')!r}, expected {format!r}; {fix}")
+    v = obj.get(version_key)
+    if isinstance(v, bool) or v not in versions:
+        readable = ", ".join(str(x) for x in versions)
+        raise error(f"{path}: {version_key} {v!r} is not supported (this edgebc reads version {readable}); {fix}")
+    return v
+
+
+def validate(obj: Any, model: type[T], path: str | os.PathLike, *, error: type[EdgeBCError], fix: str) -> T:
+    """``obj`` converted to ``model`` (a msgspec Struct), or one line naming the file, the field and the fix."""
+    try:
+        return msgspec.convert(obj, model)
+    except msgspec.ValidationError as e:
+        raise error(f"{path}: {describe_validation_error(e)}; {fix}") from None
+
+
+def read_versioned(
+    path: str | os.PathLike,
+    model: type[T],
+    *,
+    format: str,
+    versions: int | Collection[int],
+    error: type[EdgeBCError],
+    fix: str,
+    version_key: str = VERSION_KEY,
+) -> T:
+    """Read a versioned JSON object file and validate it against ``model``, every failure one line."""
+    obj = parse_object(read_bytes(path, error=error, fix=fix), path, error=error, fix=fix)
+    check_format(obj, path, format=format, versions=versions, error=error, fix=fix, version_key=version_key)
+    return validate(obj, model, path, error=error, fix=fix)
