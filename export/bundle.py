@@ -27,6 +27,7 @@ from importlib import metadata
 from pathlib import Path
 
 import numpy as np
+
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime import signing
 from edgebc.runtime.atomic import atomic_write_bytes, atomic_write_json, staged_dir

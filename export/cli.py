@@ -126,7 +126,8 @@ def summary(m: dict, out) -> str:
     """A short table for people: what was written and how well it agrees."""
     par = m["parity"]
     lines = [
-        f"wrote {out}: kind {m['kind']}, {m['precision']}, input {m['image_spec']['height']}x{m['image_spec']['width']}",
+        f"wrote {out}: kind {m['kind']}, {m['precision']}, input "
+        f"{m['image_spec']['height']}x{m['image_spec']['width']}",
         f"signed by {m['signer']['fingerprint']}" if m.get("signer") else "unsigned (edge-export --sign KEY signs it)",
         "",
         "| artifact | role | bytes |",

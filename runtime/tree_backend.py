@@ -49,7 +49,10 @@ class HybridBackend:
         here = host_platform()
         built = {k: getattr(art, k) for k in here}
         if built != here:
-            return f"head library built for {built['system']}/{built['machine']}, this is {here['system']}/{here['machine']}"
+            return (
+                f"head library built for {built['system']}/{built['machine']}, "
+                f"this is {here['system']}/{here['machine']}"
+            )
         try:
             import tl2cgen
 
