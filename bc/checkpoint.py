@@ -5,15 +5,19 @@ edge-export reads only this file (and ``head.xgb.json`` beside it for an XGBoost
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
+import msgspec
 import torch
 
+from edgebc.runtime import versioned
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import atomic_write_bytes
 from edgebc.runtime.errors import EdgeBCError
-from edgebc.runtime.imagespec import ImageSpec
+from edgebc.runtime.imagespec import ImageSpec, ImageSpecSchema
 
 from .model import PolicyNet
 
@@ -24,6 +28,26 @@ XGB_HEAD = "head.xgb.json"
 
 class CheckpointError(EdgeBCError):
     """A checkpoint is missing, corrupt or of an unknown format."""
+
+
+FIX = "re-train or re-copy it"
+
+
+class ModelConfig(msgspec.Struct):
+    backbone: str  # the rest are PolicyNet's keyword arguments, checked by PolicyNet itself
+
+
+class CheckpointHeader(msgspec.Struct):
+    """Everything in policy.pt but the weights, as a schema: the fields edge-export and edge-train rely on.
+    Other fields (train config, metrics, data hash) are kept but not checked."""
+
+    format: str
+    format_version: int
+    classes: list[str]
+    model: ModelConfig
+    image_spec: ImageSpecSchema
+    head: str = "mlp"
+    preprocessing: dict[str, Any] | None = None
 
 
 @dataclass
@@ -70,19 +94,25 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
         ) from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not an edgebc checkpoint (no format {FORMAT!r})")
-    if payload.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(
-            f"{path}: checkpoint format_version {payload.get('format_version')} is not supported (expected "
-            f"{FORMAT_VERSION})"
-        )
-    cfg = payload["model"]
-    model = PolicyNet(**cfg)
+    versioned.check_format(payload, path, format=FORMAT, versions=FORMAT_VERSION, error=CheckpointError, fix=FIX)
+    meta = {k: v for k, v in payload.items() if k != "state_dict"}
+    header = versioned.validate(meta, CheckpointHeader, path, error=CheckpointError, fix=FIX)
+    if header.classes != list(ACTIONS):
+        raise CheckpointError(f"{path}: classes {header.classes} differ from edgebc's action space {list(ACTIONS)}")
+    weights = payload.get("state_dict")
+    if not isinstance(weights, Mapping):
+        raise CheckpointError(f"{path} holds no weights (state_dict missing or not a mapping); {FIX}")
     try:
-        model.load_state_dict(payload["state_dict"])
-    except RuntimeError as e:
+        model = PolicyNet(**payload["model"])
+    except (TypeError, ValueError, KeyError) as e:
+        raise CheckpointError(
+            f"{path}: the saved model config cannot be built ({type(e).__name__}: {e}); {FIX}"
+        ) from None
+    try:
+        model.load_state_dict(weights)
+    except (RuntimeError, TypeError, AttributeError) as e:
         raise CheckpointError(
             f"{path}: weights do not match the saved architecture ({str(e).splitlines()[0]})"
         ) from None
     model.eval()
-    meta = {k: v for k, v in payload.items() if k != "state_dict"}
-    return Checkpoint(model=model, image_spec=ImageSpec.from_dict(payload["image_spec"]), meta=meta, path=path)
+    return Checkpoint(model=model, image_spec=header.image_spec.to_spec(), meta=meta, path=path)

@@ -38,7 +38,7 @@ def percentiles(samples_s: list[float], scale: float = 1e3) -> dict:
 def time_policy(bundle: Path, threads: int, frames: np.ndarray, n: int, warmup: int) -> dict:
     from edgebc.runtime import load
 
-    policy = load(bundle, threads=threads)
+    policy = load(bundle, threads=threads, allow_native=True)  # bundles this benchmark exported itself
     for i in range(warmup):
         policy.act(frames[i % len(frames)])
     act, model = [], []
@@ -63,7 +63,7 @@ def time_tree_head(bundle: Path, frames: np.ndarray, n: int, warmup: int) -> dic
     """The tree head alone, one embedding per prediction, through the backend's own engine."""
     from edgebc.runtime import load
 
-    policy = load(bundle, threads=1)
+    policy = load(bundle, threads=1, allow_native=True)
     be = policy.backend
     embs = be.embed(frames[:64, None].astype(np.float32))
     for i in range(warmup):

@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime import signing
+from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import atomic_write_bytes, atomic_write_json, staged_dir
 from edgebc.runtime.errors import BundleError
 from edgebc.runtime.manifest import FORMAT, FORMAT_VERSION, MANIFEST, artifact_entry, sha256_file

@@ -78,7 +78,8 @@ def _keygen(argv: Sequence[str]) -> int:
 
     a = _keygen_parser().parse_args(argv)
     priv, pub = signing.generate_keypair(a.out)
-    print(f"wrote {priv} (private, 0600) and {pub} (public); fingerprint {signing.fingerprint(signing.load_public_key(pub))}")
+    fp = signing.fingerprint(signing.load_public_key(pub))
+    print(f"wrote {priv} (private, 0600) and {pub} (public); fingerprint {fp}")
     return 0
 
 

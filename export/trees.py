@@ -7,6 +7,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+
 from edgebc.runtime.manifest import host_platform
 
 from .errors import ExportError

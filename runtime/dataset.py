@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .actions import ACTIONS, LABEL_COLUMNS, NUM_ACTIONS
 from . import versioned
+from .actions import ACTIONS, LABEL_COLUMNS, NUM_ACTIONS
 from .atomic import atomic_write_json, atomic_write_text, staged_dir
 from .errors import DatasetError
 from .imagespec import ImageSpec

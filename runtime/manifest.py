@@ -170,7 +170,9 @@ def read_bundle(bundle_dir: str | os.PathLike, *, verify: bool = True) -> Bundle
         for a in manifest.artifacts:
             p = root / a.path
             if p.stat().st_size != a.bytes or _sha256_regular(p) != a.sha256:
-                raise BundleError(f"{given / a.path}: sha256 does not match the manifest (tampered or truncated); {FIX}")
+                raise BundleError(
+                    f"{given / a.path}: sha256 does not match the manifest (tampered or truncated); {FIX}"
+                )
     return Bundle(dir=root, manifest=manifest, raw=raw, data=data, signature=signature)
 
 
@@ -207,7 +209,7 @@ def _sha256_regular(p: Path) -> str:
 
 
 def read_manifest(bundle_dir: str | os.PathLike, *, verify: bool = True) -> dict:
-    """The validated manifest of ``bundle_dir`` as a dict; with ``verify`` every artifact's size and sha256 is checked."""
+    """The validated manifest of ``bundle_dir`` as a dict; ``verify`` also checks every artifact's size and sha256."""
     return read_bundle(bundle_dir, verify=verify).raw
 
 

@@ -57,7 +57,10 @@ def load_private_key(path: str | os.PathLike) -> "Ed25519PrivateKey":
     try:
         key = serialization.load_pem_private_key(data, password=None)
     except (ValueError, TypeError) as e:
-        raise KeyFileError(f"{path} is not an unencrypted PEM private key ({e}); make one with edge-export keygen") from None
+        raise KeyFileError(
+            f"{path} is not an unencrypted PEM private key ({str(e).splitlines()[0][:120]}); "
+            "make one with edge-export keygen"
+        ) from None
     if not isinstance(key, Ed25519PrivateKey):
         raise KeyFileError(f"{path} is a {type(key).__name__}, not an Ed25519 key; make one with edge-export keygen")
     return key

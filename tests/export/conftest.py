@@ -27,8 +27,18 @@ def tiny_data(tmp_path_factory) -> dict[str, Path]:
 
 
 @pytest.fixture(scope="session")
-def bundles(tiny_runs, tiny_data, tmp_path_factory) -> dict[str, Path]:
-    """One bundle of each kind: fp32, int8, hybrid (compiled .so) and hybrid without compiling (gtil)."""
+def signing_keys(tmp_path_factory) -> dict[str, Path]:
+    """An Ed25519 key pair as edge-export keygen writes it: ``private`` and ``public`` key files."""
+    from edgebc.runtime.signing import generate_keypair
+
+    priv, pub = generate_keypair(tmp_path_factory.mktemp("keys"))
+    return {"private": priv, "public": pub}
+
+
+@pytest.fixture(scope="session")
+def bundles(tiny_runs, tiny_data, signing_keys, tmp_path_factory) -> dict[str, Path]:
+    """One bundle of each kind: fp32, int8, hybrid (compiled .so, signed with ``signing_keys``) and hybrid
+    without compiling (gtil)."""
     from edgebc.export import export_bundle
 
     root = tmp_path_factory.mktemp("bundles")
@@ -36,7 +46,7 @@ def bundles(tiny_runs, tiny_data, tmp_path_factory) -> dict[str, Path]:
     common = {"parity": tiny_data["held"]}
     export_bundle(tiny_runs["mlp"], root / "fp32", **common)
     export_bundle(tiny_runs["mlp"], root / "int8", int8=True, calib=tiny_data["calib"], **common)
-    export_bundle(tiny_runs["xgb"], root / "hybrid", **common)
+    export_bundle(tiny_runs["xgb"], root / "hybrid", sign_key=signing_keys["private"], **common)
     export_bundle(tiny_runs["xgb"], root / "hybrid_gtil", compile_trees=False, **common)
     for k in ("fp32", "int8", "hybrid", "hybrid_gtil"):
         out[k] = root / k

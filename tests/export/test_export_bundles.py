@@ -102,8 +102,8 @@ def test_int8_agrees_above_threshold_and_is_smaller(bundles):
     ).stat().st_size
 
 
-def test_hybrid_compiled_and_gtil_heads_agree(bundles):
-    so, gtil = load(bundles["hybrid"]), load(bundles["hybrid_gtil"])
+def test_hybrid_compiled_and_gtil_heads_agree(bundles, signing_keys):
+    so, gtil = load(bundles["hybrid"], trusted_keys=[signing_keys["public"]]), load(bundles["hybrid_gtil"])
     assert (so.backend.engine, gtil.backend.engine) == ("tl2cgen", "gtil")
     images, _ = make_arrays(64, seed=9)
     np.testing.assert_allclose(so.predict_proba(images), gtil.predict_proba(images), atol=1e-5)
@@ -127,9 +127,10 @@ def test_library_for_another_platform_or_unloadable_falls_back_to_gtil(bundles, 
 
     b = tmp_path / "b"
     shutil.copytree(bundles["hybrid"], b)
+    (b / "manifest.sig").unlink()  # edited below, so unsigned: allow_native stands in for the trust
     here = _lib(read_manifest(bundles["hybrid"]))["machine"]
-    _rewrite(b, lambda m: _lib(m).update(machine="riscv64"))
-    p = load(b)
+    _rewrite(b, lambda m: _lib(m).update(machine="riscv64") or m.pop("signer"))
+    p = load(b, allow_native=True)
     assert p.backend.engine == "gtil" and "riscv64" in p.backend.engine_reason
     # a library that cannot be dlopen'ed here (hash made to match, so only loading can catch it)
     (b / "head.so").write_bytes(b"\x7fELF not really")
@@ -137,7 +138,7 @@ def test_library_for_another_platform_or_unloadable_falls_back_to_gtil(bundles, 
         b,
         lambda m: _lib(m).update(machine=here, sha256=sha256_file(b / "head.so"), bytes=(b / "head.so").stat().st_size),
     )
-    p = load(b)
+    p = load(b, allow_native=True)
     assert p.backend.engine == "gtil" and "cannot load head.so" in p.backend.engine_reason
     img = make_arrays(1, seed=3)[0][0]
     np.testing.assert_allclose(p.act(img).probs, load(bundles["hybrid"]).act(img).probs, atol=1e-5)
