@@ -25,7 +25,7 @@ from typing import Sequence
 import numpy as np
 
 from .atomic import atomic_write_json, atomic_write_text, staged_dir
-from .cli import ArgumentParser, run_cli
+from .cli import ArgumentParser, add_trust_args, run_cli, trust_kwargs
 from .device import DeviceProfile, load_profile, profile_names
 from .errors import BundleError, EdgeBCError, ProfileError
 from .manifest import read_manifest
@@ -106,8 +106,10 @@ def _worker(spec_path: str) -> int:
         mem["after_import"] = _proc_status_kb()
         images = np.load(spec["frames"])
         t = time.perf_counter()
-        policy = load(spec["bundle"], threads=spec["threads"])
+        trust = {"trusted_keys": spec["trusted_keys"], "allow_native": spec["allow_native"]}
+        policy = load(spec["bundle"], threads=spec["threads"], **trust)
         result["load_ms"] = (time.perf_counter() - t) * 1e3
+        result["provenance"] = policy.provenance()
         mem["after_load"] = _proc_status_kb()
         resize = images.shape[1:3] != policy.spec.shape
         t = time.perf_counter()
@@ -179,6 +181,8 @@ def measure(
     max_frames: int = 50_000,
     cpus: Sequence[int] | None = None,
     timeout: float = 900.0,
+    trusted_keys: Sequence[str | os.PathLike] | None = None,
+    allow_native: bool = False,
 ) -> dict:
     """Run one measurement in a fresh subprocess and return its raw result.
 
@@ -205,6 +209,9 @@ def measure(
             "warmup": int(warmup),
             "max_frames": int(max(max_frames, 1)),
             "cpus": list(cpus) if cpus else None,
+            # None: the measuring process reads $EDGEBC_TRUSTED_KEYS from the environment it inherits.
+            "trusted_keys": None if trusted_keys is None else [str(Path(k).resolve()) for k in trusted_keys],
+            "allow_native": bool(allow_native),
         }
         (tmp / "spec.json").write_text(json.dumps(spec))
         env = dict(os.environ)
@@ -320,6 +327,8 @@ def profile_bundle(
     min_seconds: float = 2.0,
     warmup: int = 50,
     max_frames: int = 50_000,
+    trusted_keys: Sequence[str | os.PathLike] | None = None,
+    allow_native: bool = False,
 ) -> dict:
     """Measure ``bundle`` under ``profile`` (a DeviceProfile or a name/path) and judge it against the budgets."""
     prof = profile if isinstance(profile, DeviceProfile) else load_profile(profile)
@@ -344,6 +353,8 @@ def profile_bundle(
         warmup=warmup,
         max_frames=max_frames,
         cpus=pin,
+        trusted_keys=trusted_keys,
+        allow_native=allow_native,
     )
 
     samples = {k: (np.asarray(v, dtype=np.float64) / 1e6) for k, v in raw["samples_ns"].items()}
@@ -355,7 +366,7 @@ def profile_bundle(
     stages = {k: latency_stats(samples[k]) for k in STAGES}
     mem = raw["memory_kb"]
     peak_mb = mem["end"]["VmHWM"] / 1024
-    facts = _bundle_facts(bundle_dir, manifest)
+    facts = _bundle_facts(bundle_dir, manifest) | {"provenance": raw["provenance"]}
 
     emul = _emulation(prof, host, threads, pin, raw)
     est = None
@@ -725,6 +736,7 @@ def _main(argv: Sequence[str] | None) -> int:
     ap.add_argument("--out", help="output folder; None = ./profile-<bundle>-<profile>")
     ap.add_argument("--strict", action="store_true", help="exit 1 when any budget verdict fails")
     ap.add_argument("--list", action="store_true", help="list the packaged device profiles and exit")
+    add_trust_args(ap)
     args = ap.parse_args(argv)
     if args.list:
         for n in profile_names():
@@ -749,6 +761,7 @@ def _main(argv: Sequence[str] | None) -> int:
         min_seconds=args.min_seconds,
         warmup=args.warmup,
         max_frames=max(1, args.max_frames),
+        **trust_kwargs(args),
     )
     out = Path(args.out or f"profile-{report['bundle']['name']}-{prof.name.replace(':', '-')}")
     write_report(report, out)

@@ -39,7 +39,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 
 from edgebc.runtime.actions import ACTIONS, action_id
-from edgebc.runtime.cli import ArgumentParser, run_cli
+from edgebc.runtime.cli import ArgumentParser, add_trust_args, run_cli, trust_kwargs
 from edgebc.runtime.errors import EdgeBCError
 
 from .decode import BODY_TYPES, JSON_TYPE, RAW_TYPE, ImageDecoder, RequestError, media_type
@@ -255,6 +255,8 @@ def create_app(
     max_body_bytes: int = DEFAULT_MAX_BODY,
     cors_origins: Sequence[str] = (),
     max_image_pixels: int = DEFAULT_MAX_PIXELS,
+    trusted_keys: Sequence[str] | None = None,
+    allow_native: bool = False,
 ) -> FastAPI:
     """The FastAPI app serving ``bundle``; loads it now, so a bad bundle fails here (BundleError), not on a request.
 
@@ -272,7 +274,7 @@ def create_app(
 
     if max_body_bytes < 1:
         raise ValueError(f"max_body_bytes must be >= 1, got {max_body_bytes}")
-    policy = load(bundle, threads=threads or 1)
+    policy = load(bundle, threads=threads or 1, trusted_keys=trusted_keys, allow_native=allow_native)
     recorder = (
         DemoRecorder(record_dir, meta={"image_spec": policy.manifest["image_spec"], "bundle": policy.name})
         if record_dir is not None
@@ -501,6 +503,7 @@ def build_parser() -> ArgumentParser:
         "--log-level", default="warning", choices=["debug", "info", "warning", "error"], help="uvicorn log level"
     )
     p.add_argument("--access-log", action="store_true", help="log every request (costs throughput)")
+    add_trust_args(p)
     return p
 
 
@@ -521,6 +524,7 @@ def _main(argv: Sequence[str] | None) -> int:
         "max_body_bytes": args.max_body_bytes,
         "cors_origins": list(args.cors_origin),
         "max_image_pixels": args.max_image_pixels,
+        **trust_kwargs(args),
     }
     app = create_app(**config)  # a bad bundle fails here, before binding
     if args.host not in ("127.0.0.1", "localhost", "::1") and token is None:

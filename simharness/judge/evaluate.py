@@ -26,7 +26,7 @@ import numpy as np
 
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import atomic_write_json, atomic_write_text, staged_dir
-from edgebc.runtime.cli import ArgumentParser, progress, run_cli
+from edgebc.runtime.cli import ArgumentParser, add_trust_args, progress, run_cli, trust_kwargs
 from edgebc.runtime.errors import EdgeBCError
 
 from . import report
@@ -57,6 +57,9 @@ class RunConfig:
     video: bool = False
     suite: str = ""
     image_spec: dict = field(default_factory=dict)
+    trusted_keys: list[str] | None = None  # public keys whose signed bundles may run native code; None: the env's
+    allow_native: bool = False
+    bundle_provenance: dict = field(default_factory=dict)  # signed, signer, trusted, engine of the loaded bundle
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -91,7 +94,9 @@ def make_driver(cfg: RunConfig):
         return ExpertDriver()
     from edgebc.runtime import load
 
-    return PolicyDriver(load(cfg.bundle, threads=cfg.threads))
+    return PolicyDriver(
+        load(cfg.bundle, threads=cfg.threads, trusted_keys=cfg.trusted_keys, allow_native=cfg.allow_native)
+    )
 
 
 def median_latency_ms(policy, frames: int = LATENCY_PROBE_FRAMES) -> float:
@@ -393,6 +398,7 @@ def build_parser() -> ArgumentParser:
     g.add_argument("--out", metavar="DIR", help="output folder (default runs/edge-run-<name>)")
     g.add_argument("--no-plots", action="store_true", help="skip the per-episode PNG maps")
     g.add_argument("--video", action="store_true", help="also write an MP4 per episode (path images beside the map)")
+    add_trust_args(p)
     return p
 
 
@@ -431,7 +437,7 @@ def _main(argv: Sequence[str] | None) -> int:
     if a.bundle:
         from edgebc.runtime import load
 
-        policy = load(a.bundle, threads=threads)  # fail fast (exit 2) on a missing or corrupt bundle
+        policy = load(a.bundle, threads=threads, **trust_kwargs(a))  # fail fast (exit 2) on a bad bundle
 
     suite = _build_suite(a)
     if a.save_suite:
@@ -466,6 +472,9 @@ def _main(argv: Sequence[str] | None) -> int:
         video=a.video,
         suite=a.suite or suite.name,
         image_spec=policy.spec.to_dict() if policy else {},
+        trusted_keys=[str(Path(k).resolve()) for k in a.trusted_keys] if a.trusted_keys is not None else None,
+        allow_native=a.allow_native,
+        bundle_provenance=policy.provenance() if policy else {},
     )
     out = Path(a.out or f"runs/edge-run-{name}")
     results = evaluate(suite, cfg, out, workers=a.workers)
