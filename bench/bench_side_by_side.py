@@ -93,8 +93,9 @@ def run(args) -> dict:
             f"[{name}] exported in {export_s:.0f} s; timing {n}+ frames / {secs:g}+ s at {args.threads} threads",
             flush=True,
         )
-        raw = measure(
-            work / "bundles" / name, frames, threads=args.threads, frames=n, min_seconds=secs, warmup=3 if big else 50
+        raw = measure(  # allow_native: this benchmark compiled the hybrid's tree library itself
+            work / "bundles" / name, frames, threads=args.threads, frames=n, min_seconds=secs, warmup=3 if big else 50,
+            allow_native=True,
         )
         total = (
             np.asarray(raw["samples_ns"]["preprocess"])

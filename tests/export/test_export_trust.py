@@ -188,3 +188,19 @@ def test_signed_and_unsigned_heads_decide_alike(bundles, signing_keys):
     native = load(bundles["hybrid"], trusted_keys=[signing_keys["public"]]).predict_proba(images)
     portable = load(bundles["hybrid"], trusted_keys=[]).predict_proba(images)
     np.testing.assert_allclose(native, portable, atol=1e-5)
+
+
+def test_edge_run_obeys_and_records_the_trust(bundles, signing_keys, evil_so, tmp_path, pwned):
+    from edgebc.simharness.judge.evaluate import main as run_main
+
+    common = ["--routes", "1", "--workers", "1", "--no-plots", "--max-time-s", "2", "--latency-ms", "0"]
+    b = _unsigned_with_lib(bundles["hybrid_gtil"], evil_so, tmp_path / "b")
+    assert run_main([str(b), *common, "--out", str(tmp_path / "r1")]) == 0
+    assert not pwned.exists()
+    prov = json.loads((tmp_path / "r1" / "results.json").read_text())["config"]["bundle_provenance"]
+    assert prov["engine"] == "gtil" and prov["signed"] is False and "unsigned" in prov["engine_reason"]
+    rc = run_main([str(bundles["hybrid"]), *common, "--trusted-keys", str(signing_keys["public"]),
+                   "--out", str(tmp_path / "r2")])
+    cfg = json.loads((tmp_path / "r2" / "results.json").read_text())["config"]
+    assert rc == 0 and cfg["bundle_provenance"]["engine"] == "tl2cgen" and cfg["bundle_provenance"]["trusted"]
+    assert cfg["trusted_keys"] == [str(signing_keys["public"].resolve())]
