@@ -42,14 +42,19 @@ RUNTIME_ROLES = ("policy", "backbone", "tree_head", "tree_head_lib")
 KIND_ROLES = {"onnx": ("policy",), "hybrid": ("backbone", "tree_head")}
 KINDS = tuple(KIND_ROLES)
 
+# The schema's enumerations, derived from the tables above so each fact has one home.
+Role = Literal[tuple(ROLES)]
+ArtifactFormat = Literal[tuple(sorted(set().union(*ROLES.values())))]
+Kind = Literal[KINDS]
+
 Hex64 = Annotated[str, Meta(pattern="^[0-9a-f]{64}$")]
 Name = Annotated[str, Meta(min_length=1, max_length=256)]
 
 
 class Artifact(Struct, forbid_unknown_fields=True, frozen=True):
     path: Name
-    role: Literal["policy", "backbone", "tree_head", "tree_head_lib", "reference"]
-    format: Literal["onnx", "treelite", "tl2cgen", "xgboost-json"]
+    role: Role
+    format: ArtifactFormat
     sha256: Hex64
     bytes: Annotated[int, Meta(ge=0)]
     precision: Literal["fp32", "int8"] | None = None
@@ -81,9 +86,9 @@ class Signer(Struct, forbid_unknown_fields=True):
 
 
 class Manifest(Struct, forbid_unknown_fields=True):
-    format: Literal["edgebc.bundle"]
-    format_version: Literal[1]
-    kind: Literal["onnx", "hybrid"]
+    format: str  # FORMAT and FORMAT_VERSION, checked before the schema (versioned.check_format)
+    format_version: int
+    kind: Kind
     classes: list[str]
     image_spec: ImageSpecSchema
     input: InputSpec
