@@ -616,6 +616,10 @@ def render_markdown(report: dict) -> str:
         "",
         f"Bundle `{b['path']}` ({b['kind']}, {b['precision']}), profile **{p['name']}** — {p['description']}",
         "",
+        f"Engine {b['provenance']['engine']}: {b['provenance']['engine_reason'] or 'onnxruntime only'}; "
+        + (f"signed by `{b['provenance']['signer']}`" if b["provenance"]["signed"] else "unsigned")
+        + (" (trusted)." if b["provenance"]["trusted"] else "."),
+        "",
         f"**Verdict: {'PASS' if report['pass'] else 'FAIL'}**",
         "",
         summary_table(report),

@@ -204,3 +204,13 @@ def test_edge_run_obeys_and_records_the_trust(bundles, signing_keys, evil_so, tm
     cfg = json.loads((tmp_path / "r2" / "results.json").read_text())["config"]
     assert rc == 0 and cfg["bundle_provenance"]["engine"] == "tl2cgen" and cfg["bundle_provenance"]["trusted"]
     assert cfg["trusted_keys"] == [str(signing_keys["public"].resolve())]
+
+
+def test_edge_serve_obeys_the_trust(bundles, signing_keys, evil_so, tmp_path, pwned):
+    from edgebc.serve.app import build_parser, create_app
+
+    b = _unsigned_with_lib(bundles["hybrid_gtil"], evil_so, tmp_path / "b")
+    assert create_app(b).state.policy.engine == "gtil" and not pwned.exists()
+    args = build_parser().parse_args([str(bundles["hybrid"]), "--trusted-keys", str(signing_keys["public"])])
+    app = create_app(args.bundle, trusted_keys=args.trusted_keys, allow_native=args.allow_native)
+    assert app.state.policy.engine == "tl2cgen" and app.state.policy.trusted
