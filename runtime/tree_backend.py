@@ -8,12 +8,14 @@ intra-op pool and the tree engine's threads for batches; a single frame's trees 
 """
 from __future__ import annotations
 
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from .errors import BundleError
-from .manifest import Artifact, Bundle, host_platform
+from .manifest import Artifact, Bundle, host_platform, sha256_file
 from .onnx_backend import check_graph, make_session
 from .policy import register_backend
 from .signing import Trust
@@ -53,15 +55,23 @@ class HybridBackend:
                 f"head library built for {built['system']}/{built['machine']}, "
                 f"this is {here['system']}/{here['machine']}"
             )
-        try:
-            import tl2cgen
+        # dlopen a private copy whose hash is checked after copying: the file the signature vouches for
+        # is the file that runs, even if someone rewrites the bundle between the check and the load.
+        with tempfile.TemporaryDirectory(prefix="edgebc-lib-") as tmp:
+            private = Path(tmp) / path.name
+            shutil.copyfile(path, private)
+            if sha256_file(private) != art.sha256:
+                raise BundleError(f"{path} changed while the bundle was loading; load it again")
+            try:
+                import tl2cgen
 
-            batch = tl2cgen.Predictor(str(path), nthread=self.nthread if self.nthread > 0 else None)
-            # TL2cgen parallelises over rows: one frame gains nothing from a pool, and an OpenMP team
-            # spinning beside onnxruntime's threads tripled act()'s p99 at 2 threads on 2 cores.
-            single = batch if self.nthread == 1 else tl2cgen.Predictor(str(path), nthread=1)
-        except Exception as e:  # a library that does not load here (libc, corrupt) falls back, it does not crash
-            return f"cannot load {path.name} ({type(e).__name__}: {str(e).splitlines()[0][:120] if str(e) else ''})"
+                batch = tl2cgen.Predictor(str(private), nthread=self.nthread if self.nthread > 0 else None)
+                # TL2cgen parallelises over rows: one frame gains nothing from a pool, and an OpenMP team
+                # spinning beside onnxruntime's threads tripled act()'s p99 at 2 threads on 2 cores.
+                single = batch if self.nthread == 1 else tl2cgen.Predictor(str(private), nthread=1)
+            except Exception as e:  # a library that does not load here (libc, corrupt) falls back, not crashes
+                why_not = f"{type(e).__name__}: {str(e).splitlines()[0][:120]}" if str(e) else type(e).__name__
+                return f"cannot load {path.name} ({why_not})"
         self.predictor, self.predictor1 = batch, single
         return f"compiled library {path.name} ({why})"
 
