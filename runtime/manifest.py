@@ -203,7 +203,10 @@ def _check_own_file(root: Path, rel: str, where: str, *, what: str) -> None:
 
 def _sha256_regular(p: Path) -> str:
     # O_NOFOLLOW|O_NONBLOCK: a file swapped for a symlink or FIFO since the lstat is refused, not followed or waited on.
-    fd = os.open(p, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    try:
+        fd = os.open(p, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    except OSError as e:
+        raise BundleError(f"{p} cannot be read ({e.strerror}); {FIX}") from None
     with os.fdopen(fd, "rb") as f:
         if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
             raise BundleError(f"{p} is not a regular file; {FIX}")
