@@ -38,7 +38,7 @@ from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from edgebc.runtime.actions import ACTIONS
-from edgebc.runtime.cli import ArgumentParser, run_cli
+from edgebc.runtime.cli import ArgumentParser, add_trust_args, run_cli, trust_kwargs
 from edgebc.runtime.errors import EdgeBCError
 
 from .decode import JSON_TYPE, RAW_TYPE, ImageBody, ImageDecoder, RequestError
@@ -90,6 +90,8 @@ def create_app(
     max_image_pixels: int = DEFAULT_MAX_PIXELS,
     loopback_hosts_only: bool | None = None,
     body_timeout: float = DEFAULT_HEAD_TIMEOUT,
+    trusted_keys: Sequence[str] | None = None,
+    allow_native: bool = False,
 ) -> FastAPI:
     """The FastAPI app serving ``bundle``; loads it now, so a bad bundle fails here (BundleError), not on a request.
 
@@ -115,7 +117,7 @@ def create_app(
         raise ValueError(f"max_body_bytes must be >= 1, got {max_body_bytes}")
     if token is not None and not token:
         raise ValueError("token must not be empty (None for no token)")
-    policy = load(bundle, threads=threads or 1)
+    policy = load(bundle, threads=threads or 1, trusted_keys=trusted_keys, allow_native=allow_native)
     recorder = (
         DemoRecorder(record_dir, meta={"image_spec": policy.manifest["image_spec"], "bundle": policy.name})
         if record_dir is not None
@@ -408,6 +410,7 @@ def build_parser() -> ArgumentParser:
         "--log-level", default="warning", choices=["debug", "info", "warning", "error"], help="uvicorn log level"
     )
     p.add_argument("--access-log", action="store_true", help="log every request (costs throughput)")
+    add_trust_args(p)
     return p
 
 
@@ -449,6 +452,7 @@ def _main(argv: Sequence[str] | None) -> int:
         # --insecure on a LAN address: clients name the server by whatever address they reach it at.
         "loopback_hosts_only": token is None and loopback,
         "body_timeout": args.request_timeout,
+        **trust_kwargs(args),
     }
     app = create_app(**config)  # a bad bundle fails here, before binding
     if token is None and not loopback:

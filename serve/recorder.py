@@ -24,7 +24,6 @@ import csv
 import errno
 import fcntl
 import io
-import json
 import os
 import re
 import tempfile
@@ -38,13 +37,7 @@ import numpy as np
 
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import FILE_MODE, atomic_write_bytes, atomic_write_json
-from edgebc.runtime.dataset import (
-    COLUMNS,
-    FORMAT,
-    FORMAT_VERSION,
-    encode_png,
-    format_row,
-)
+from edgebc.runtime.dataset import COLUMNS, FORMAT, FORMAT_VERSION, encode_png, format_row, read_meta
 from edgebc.runtime.errors import DatasetError
 
 #: What a client-chosen id may look like; anything else is refused, never "cleaned" into a path.
@@ -106,12 +99,7 @@ class DemoRecorder:
         meta_path = self.root / "meta.json"
         if spec is None or not meta_path.exists():
             return
-        try:
-            old = json.loads(meta_path.read_text()).get("image_spec")
-        except (ValueError, AttributeError, UnicodeDecodeError):
-            raise DatasetError(
-                f"{meta_path} is not a JSON object; record into an empty folder or an edgebc dataset"
-            ) from None
+        old = read_meta(self.root).get("image_spec")  # a corrupt meta.json is one DatasetError line
         if old is None:
             return
         if not isinstance(old, dict):

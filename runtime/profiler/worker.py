@@ -39,8 +39,10 @@ def run(spec: dict) -> dict:
     mem["after_import"] = proc_status_kb()
     images = np.load(spec["frames"])
     t = time.perf_counter()
-    policy = load(spec["bundle"], threads=spec["threads"])
+    trust = {"trusted_keys": spec["trusted_keys"], "allow_native": spec["allow_native"]}
+    policy = load(spec["bundle"], threads=spec["threads"], **trust)
     result["load_ms"] = (time.perf_counter() - t) * 1e3
+    result["provenance"] = policy.provenance()
     mem["after_load"] = proc_status_kb()
     resize = images.shape[1:3] != policy.spec.shape
     t = time.perf_counter()
