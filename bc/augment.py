@@ -14,28 +14,32 @@ accuracy below the 0.99 target. Nearest-neighbour sampling keeps pixels on {0, 1
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
 from edgebc.runtime.actions import Action
+from edgebc.runtime.cli import float_in
 from edgebc.runtime.imagespec import PATH_VALUE
+
+_P = {"range": float_in(0, 1)}  # a probability or a fraction of pixels
 
 
 @dataclass
 class AugmentConfig:
-    enabled: bool = True
-    p_hflip: float = 0.5          # mirror and swap left/right
-    p_thicken: float = 0.3        # dilation of the drawn path with ``thickness_kernel``
-    p_thin: float = 0.2           # erosion, skipped where it would erase most of a thin path
+    enabled: bool = field(default=True, metadata={"flag": "--no-augment", "help": "train on the frames as they are"})
+    p_hflip: float = field(default=0.5, metadata={  # mirror and swap left/right
+        "flag": "--hflip", "help": "probability of a mirrored frame with left/right swapped", **_P})
+    p_thicken: float = field(default=0.3, metadata=_P)  # dilation of the drawn path with ``thickness_kernel``
+    p_thin: float = field(default=0.2, metadata=_P)  # erosion, skipped where it would erase most of a thin path
     thickness_kernel: tuple[int, int] = (1, 3)  # rows x cols; (3, 3) also thickens vertically
-    max_rotate_deg: float = 0.0   # about the bottom-centre, where the scooter stands
-    max_shift_x_px: float = 0.0   # a sideways shift moves the path in the look-ahead row
-    max_shift_y_px: float = 0.0   # a vertical shift changes which part of the path is in it
-    p_dropout: float = 0.0        # images that get pixel dropout
-    dropout_rate: float = 0.05    # fraction of pixels blacked out in those
-    p_speckle: float = 0.0
-    speckle_rate: float = 0.003   # fraction of pixels lit white in those
+    max_rotate_deg: float = field(default=0.0, metadata={"range": float_in(0, 180)})  # about the bottom-centre
+    max_shift_x_px: float = field(default=0.0, metadata={"range": float_in(0)})  # moves the path in the look-ahead row
+    max_shift_y_px: float = field(default=0.0, metadata={"range": float_in(0)})  # changes which part of it is there
+    p_dropout: float = field(default=0.0, metadata=_P)  # images that get pixel dropout
+    dropout_rate: float = field(default=0.05, metadata=_P)  # fraction of pixels blacked out in those
+    p_speckle: float = field(default=0.0, metadata=_P)
+    speckle_rate: float = field(default=0.003, metadata=_P)  # fraction of pixels lit white in those
 
     def __post_init__(self) -> None:
         self.thickness_kernel = tuple(int(k) for k in self.thickness_kernel)  # a list after a JSON round trip

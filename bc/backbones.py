@@ -10,6 +10,7 @@ ever downloaded. Pretrained weights come only from a local state dict (``load_ba
 """
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 from typing import Callable
@@ -97,6 +98,7 @@ class EdgeCNN(nn.Module):
         self.input_size = input_size
         self.split_values = value_planes  # see value_planes()
         layers, cin = [], 2 if value_planes else 1
+        self.strided_stages = len(channels)
         for c in channels:
             layers.append(conv_bn_relu(cin, c, 2))
             cin = c
@@ -104,6 +106,22 @@ class EdgeCNN(nn.Module):
         self.features = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(4), nn.Flatten())
         self.proj = nn.Sequential(nn.Linear(cin * 16, out_features), nn.ReLU(inplace=True))
         self.out_features = out_features
+
+    def size_problem(self, height: int, width: int) -> str | None:
+        """Why an H x W image does not fit this network, or None when it does.
+
+        Four stride-2 stages leave ceil(S/16) cells per side and the 4x4 pooling must divide them:
+        ONNX has no adaptive pooling for other ratios, so such a model trains but cannot be exported.
+        Supported sides: 64, 128, 192, ... pixels, or up to 15 less than one of them (49-64, 113-128, ...).
+        """
+        cells = [math.ceil(s / 2**self.strided_stages) for s in (height, width)]
+        if all(c % 4 == 0 for c in cells):
+            return None
+        fit = [64 * max(1, round(s / 64)) for s in (height, width)]
+        return (
+            f"edgecnn cannot take {height}x{width} images (each side must be 64, 128, 192, ... pixels, or up to 15 "
+            f"less than one of them); collect at --size {fit[0]}" + (f"x{fit[1]}" if fit[0] != fit[1] else "")
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.split_values:

@@ -13,12 +13,28 @@ from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import atomic_write_bytes
 from edgebc.runtime.errors import EdgeBCError
 from edgebc.runtime.imagespec import ImageSpec
+from edgebc.runtime.outputs import OutputKind
 
 from .model import PolicyNet
 
 FORMAT = "edgebc.checkpoint"
 FORMAT_VERSION = 1
 XGB_HEAD = "head.xgb.json"
+
+
+def _checkpoint_format(path: Path) -> object:
+    """The format field of a policy.pt, read without building the model (weights memory-mapped, not loaded)."""
+    import pickle
+
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except (RuntimeError, EOFError, pickle.UnpicklingError):
+        return None
+    return payload.get("format") if isinstance(payload, dict) else None
+
+
+#: How ``edge-train --out`` recognises an earlier run folder it may replace.
+RUN_OUTPUT = OutputKind("edge-train run", "policy.pt", FORMAT, read_format=_checkpoint_format)
 
 
 class CheckpointError(EdgeBCError):

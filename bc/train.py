@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from edgebc.runtime.actions import ACTIONS, NUM_ACTIONS
 from edgebc.runtime.atomic import atomic_write_json, atomic_write_text, staged_dir
-from edgebc.runtime.cli import progress
+from edgebc.runtime.cli import config_problems, float_in, int_in, progress
 from edgebc.runtime.errors import DatasetError, EdgeBCError
 from edgebc.runtime.imagespec import ImageSpec
 
@@ -43,60 +43,74 @@ class TrainError(EdgeBCError):
 class XGBConfig:
     """The tree head stays small so it predicts in tens of microseconds per frame once compiled."""
 
-    max_depth: int = 4
-    n_estimators: int = 150
-    learning_rate: float = 0.3
-    early_stopping_rounds: int = 15
-    subsample: float = 1.0
-    min_child_weight: float = 1.0
+    max_depth: int = field(default=4, metadata={"flag": "--xgb-depth", "help": "", "range": int_in(1, 16)})
+    n_estimators: int = field(default=150, metadata={"flag": "--xgb-rounds", "help": "", "range": int_in(1, 10_000)})
+    learning_rate: float = field(default=0.3, metadata={"range": float_in(0, 1, lo_open=True)})
+    early_stopping_rounds: int = field(default=15, metadata={"range": int_in(1, 10_000)})
+    subsample: float = field(default=1.0, metadata={"range": float_in(0, 1, lo_open=True)})
+    min_child_weight: float = field(default=1.0, metadata={"range": float_in(0)})
 
 
+def _backbones():
+    from .backbones import backbone_names
+
+    return backbone_names()
+
+
+# Each field with "help" is an edge-train flag (see edgebc.runtime.cli.add_config_flags); "range" and
+# "choices" hold for a flag and a --config file alike.
 @dataclass
 class TrainConfig:
-    backbone: str = "edgecnn"
+    backbone: str = field(default="edgecnn", metadata={"help": "", "choices": _backbones})
     backbone_kwargs: dict = field(default_factory=dict)
-    input_size: int | None = None      # reference backbones: resize inside the model (224 = paper)
-    hidden: int | None = None          # MLP head width; None = the backbone's default
-    dropout: float = 0.1
-    head: str = "mlp"                  # "mlp" | "xgboost"
-    epochs: int = 12
-    batch_size: int = 128
-    lr: float = 3e-3
-    weight_decay: float = 1e-4
-    seed: int = 0
-    threads: int | None = None
-    patience: int = 4                  # epochs without a better val loss before stopping
-    split: str = "route"
-    val_frac: float = 0.15
-    test_frac: float = 0.10
-    loss: str = "ce"                   # "ce" | "focal"
-    focal_gamma: float = 2.0
-    label_smoothing: float = 0.0
-    class_weights: str = "none"        # "none" | "balanced"
+    input_size: int | None = field(default=None, metadata={
+        "help": "reference backbones' input size (default 224)", "range": int_in(16, 1024)})
+    hidden: int | None = field(default=None, metadata={
+        "help": "MLP head width (default: the backbone's; 64 edgecnn, 512 reference)", "range": int_in(1, 8192)})
+    dropout: float = field(default=0.1, metadata={"help": "", "range": float_in(0, 1, hi_open=True)})
+    head: str = field(default="mlp", metadata={
+        "help": "xgboost: trees on the trained backbone's frozen embeddings", "choices": HEADS})
+    epochs: int = field(default=12, metadata={
+        "help": "0 = no end-to-end training (frozen --weights/--init backbone)", "range": int_in(0, 10_000)})
+    batch_size: int = field(default=128, metadata={"help": "", "range": int_in(2, 65_536)})
+    lr: float = field(default=3e-3, metadata={
+        "help": "peak learning rate (one-cycle schedule, AdamW)", "range": float_in(0, 10, lo_open=True)})
+    weight_decay: float = field(default=1e-4, metadata={"help": "", "range": float_in(0, 10)})
+    seed: int = field(default=0, metadata={"help": "", "range": int_in(0, 2**31 - 1)})
+    threads: int | None = field(default=None, metadata={
+        "help": "torch/xgboost threads (default: torch's)", "range": int_in(1, 1024)})
+    patience: int = field(default=4, metadata={
+        "help": "early stopping: epochs without a better val loss", "range": int_in(1, 10_000)})
+    split: str = field(default="route", metadata={
+        "help": "route: hold out whole episodes; random: stratified 75/15/10 frames", "choices": SPLITS})
+    val_frac: float = field(default=0.15, metadata={"range": float_in(0, 1, lo_open=True, hi_open=True)})
+    test_frac: float = field(default=0.10, metadata={"range": float_in(0, 1, lo_open=True, hi_open=True)})
+    loss: str = field(default="ce", metadata={"help": "", "choices": lambda: sorted(LOSSES)})
+    focal_gamma: float = field(default=2.0, metadata={"help": "", "range": float_in(0, 10)})
+    label_smoothing: float = field(default=0.0, metadata={"help": "", "range": float_in(0, 1, hi_open=True)})
+    class_weights: str = field(default="none", metadata={"help": "", "choices": ("none", "balanced")})
     augment: AugmentConfig = field(default_factory=AugmentConfig)
-    weights: str | None = None         # local backbone state dict
-    init: str | None = None            # start from a trained checkpoint
+    weights: str | None = field(default=None, metadata={
+        "help": "local backbone state dict (.pt); nothing is downloaded"})
+    init: str | None = field(default=None, metadata={
+        "help": "start from this trained checkpoint (policy.pt or run folder)"})
     xgb: XGBConfig = field(default_factory=XGBConfig)
-    images_dir: str | None = None
-    eval_batch_size: int = 512
+    images_dir: str | None = field(default=None, metadata={
+        "help": "image folder for a reference CSV (default: beside the CSV)"})
+    eval_batch_size: int = field(default=512, metadata={"range": int_in(1, 65_536)})
 
     def validate(self) -> None:
-        if self.head not in HEADS:
-            raise TrainError(f"unknown head {self.head!r} (choose from {', '.join(HEADS)})")
-        if self.split not in SPLITS:
-            raise TrainError(f"unknown split {self.split!r} (choose from {', '.join(SPLITS)})")
-        if self.loss not in LOSSES:
-            raise TrainError(f"unknown loss {self.loss!r} (choose from {', '.join(LOSSES)})")
-        if self.class_weights not in ("none", "balanced"):
-            raise TrainError(f"class_weights must be 'none' or 'balanced', got {self.class_weights!r}")
-        if self.epochs < 0 or self.batch_size < 2 or self.lr <= 0:
-            raise TrainError("need epochs >= 0, batch size >= 2 and a positive learning rate")
+        problems = config_problems(self)
+        if problems:
+            raise TrainError(f"bad training config: {'; '.join(problems)}")
         if self.epochs == 0 and self.head == "mlp" and not self.init:
             raise TrainError(
                 "--epochs 0 trains nothing with an MLP head: give --epochs, --init CKPT, or --head xgboost"
             )
-        if not (0 < self.val_frac < 1 and 0 < self.test_frac < 1 and self.val_frac + self.test_frac < 1):
-            raise TrainError("val and test fractions must be in (0, 1) and sum to less than 1")
+        if self.val_frac + self.test_frac >= 1:
+            raise TrainError("val and test fractions must sum to less than 1")
+        if not isinstance(self.backbone_kwargs, dict):
+            raise TrainError(f"backbone_kwargs must be an object, got {self.backbone_kwargs!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -345,6 +359,9 @@ def _train(cfg: TrainConfig, dataset, out_dir, verbose: bool) -> RunResult:
     model, pretrained, model_note = _build_model(cfg)
     ds = load_training_data(dataset, cfg.images_dir, progress=verbose)
     spec = _image_spec(ds)
+    size_problem = getattr(model.backbone, "size_problem", None)
+    if size_problem is not None and (problem := size_problem(spec.height, spec.width)):
+        raise TrainError(f"{dataset}: {problem}")
     split = make_split(ds, cfg.split, cfg.seed, cfg.val_frac, cfg.test_frac)
     log(
         f"dataset {dataset}: {len(ds)} frames {spec.height}x{spec.width}, classes {ds.class_counts()}; "

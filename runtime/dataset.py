@@ -25,9 +25,12 @@ import numpy as np
 from .actions import ACTIONS, LABEL_COLUMNS, NUM_ACTIONS
 from .atomic import atomic_write_json, atomic_write_text, staged_dir
 from .errors import DatasetError
+from .outputs import OutputKind
 
 FORMAT = "edgebc.dataset"
 FORMAT_VERSION = 1
+#: How ``--out`` recognises an earlier dataset it may replace.
+OUTPUT = OutputKind("dataset", "meta.json", FORMAT)
 #: Per-frame context columns after the one-hot label.
 CONTEXT_COLUMNS: tuple[str, ...] = ("episode", "route", "town_seed", "step", "t", "x", "y", "yaw", "speed")
 COLUMNS: tuple[str, ...] = ("file", *LABEL_COLUMNS, *CONTEXT_COLUMNS)
