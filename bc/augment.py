@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
+
 from edgebc.runtime.actions import Action
 from edgebc.runtime.cli import float_in
 from edgebc.runtime.imagespec import PATH_VALUE
