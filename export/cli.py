@@ -3,11 +3,18 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 from typing import Sequence
 
-from edgebc.runtime.cli import ArgumentParser, progress, run_cli
+from edgebc.runtime import manifest
+from edgebc.runtime.cli import ArgumentParser, float_in, int_in, progress, run_cli
+from edgebc.runtime.outputs import OutputKind, check_output_dir
 
+from .onnx_export import MIN_OPSET
 from .quantize import CALIB_METHODS
+
+#: How ``--out`` recognises an earlier bundle it may replace.
+BUNDLE_OUTPUT = OutputKind("bundle", manifest.MANIFEST, manifest.FORMAT)
 
 
 def build_parser() -> ArgumentParser:
@@ -16,7 +23,10 @@ def build_parser() -> ArgumentParser:
         "an XGBoost head (head.xgb.json beside policy.pt) a 'hybrid' one (ONNX backbone + Treelite/TL2cgen trees). "
         "The export fails, leaving nothing behind, when the bundle decides differently from the checkpoint."))
     p.add_argument("ckpt", help="run folder or policy.pt written by edge-train")
-    p.add_argument("--out", required=True, help="bundle folder to write (replaced atomically if it exists)")
+    p.add_argument(
+        "--out", required=True, help="bundle folder to write; an existing one is replaced only if a bundle or empty"
+    )
+    p.add_argument("--force", action="store_true", help="replace an --out folder that is not a bundle")
     p.add_argument("--name", default=None, help="bundle name in the manifest (default: the folder name)")
     p.add_argument("--int8", action="store_true", help="static int8 quantisation (QDQ, per-channel) of the ONNX graph")
     p.add_argument(
@@ -28,18 +38,21 @@ def build_parser() -> ArgumentParser:
     p.add_argument(
         "--calib-method", choices=CALIB_METHODS, default="minmax", help="how activation ranges are calibrated"
     )
-    p.add_argument("--calib-size", type=int, default=300, help="calibration frames drawn from --calib")
+    p.add_argument("--calib-size", type=int_in(1, 100_000), default=300, help="calibration frames drawn from --calib")
     p.add_argument(
         "--parity",
         default=None,
         metavar="DATASET",
         help="held-out dataset for the parity check (default: the run's test split, else the calibration set)",
     )
-    p.add_argument("--parity-size", type=int, default=1000, help="at most this many parity frames")
+    p.add_argument("--parity-size", type=int_in(1, 1_000_000), default=1000, help="at most this many parity frames")
     p.add_argument(
-        "--min-agreement", type=float, default=0.99, help="fail when any stage agrees on fewer frames than this"
+        "--min-agreement",
+        type=float_in(0, 1),
+        default=0.99,
+        help="fail when any stage agrees on fewer frames than this",
     )
-    p.add_argument("--opset", type=int, default=17, help="ONNX opset (>= 17)")
+    p.add_argument("--opset", type=int_in(MIN_OPSET), default=MIN_OPSET, help="ONNX opset")
     p.add_argument(
         "--no-compile",
         action="store_true",
@@ -51,6 +64,9 @@ def build_parser() -> ArgumentParser:
 
 def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
+    ckpt = Path(args.ckpt)
+    run_dir = ckpt.parent if ckpt.is_file() else ckpt  # head.xgb.json and the saved split sit beside policy.pt
+    check_output_dir(args.out, BUNDLE_OUTPUT, inputs=[ckpt, run_dir, args.calib, args.parity], force=args.force)
     from .bundle import export_bundle
 
     with progress(desc="edge-export", unit="step") as bar:

@@ -25,10 +25,11 @@ from typing import Sequence
 import numpy as np
 
 from .atomic import atomic_write_json, atomic_write_text, staged_dir
-from .cli import ArgumentParser, run_cli
+from .cli import ArgumentParser, float_in, int_in, run_cli
 from .device import DeviceProfile, load_profile, profile_names
 from .errors import BundleError, EdgeBCError, ProfileError
 from .manifest import read_manifest
+from .outputs import OutputKind, check_output_dir
 
 REPORT_FORMAT = "edgebc.profile"
 REPORT_VERSION = 1
@@ -686,15 +687,8 @@ def write_report(report: dict, out_dir: str | os.PathLike) -> Path:
 # ---- CLI -----------------------------------------------------------------------------------
 
 
-def _positive(kind):
-    def parse(s: str):
-        v = kind(s)
-        if v < 0:
-            raise ValueError(s)
-        return v
-
-    parse.__name__ = f"non-negative {kind.__name__}"
-    return parse
+#: How ``edge-profile --out`` recognises an earlier profile folder it may replace.
+PROFILE_OUTPUT = OutputKind("profile", "profile.json", REPORT_FORMAT)
 
 
 def _main(argv: Sequence[str] | None) -> int:
@@ -709,20 +703,25 @@ def _main(argv: Sequence[str] | None) -> int:
         "--images",
         help="dataset folder or labels CSV whose path images are the inputs (default: the packaged sample frames)",
     )
-    ap.add_argument("--frames", type=_positive(int), default=1000, help="timed frames (at least)")
+    # Fewer than 100 frames make a p99 verdict meaningless (see _warnings), so the CLI does not offer it.
+    ap.add_argument("--frames", type=int_in(100, 10_000_000), default=1000, help="timed frames (at least)")
     ap.add_argument(
         "--min-seconds",
-        type=_positive(float),
+        type=float_in(0, 3600),
         default=2.0,
         help="timed duration (at least); the longer of the two wins",
     )
     ap.add_argument(
-        "--warmup", type=_positive(int), default=50, help="untimed warm-up frames after the first inference"
+        "--warmup", type=int_in(0, 1_000_000), default=50, help="untimed warm-up frames after the first inference"
     )
     ap.add_argument(
-        "--max-frames", type=_positive(int), default=50_000, help="hard cap on timed frames (keeps profile.json small)"
+        "--max-frames",
+        type=int_in(100, 10_000_000),
+        default=50_000,
+        help="hard cap on timed frames (keeps profile.json small)",
     )
     ap.add_argument("--out", help="output folder; None = ./profile-<bundle>-<profile>")
+    ap.add_argument("--force", action="store_true", help="replace an --out folder that is not a profile")
     ap.add_argument("--strict", action="store_true", help="exit 1 when any budget verdict fails")
     ap.add_argument("--list", action="store_true", help="list the packaged device profiles and exit")
     args = ap.parse_args(argv)
@@ -741,16 +740,18 @@ def _main(argv: Sequence[str] | None) -> int:
     prof = load_profile(args.profile)
     if not Path(args.bundle).exists():
         raise BundleError(f"bundle not found: {args.bundle}")
+    name = read_manifest(args.bundle, verify=False).get("name", Path(args.bundle).name)
+    out = Path(args.out or f"profile-{name}-{prof.name.replace(':', '-')}")
+    check_output_dir(out, PROFILE_OUTPUT, inputs=[args.bundle, args.images, args.profile], force=args.force)
     report = profile_bundle(
         args.bundle,
         prof,
         images=args.images,
-        frames=max(1, args.frames),
+        frames=args.frames,
         min_seconds=args.min_seconds,
         warmup=args.warmup,
-        max_frames=max(1, args.max_frames),
+        max_frames=args.max_frames,
     )
-    out = Path(args.out or f"profile-{report['bundle']['name']}-{prof.name.replace(':', '-')}")
     write_report(report, out)
     print(f"{report['bundle']['name']} on {prof.name}: {report['emulation']['summary']}")
     print(summary_table(report))

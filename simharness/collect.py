@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 import time
 from collections import Counter, deque
@@ -20,9 +21,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from edgebc.runtime.actions import ACTIONS, Action
-from edgebc.runtime.cli import ArgumentParser, progress, run_cli
+from edgebc.runtime.cli import ArgumentParser, float_in, int_in, progress, run_cli
+from edgebc.runtime.dataset import OUTPUT as DATASET_OUTPUT
 from edgebc.runtime.dataset import DatasetWriter
-from edgebc.runtime.imagespec import ImageSpec
+from edgebc.runtime.imagespec import VIEWS, ImageSpec
+from edgebc.runtime.outputs import check_output_dir
 
 from .errors import SimError
 from .world.layout import TownLayout
@@ -30,6 +33,10 @@ from .world.town import SCALES, generate_town
 
 VERSION = 1
 EVAL_TOWN_SEEDS_FROM = 1000
+#: Image sides edge-collect renders: 8 is ImageSpec's minimum; 512 keeps a 20k-frame dataset near 5 GB in memory.
+SIZE_RANGE = int_in(8, 512)
+#: Identical consecutive frames kept (a red light); at least one, or no frame is ever kept and collection never ends.
+MAX_REPEATS_RANGE = int_in(1, 1000)
 
 
 @dataclass
@@ -50,6 +57,14 @@ class Episode:
 # ---- worker side ---------------------------------------------------------------------------
 _ENVS: dict = {}
 _CFG: dict = {}
+
+
+def _init_pool_worker(cfg: dict) -> None:
+    # The driver process alone handles Ctrl-C and SIGTERM: it removes the staged dataset and stops the
+    # pool (Pool.terminate sends SIGTERM, which must end a worker quietly, not raise inside it).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    _init_worker(cfg)
 
 
 def _init_worker(cfg: dict) -> None:
@@ -123,7 +138,7 @@ def _pairs(cfg: dict, workers: int):
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn" if sys.platform == "darwin" else "fork")
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(cfg,)) as pool:
+    with ctx.Pool(workers, initializer=_init_pool_worker, initargs=(cfg,)) as pool:
         pending: deque = deque()
         j = 0
         while True:
@@ -172,6 +187,9 @@ def collect(
         raise SimError("give exactly one of --frames N or --routes N")
     if (frames is not None and frames <= 0) or (routes is not None and routes <= 0):
         raise SimError("--frames/--routes must be > 0")
+    for flag, value, rng in (("--size", size, SIZE_RANGE), ("--max-repeats", max_repeats, MAX_REPEATS_RANGE)):
+        if problem := rng.check(value):
+            raise SimError(f"{flag}: {problem}")
     if not 0.0 <= dart_prob <= 1.0:
         raise SimError(f"--dart-prob must be within 0..1, got {dart_prob}")
     if scale not in SCALES:
@@ -285,10 +303,20 @@ def _main(argv=None) -> int:
         description="Drive the expert over routes and write a behavior-cloning "
         "dataset (images/, labels.csv, meta.json).",
     )
-    ap.add_argument("--out", required=True, default=none, help="dataset folder to write (replaced atomically)")
+    ap.add_argument(
+        "--out",
+        required=True,
+        default=none,
+        help="dataset folder to write; an existing one is replaced only if it is a dataset or empty",
+    )
+    ap.add_argument("--force", action="store_true", help="replace an --out folder that is not a dataset")
     g = ap.add_mutually_exclusive_group()
-    g.add_argument("--frames", type=int, default=none, help="number of labelled frames (2000 unless --routes is given)")
-    g.add_argument("--routes", type=int, default=none, help="number of routes (episodes) to drive, in A->B/B->A pairs")
+    g.add_argument(
+        "--frames", type=int_in(1), default=none, help="number of labelled frames (2000 unless --routes is given)"
+    )
+    g.add_argument(
+        "--routes", type=int_in(1), default=none, help="number of routes (episodes) to drive, in A->B/B->A pairs"
+    )
     ap.add_argument(
         "--town-seed", default="0", help="town seed, range (0-9) or list (1,4,7); 0..999 are for collection"
     )
@@ -296,15 +324,20 @@ def _main(argv=None) -> int:
         "--town-scale", default="small", choices=sorted(SCALES), help="small: ~200x200 m; town01: ~450x385 m"
     )
     ap.add_argument("--layout", default=none, help="town layout JSON to drive in instead of a generated town")
-    ap.add_argument("--obstacles", type=int, default=2, help="parked obstacles per generated town")
-    ap.add_argument("--view", default="camera", choices=["camera", "bev"], help="path image view")
-    ap.add_argument("--size", type=int, default=64, help="image width and height in pixels")
-    ap.add_argument("--dart-prob", type=float, default=0.0, help="probability that a step's steering is perturbed")
-    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (one per core)")
-    ap.add_argument("--seed", type=int, default=0, help="route and noise seed")
-    ap.add_argument("--max-repeats", type=int, default=3, help="keep at most this many identical consecutive frames")
+    ap.add_argument("--obstacles", type=int_in(0, 100), default=2, help="parked obstacles per generated town")
+    ap.add_argument("--view", default="camera", choices=VIEWS, help="path image view")
+    ap.add_argument("--size", type=SIZE_RANGE, default=64, help="image width and height in pixels")
+    ap.add_argument(
+        "--dart-prob", type=float_in(0, 1), default=0.0, help="probability that a step's steering is perturbed"
+    )
+    ap.add_argument("--workers", type=int_in(1, 1024), default=os.cpu_count() or 1, help="worker processes")
+    ap.add_argument("--seed", type=int_in(0, 2**63 - 1), default=0, help="route and noise seed")
+    ap.add_argument(
+        "--max-repeats", type=MAX_REPEATS_RANGE, default=3, help="keep at most this many identical consecutive frames"
+    )
     args = ap.parse_args(argv)
     args.frames, args.routes, args.layout = (getattr(args, k, None) for k in ("frames", "routes", "layout"))
+    check_output_dir(args.out, DATASET_OUTPUT, inputs=[args.layout], force=args.force)
     seeds = parse_town_seeds(args.town_seed)
     layout = TownLayout.load(args.layout) if args.layout else None
     if layout is None and max(seeds) >= EVAL_TOWN_SEEDS_FROM:

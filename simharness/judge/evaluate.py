@@ -26,15 +26,22 @@ import numpy as np
 
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import atomic_write_json, atomic_write_text, staged_dir
-from edgebc.runtime.cli import ArgumentParser, progress, run_cli
+from edgebc.runtime.cli import ArgumentParser, float_in, int_in, progress, run_cli
 from edgebc.runtime.errors import EdgeBCError
+from edgebc.runtime.outputs import OutputKind, check_output_dir
 
+from ..world.physics import PHYSICS_HZ
 from . import report
 from .scoring import EpisodeResult, Trace, aggregate, score_episode
 from .suite import HELD_OUT_TOWN_SEED, ROUTES_PER_TOWN, RouteCase, Suite, SuiteError, default_suite, make_env, resolve
 
 #: Frames timed at startup to set the default (median) in-loop latency.
 LATENCY_PROBE_FRAMES = 30
+
+
+RESULTS_FORMAT = "edgebc.closed_loop_results"
+#: How ``edge-run --out`` recognises an earlier results folder it may replace.
+RESULTS_OUTPUT = OutputKind("edge-run results folder", "results.json", RESULTS_FORMAT)
 
 
 class EvalError(EdgeBCError):
@@ -293,7 +300,7 @@ def run_suite(
     busy = sum(t["wall_s"] for t in timings)
     sim = sum(t["sim_time_s"] for t in timings)
     return {
-        "format": "edgebc.closed_loop_results",
+        "format": RESULTS_FORMAT,
         "format_version": 1,
         "config": cfg.to_dict() | {"workers": workers},
         "suite": suite.to_dict(),
@@ -351,23 +358,31 @@ def build_parser() -> ArgumentParser:
     )
     g.add_argument(
         "--town-seed",
-        type=int,
+        type=int_in(0, 2**31 - 1),
         default=HELD_OUT_TOWN_SEED,
         help="first town seed of the default suite (edge-collect uses 0..999)",
     )
-    g.add_argument("--routes", type=int, default=10, help="episodes in the default suite")
-    g.add_argument("--routes-per-town", type=int, default=ROUTES_PER_TOWN, help="routes per town before the next seed")
+    g.add_argument("--routes", type=int_in(1, 100_000), default=10, help="episodes in the default suite")
+    g.add_argument(
+        "--routes-per-town",
+        type=int_in(1, 100_000),
+        default=ROUTES_PER_TOWN,
+        help="routes per town before the next seed",
+    )
     g.add_argument("--town", metavar="LAYOUT.json", help="drive a town layout file instead of generated towns")
     g.add_argument(
         "--town-scale", default=None, choices=sorted(SCALES), help="town generator scale (default: the generator's own)"
     )
     g = p.add_argument_group("control and latency")
     g.add_argument(
-        "--control-hz", type=float, default=None, help="control rate (default: the --profile's rate, else 10)"
+        "--control-hz",
+        type=float_in(0, PHYSICS_HZ, lo_open=True),
+        default=None,
+        help="control rate (default: the --profile's rate, else 10)",
     )
     g.add_argument(
         "--latency-ms",
-        type=float,
+        type=float_in(0, 10_000),
         default=None,
         help="fixed in-loop latency per action (default: the bundle's median measured latency; 0 for --expert)",
     )
@@ -383,14 +398,28 @@ def build_parser() -> ArgumentParser:
         help="apply each frame's own measured latency (realistic, not reproducible)",
     )
     g.add_argument(
-        "--threads", type=int, default=None, help="onnxruntime threads per worker (default: 1, or the profile's)"
+        "--threads",
+        type=int_in(1, 1024),
+        default=None,
+        help="onnxruntime threads per worker (default: 1, or the profile's)",
     )
     g.add_argument(
-        "--max-time-s", type=float, default=None, help="episode time limit (default: scaled to route length)"
+        "--max-time-s",
+        type=float_in(0, 86_400, lo_open=True),
+        default=None,
+        help="episode time limit (default: scaled to route length)",
     )
     g = p.add_argument_group("execution and outputs")
-    g.add_argument("--workers", type=int, default=min(4, os.cpu_count() or 1), help="parallel worker processes")
-    g.add_argument("--out", metavar="DIR", help="output folder (default runs/edge-run-<name>)")
+    g.add_argument(
+        "--workers", type=int_in(1, 1024), default=min(4, os.cpu_count() or 1), help="parallel worker processes"
+    )
+    g.add_argument(
+        "--out",
+        metavar="DIR",
+        help="output folder (default runs/edge-run-<name>); an existing one is replaced only if it holds "
+        "edge-run results or is empty",
+    )
+    g.add_argument("--force", action="store_true", help="replace an --out folder that does not hold edge-run results")
     g.add_argument("--no-plots", action="store_true", help="skip the per-episode PNG maps")
     g.add_argument("--video", action="store_true", help="also write an MP4 per episode (path images beside the map)")
     return p
@@ -410,10 +439,6 @@ def _main(argv: Sequence[str] | None) -> int:
         raise EvalError("give either BUNDLE or --expert, not both")
     if not a.expert and not a.bundle and not a.save_suite:
         raise EvalError("nothing to drive: give a BUNDLE folder or --expert (see edge-run --help)")
-    if a.workers < 1:
-        raise EvalError(f"--workers must be >= 1, got {a.workers}")
-    if a.latency_ms is not None and a.latency_ms < 0:
-        raise EvalError(f"--latency-ms must be >= 0, got {a.latency_ms}")
     if sum(x is not None and x is not False for x in (a.latency_ms, a.profile, a.measured_latency or None)) > 1:
         raise EvalError("choose one of --latency-ms, --profile and --measured-latency")
 
@@ -423,8 +448,6 @@ def _main(argv: Sequence[str] | None) -> int:
 
         profile = load_profile(a.profile)
     control_hz = a.control_hz or (profile.budget.control_rate_hz if profile else 10.0)
-    if control_hz <= 0:
-        raise EvalError(f"--control-hz must be > 0, got {control_hz}")
     threads = a.threads or (profile.threads if profile else 1)
 
     policy = None
@@ -433,6 +456,11 @@ def _main(argv: Sequence[str] | None) -> int:
 
         policy = load(a.bundle, threads=threads)  # fail fast (exit 2) on a missing or corrupt bundle
 
+    name = "expert" if a.expert else (policy.name or Path(a.bundle).name) if policy else None
+    out = Path(a.out or f"runs/edge-run-{name}")
+    if policy is not None or a.expert:
+        inputs = [a.bundle, a.suite, a.town, a.profile, a.save_suite]
+        check_output_dir(out, RESULTS_OUTPUT, inputs=inputs, force=a.force)
     suite = _build_suite(a)
     if a.save_suite:
         suite = resolve(suite, control_hz=control_hz)
@@ -452,7 +480,6 @@ def _main(argv: Sequence[str] | None) -> int:
     else:
         latency, source = 0.0, "none (expert)"
 
-    name = "expert" if a.expert else (policy.name or Path(a.bundle).name)
     cfg = RunConfig(
         bundle=str(Path(a.bundle).resolve()) if a.bundle else None,
         expert=a.expert,
@@ -467,7 +494,6 @@ def _main(argv: Sequence[str] | None) -> int:
         suite=a.suite or suite.name,
         image_spec=policy.spec.to_dict() if policy else {},
     )
-    out = Path(a.out or f"runs/edge-run-{name}")
     results = evaluate(suite, cfg, out, workers=a.workers)
     lat = "measured per frame" if a.measured_latency else f"{latency:g} ms ({source})"
     print(f"edge-run {name}: {len(suite)} episodes, latency {lat}, control {control_hz:g} Hz")
