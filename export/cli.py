@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from edgebc.bc.checkpoint import XGB_HEAD
 from edgebc.runtime import manifest
 from edgebc.runtime.cli import ArgumentParser, float_in, int_in, progress, run_cli
 from edgebc.runtime.outputs import OutputKind, check_output_dir
@@ -65,8 +66,8 @@ def build_parser() -> ArgumentParser:
 def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     ckpt = Path(args.ckpt)
-    run_dir = ckpt.parent if ckpt.is_file() else ckpt  # head.xgb.json and the saved split sit beside policy.pt
-    check_output_dir(args.out, BUNDLE_OUTPUT, inputs=[ckpt, run_dir, args.calib, args.parity], force=args.force)
+    xgb_head = ckpt.with_name(XGB_HEAD) if ckpt.is_file() else None  # read from beside a policy.pt given as a file
+    check_output_dir(args.out, BUNDLE_OUTPUT, inputs=[ckpt, xgb_head, args.calib, args.parity], force=args.force)
     from .bundle import export_bundle
 
     with progress(desc="edge-export", unit="step") as bar:

@@ -115,6 +115,10 @@ def run_cli(prog: str, main: Callable[[Sequence[str] | None], int | None], argv:
         signal.signal(signal.SIGTERM, on_sigterm)
     try:
         rc = main(argv)
+    except SystemExit as e:  # argparse's --help and usage errors: main() returns the status either way
+        if isinstance(e.code, str):
+            print(f"{prog}: error: {e.code}", file=sys.stderr)
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else EXIT_USAGE)
     except KeyboardInterrupt:
         print(f"{prog}: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
         return 128 + (signal.SIGTERM if terminated else signal.SIGINT)
