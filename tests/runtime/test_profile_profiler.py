@@ -161,3 +161,23 @@ def test_profiler_and_profiles_import_without_torch():
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, f"imported: {r.stdout} {r.stderr}"
+
+
+@pytest.mark.parametrize("argv, want", [
+    (["--frames", "0"], "argument --frames: expected an integer in [100, 10000000], got 0"),
+    (["--frames", "10"], "got 10"),
+    (["--warmup", "-1"], "argument --warmup"),
+    (["--min-seconds", "inf"], "argument --min-seconds"),
+])
+def test_out_of_range_arguments_are_one_line(toy_bundle, tmp_path, capsys, argv, want):
+    assert main([str(toy_bundle), "--out", str(tmp_path / "o"), *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("edge-profile: error:") and want in err[0], err
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_previous_profile_is_replaced(cpu_run, tmp_path):
+    _, first, _, bundle = cpu_run
+    out = shutil.copytree(first, tmp_path / "again")
+    assert main([str(bundle), "--out", str(out), *FAST]) == 0
+    assert json.loads((out / "profile.json").read_text())["format"] == "edgebc.profile"

@@ -98,3 +98,16 @@ def test_a_failing_episode_in_a_worker_fails_the_run_cleanly(capsys, tmp_path):
     err = one_line_error(capsys, ["--expert", "--suite", str(s), "--workers", "2", "--out", str(tmp_path / "out")])
     assert "town layout not found" in err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("argv, want", [
+    (["--control-hz", "0"], "argument --control-hz: expected a number in (0, "),
+    (["--threads", "0"], "argument --threads: expected an integer in [1, 1024], got 0"),
+    (["--workers", "0"], "argument --workers"),
+    (["--latency-ms", "-1"], "argument --latency-ms"),
+    (["--routes", "0"], "argument --routes"),
+])
+def test_out_of_range_arguments_are_one_line(capsys, tmp_path, argv, want):
+    err = one_line_error(capsys, ["--expert", "--out", str(tmp_path / "out"), *argv])
+    assert want in err
+    assert not (tmp_path / "out").exists()

@@ -2,6 +2,12 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -69,6 +75,10 @@ def test_collect_from_a_layout_file(tmp_path):
     ["--frames", "0"],
     ["--town-seed", "abc"],
     ["--workers", "0"],
+    ["--max-repeats", "0"],  # kept no frame, so collection never ended
+    ["--max-repeats", "-2"],
+    ["--size", "100000"],  # ran out of memory
+    ["--seed", "-1"],
 ])
 def test_bad_arguments_give_one_line_and_exit_2(tmp_path, capsys, bad):
     out = tmp_path / "ds"
@@ -78,3 +88,23 @@ def test_bad_arguments_give_one_line_and_exit_2(tmp_path, capsys, bad):
     err = capsys.readouterr().err.strip()
     assert err.startswith("edge-collect: error:") and "\n" not in err and "Traceback" not in err
     assert not out.exists()  # nothing half-written
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_stops_collection_cleanly(tmp_path, sig):
+    """SIGTERM (``timeout``, ``docker stop``) ends edge-collect like Ctrl-C: nothing staged is left, no traceback."""
+    exe = str(Path(sys.executable).parent / "edge-collect")
+    out = tmp_path / "ds"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([exe, "--out", str(out), "--frames", "1000000", "--workers", "2"], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".ds.*.partial/images/*.png")):  # wait until frames are being written
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.1)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + sig
+    assert err.strip().splitlines()[-1] in ("edge-collect: terminated", "edge-collect: interrupted")
+    assert "Traceback" not in err and "BrokenPipe" not in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing staged is left behind
