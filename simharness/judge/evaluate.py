@@ -459,8 +459,9 @@ def _main(argv: Sequence[str] | None) -> int:
     name = "expert" if a.expert else (policy.name or Path(a.bundle).name) if policy else None
     out = Path(a.out or f"runs/edge-run-{name}")
     if policy is not None or a.expert:
-        inputs = [a.bundle, a.suite, a.town, a.profile, a.save_suite]
-        check_output_dir(out, RESULTS_OUTPUT, inputs=inputs, force=a.force)
+        check_output_dir(out, RESULTS_OUTPUT, inputs=[a.bundle, a.suite, a.town, a.profile], force=a.force)
+        if a.save_suite and Path(a.save_suite).resolve().is_relative_to(out.resolve()):
+            raise EvalError(f"--save-suite {a.save_suite} lies inside --out {out}, which the results replace")
     suite = _build_suite(a)
     if a.save_suite:
         suite = resolve(suite, control_hz=control_hz)
