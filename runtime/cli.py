@@ -80,9 +80,16 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
     def _get_help_string(self, action):
         text = action.help or ""
-        if "(default" in text or "%(default)" in text or action.default in (None, False, argparse.SUPPRESS):
-            return text
-        return super()._get_help_string(action)
+        notes = []
+        if isinstance(action.type, Range) and action.type.describe() not in text:
+            notes.append(action.type.describe())
+        shown = "(default" in text or "%(default)" in text or any(action.default is v for v in _UNSHOWN)
+        if not shown and (action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE)):
+            notes.append("default: %(default)s")
+        return f"{text} ({'; '.join(notes)})".strip() if notes else text
+
+
+_UNSHOWN = (None, False, argparse.SUPPRESS)  # defaults that say nothing (by identity: 0 is worth showing)
 
 
 class ArgumentParser(argparse.ArgumentParser):

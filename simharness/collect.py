@@ -331,7 +331,7 @@ def _main(argv=None) -> int:
         "--dart-prob", type=float_in(0, 1), default=0.0, help="probability that a step's steering is perturbed"
     )
     ap.add_argument("--workers", type=int_in(1, 1024), default=os.cpu_count() or 1, help="worker processes")
-    ap.add_argument("--seed", type=int_in(0, 2**63 - 1), default=0, help="route and noise seed")
+    ap.add_argument("--seed", type=int_in(0, 2**32 - 1), default=0, help="route and noise seed")
     ap.add_argument(
         "--max-repeats", type=MAX_REPEATS_RANGE, default=3, help="keep at most this many identical consecutive frames"
     )
