@@ -35,7 +35,7 @@ def _checkpoint_format(path: Path) -> object:
 
 
 #: How ``edge-train --out`` recognises an earlier run folder it may replace.
-RUN_OUTPUT = OutputKind("edge-train run", "policy.pt", FORMAT, read_format=_checkpoint_format)
+RUN_OUTPUT = OutputKind("run", "policy.pt", FORMAT, read_format=_checkpoint_format)
 
 
 class CheckpointError(EdgeBCError):

@@ -41,7 +41,7 @@ LATENCY_PROBE_FRAMES = 30
 
 RESULTS_FORMAT = "edgebc.closed_loop_results"
 #: How ``edge-run --out`` recognises an earlier results folder it may replace.
-RESULTS_OUTPUT = OutputKind("edge-run results folder", "results.json", RESULTS_FORMAT)
+RESULTS_OUTPUT = OutputKind("results folder", "results.json", RESULTS_FORMAT)
 
 
 class EvalError(EdgeBCError):
