@@ -29,10 +29,9 @@ from edgebc.runtime.outputs import check_output_dir
 
 from .errors import SimError
 from .world.layout import TownLayout
-from .world.town import SCALES, generate_town
+from .world.town import HELD_OUT_TOWN_SEEDS_FROM, SCALES, generate_town
 
 VERSION = 1
-EVAL_TOWN_SEEDS_FROM = 1000
 #: Image sides edge-collect renders: 8 is ImageSpec's minimum; 512 keeps a 20k-frame dataset near 5 GB in memory.
 SIZE_RANGE = int_in(8, 512)
 #: Identical consecutive frames kept (a red light); at least one, or no frame is ever kept and collection never ends.
@@ -340,9 +339,10 @@ def _main(argv=None) -> int:
     check_output_dir(args.out, DATASET_OUTPUT, inputs=[args.layout], force=args.force)
     seeds = parse_town_seeds(args.town_seed)
     layout = TownLayout.load(args.layout) if args.layout else None
-    if layout is None and max(seeds) >= EVAL_TOWN_SEEDS_FROM:
+    if layout is None and max(seeds) >= HELD_OUT_TOWN_SEEDS_FROM:
         print(
-            f"edge-collect: warning: town seeds >= {EVAL_TOWN_SEEDS_FROM} are reserved for evaluation", file=sys.stderr
+            f"edge-collect: warning: town seeds >= {HELD_OUT_TOWN_SEEDS_FROM} are reserved for evaluation",
+            file=sys.stderr,
         )
     frames = args.frames if args.frames is not None or args.routes is not None else 2000
     meta = collect(
