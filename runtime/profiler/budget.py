@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +48,8 @@ def profile_bundle(
     min_seconds: float = 2.0,
     warmup: int = 50,
     max_frames: int = 50_000,
+    trusted_keys: Sequence[str | os.PathLike] | None = None,
+    allow_native: bool = False,
 ) -> dict:
     """Measure ``bundle`` under ``profile`` (a DeviceProfile or a name/path) and judge it against the budgets."""
     prof = profile if isinstance(profile, DeviceProfile) else load_profile(profile)
@@ -71,6 +74,8 @@ def profile_bundle(
         warmup=warmup,
         max_frames=max_frames,
         cpus=pin,
+        trusted_keys=trusted_keys,
+        allow_native=allow_native,
     )
 
     samples = {k: (np.asarray(v, dtype=np.float64) / 1e6) for k, v in raw["samples_ns"].items()}
@@ -82,7 +87,7 @@ def profile_bundle(
     stages = {k: latency_stats(samples[k]) for k in STAGES}
     mem = raw["memory_kb"]
     peak_mb = mem["end"]["VmHWM"] / 1024
-    facts = _bundle_facts(bundle_dir, manifest)
+    facts = _bundle_facts(bundle_dir, manifest) | {"provenance": raw["provenance"]}
 
     emul = _emulation(prof, host, threads, pin, raw)
     est = None

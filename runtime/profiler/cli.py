@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from ..cli import ArgumentParser, float_in, int_in, run_cli
+from ..cli import ArgumentParser, add_trust_args, float_in, int_in, run_cli, trust_kwargs
 from ..device import load_profile, profile_names
 from ..errors import BundleError
 from ..manifest import read_manifest
@@ -54,6 +54,7 @@ def _main(argv: Sequence[str] | None) -> int:
     ap.add_argument("--force", action="store_true", help="replace an --out folder that is not a profile")
     ap.add_argument("--strict", action="store_true", help="exit 1 when any budget verdict fails")
     ap.add_argument("--list", action="store_true", help="list the packaged device profiles and exit")
+    add_trust_args(ap)
     args = ap.parse_args(argv)
     if args.list:
         for n in profile_names():
@@ -72,7 +73,8 @@ def _main(argv: Sequence[str] | None) -> int:
         raise BundleError(f"bundle not found: {args.bundle}")
     name = read_manifest(args.bundle, verify=False).get("name", Path(args.bundle).name)
     out = Path(args.out or f"profile-{name}-{prof.name.replace(':', '-')}")
-    check_output_dir(out, PROFILE_OUTPUT, inputs=[args.bundle, args.images, args.profile], force=args.force)
+    inputs = [args.bundle, args.images, args.profile, *(args.trusted_keys or [])]
+    check_output_dir(out, PROFILE_OUTPUT, inputs=inputs, force=args.force)
     report = profile_bundle(
         args.bundle,
         prof,
@@ -81,6 +83,7 @@ def _main(argv: Sequence[str] | None) -> int:
         min_seconds=args.min_seconds,
         warmup=args.warmup,
         max_frames=args.max_frames,
+        **trust_kwargs(args),
     )
     write_report(report, out)
     print(f"{report['bundle']['name']} on {prof.name}: {report['emulation']['summary']}")

@@ -30,6 +30,8 @@ def measure(
     max_frames: int = 50_000,
     cpus: Sequence[int] | None = None,
     timeout: float = 900.0,
+    trusted_keys: Sequence[str | os.PathLike] | None = None,
+    allow_native: bool = False,
 ) -> dict:
     """Run one measurement in a fresh subprocess and return its raw result.
 
@@ -56,6 +58,9 @@ def measure(
             "warmup": int(warmup),
             "max_frames": int(max(max_frames, 1)),
             "cpus": list(cpus) if cpus else None,
+            # None: the measuring process reads $EDGEBC_TRUSTED_KEYS from the environment it inherits.
+            "trusted_keys": None if trusted_keys is None else [str(Path(k).resolve()) for k in trusted_keys],
+            "allow_native": bool(allow_native),
         }
         (tmp / "spec.json").write_text(json.dumps(spec))
         env = dict(os.environ)
