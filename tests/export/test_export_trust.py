@@ -69,7 +69,7 @@ def test_unsigned_bundle_never_dlopens_its_library(bundles, evil_so, tmp_path, p
     img = make_arrays(1, seed=3)[0][0]
     assert p.act(img).action == load(bundles["hybrid_gtil"]).act(img).action  # the portable head still decides
     # the profiler's measuring process and edge-run's fail-fast load obey the same rule
-    rc = profile_main([str(b), "--frames", "5", "--min-seconds", "0.01", "--warmup", "1", "--out", str(tmp_path / "p")])
+    rc = profile_main([str(b), "--frames", "100", "--min-seconds", "0", "--warmup", "1", "--out", str(tmp_path / "p")])
     assert rc == 0 and not pwned.exists()
     prov = json.loads((tmp_path / "p" / "profile.json").read_text())["bundle"]["provenance"]
     assert prov["engine"] == "gtil" and prov["signed"] is False
@@ -97,7 +97,7 @@ def test_signed_bundle_with_a_trusted_key_loads_its_compiled_library(bundles, si
 
 def test_profiler_passes_the_trust_to_its_measuring_process(bundles, signing_keys, tmp_path, monkeypatch):
     monkeypatch.delenv(signing.TRUSTED_KEYS_ENV, raising=False)
-    rc = profile_main([str(bundles["hybrid"]), "--frames", "5", "--min-seconds", "0.01", "--warmup", "1",
+    rc = profile_main([str(bundles["hybrid"]), "--frames", "100", "--min-seconds", "0", "--warmup", "1",
                        "--trusted-keys", str(signing_keys["public"]), "--out", str(tmp_path / "p")])
     prov = json.loads((tmp_path / "p" / "profile.json").read_text())["bundle"]["provenance"]
     assert rc == 0 and prov["engine"] == "tl2cgen" and prov["trusted"] and prov["signer"]

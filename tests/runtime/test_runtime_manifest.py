@@ -68,7 +68,7 @@ def test_type_confused_manifest_is_one_line_at_load(case, toy_bundle, tmp_path, 
     assert want in msg and "\n" not in msg
     assert str(b / "manifest.json") in msg or str(b) in msg  # names the file
     # and a CLI that loads bundles says it in one line, exit 2, no traceback
-    rc = profile_main([str(b), "--frames", "5", "--min-seconds", "0.01", "--warmup", "1", "--out", str(tmp_path / "p")])
+    rc = profile_main([str(b), "--frames", "100", "--min-seconds", "0", "--warmup", "1", "--out", str(tmp_path / "p")])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and err.startswith("edge-profile: error:") and len(err.splitlines()) == 1 and want in err
     assert not (tmp_path / "p").exists()
