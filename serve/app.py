@@ -45,6 +45,7 @@ from edgebc.runtime.errors import EdgeBCError
 from .decode import BODY_TYPES, JSON_TYPE, RAW_TYPE, ImageDecoder, RequestError, media_type
 from .metrics import Metrics
 from .recorder import ID_PATTERN, DemoRecorder
+from .teleop_ws import add_teleop_arguments, teleop_options
 
 log = logging.getLogger("edgebc.serve")
 
@@ -255,6 +256,7 @@ def create_app(
     max_body_bytes: int = DEFAULT_MAX_BODY,
     cors_origins: Sequence[str] = (),
     max_image_pixels: int = DEFAULT_MAX_PIXELS,
+    teleop: dict | None = None,
 ) -> FastAPI:
     """The FastAPI app serving ``bundle``; loads it now, so a bad bundle fails here (BundleError), not on a request.
 
@@ -441,6 +443,11 @@ def create_app(
     async def prom():
         return PlainTextResponse(metrics.render(), media_type="text/plain; version=0.0.4; charset=utf-8")
 
+    if teleop is not None:  # the live drive page (edge-serve --teleop); it alone needs the simulator
+        from .teleop_ws import mount_teleop
+
+        mount_teleop(app, bundle, token=token, cors_origins=cors_origins, recorder=recorder, **teleop)
+
     if cors_origins:
         from fastapi.middleware.cors import CORSMiddleware
 
@@ -501,6 +508,7 @@ def build_parser() -> ArgumentParser:
         "--log-level", default="warning", choices=["debug", "info", "warning", "error"], help="uvicorn log level"
     )
     p.add_argument("--access-log", action="store_true", help="log every request (costs throughput)")
+    add_teleop_arguments(p)
     return p
 
 
@@ -521,6 +529,7 @@ def _main(argv: Sequence[str] | None) -> int:
         "max_body_bytes": args.max_body_bytes,
         "cors_origins": list(args.cors_origin),
         "max_image_pixels": args.max_image_pixels,
+        "teleop": teleop_options(args),
     }
     app = create_app(**config)  # a bad bundle fails here, before binding
     if args.host not in ("127.0.0.1", "localhost", "::1") and token is None:
