@@ -9,7 +9,7 @@ export PIP_DISABLE_PIP_VERSION_CHECK := 1
 # Tests and benchmarks run on 2 cores: keep thread pools from oversubscribing them.
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: venv demo test lint bench clean
+.PHONY: venv demo test lint bench clean browser
 
 venv: $(STAMP)
 
@@ -33,8 +33,21 @@ demo: venv
 	$(BIN)/edge-run $(DEMO)/bundle --routes 50 --out $(DEMO)/closed-loop
 	@$(PY) -m bench.demo_summary $(DEMO)
 
-test: venv lint
+test: venv lint browser
 	$(PY) -m pytest -q
+
+# The teleop page tests drive the system's Chromium through Playwright (pip's playwright cannot download a
+# browser here). Installed with apt when missing; where apt is unavailable those tests skip and say why.
+browser:
+	@if ! command -v chromium >/dev/null; then \
+	  if command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \
+	    echo "edgebc: installing chromium for the browser tests (apt-get, a minute or two)"; \
+	    { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; } >/dev/null 2>&1 \
+	      || echo "edgebc: apt-get install chromium failed: the browser tests will skip"; \
+	  else \
+	    echo "edgebc: chromium is missing and apt-get is not usable here: the browser tests will skip"; \
+	  fi; \
+	fi
 
 # Style (ruff) and the layer contract (import-linter, [tool.importlinter] in pyproject.toml). The
 # packages are installed as edgebc.* through package-dir, which import-linter cannot follow from an
