@@ -1,0 +1,230 @@
+"""edge-serve --teleop under load: loop rate and input-to-effect latency of 1 and 4 drives, and /act beside them.
+
+A real `edge-serve --teleop` process on a free 127.0.0.1 port. Each "tab" is a WebSocket client (in a
+separate process, so the /act load generator's CPU does not sit in its event loop) driving town 1000 in
+shared mode and pressing and releasing a key every 0.5-0.6 s; input-to-effect is the time from sending an
+input to receiving the first state that applied it (its ``ack``). The /act figures come from bench_serve's
+load generator, first with no drive running and then while 4 drives run, in the same server process layout
+as bench/results/serve.json. Targets: >= 10 Hz per drive with 4 drives; /act req/s and p99 within 20 % of
+serve.json's. The host is shared: the 1-minute load average is recorded with every figure.
+
+    python -m bench.bench_teleop [--quick] [--seconds 10] [--workers 2]
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import multiprocessing as mp
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.bench_serve import CLIENTS, _bodies, _toy_bundle
+from bench.common import RESULTS, write_result
+
+TARGET = {"drives": 4, "min_loop_hz": 10.0, "act_within": 0.20}
+
+
+def _load() -> float:
+    return round(os.getloadavg()[0], 2)
+
+
+# ------------------------------------------------------------------------------- the tabs
+async def _tab(url: str, seconds: float, k: int) -> dict:
+    from websockets.asyncio.client import connect
+
+    ws_url = url.replace("http://", "ws://") + "/ws/drive"
+    stamps: list[float] = []
+    hz: list[float] = []
+    latencies: list[float] = []
+    sent: dict[int, float] = {}
+    rng = np.random.default_rng(k)
+    async with connect(ws_url, max_size=2**22) as ws:
+        await ws.send(json.dumps({"type": "hello", "town_seed": 1000, "route_index": k, "mode": "shared"}))
+        ready = json.loads(await ws.recv())
+        assert ready["type"] == "ready", ready
+        seq, held = 0, False
+        t_end = time.perf_counter() + seconds
+        next_press = time.perf_counter() + 0.5
+        while time.perf_counter() < t_end:
+            now = time.perf_counter()
+            if now >= next_press:
+                seq += 1
+                held = not held
+                sent[seq] = time.perf_counter()
+                await ws.send(json.dumps({"type": "input", "action": "left" if held else None, "seq": seq}))
+                next_press = now + 0.5 + float(rng.uniform(0, 0.1))  # any phase against the 10 Hz loop
+            try:
+                msg = await asyncio.wait_for(ws.recv(), timeout=max(0.01, next_press - time.perf_counter()))
+            except asyncio.TimeoutError:
+                continue
+            if isinstance(msg, bytes):
+                continue
+            m = json.loads(msg)
+            if m["type"] != "state":
+                continue
+            stamps.append(time.perf_counter())
+            if m["loop_hz"] is not None:
+                hz.append(m["loop_hz"])
+            ack = m.get("ack")
+            if ack in sent:
+                latencies.append(time.perf_counter() - sent.pop(ack))
+    span = stamps[-1] - stamps[0] if len(stamps) > 1 else 0.0
+    return {"states": len(stamps), "client_hz": round((len(stamps) - 1) / span, 2) if span else None,
+            "server_loop_hz_median": round(float(np.median(hz)), 2) if hz else None,
+            "input_to_effect_ms": [round(v * 1e3, 2) for v in latencies]}
+
+
+def _tabs_main(url: str, n: int, seconds: float, conn) -> None:
+    async def run():
+        return await asyncio.gather(*(_tab(url, seconds, k) for k in range(n)))
+
+    try:
+        conn.send({"tabs": asyncio.run(run())})
+    except Exception as e:  # reported to the parent, which fails the run
+        conn.send({"error": f"{type(e).__name__}: {e}"})
+
+
+def start_tabs(url: str, n: int, seconds: float):
+    parent, child = mp.get_context("spawn").Pipe()
+    proc = mp.get_context("spawn").Process(target=_tabs_main, args=(url, n, seconds, child), daemon=True)
+    proc.start()
+    return proc, parent
+
+
+def finish_tabs(proc, conn, timeout: float) -> list[dict]:
+    if not conn.poll(timeout):
+        proc.kill()
+        raise SystemExit("the tab clients did not report in time")
+    out = conn.recv()
+    proc.join(5)
+    if "error" in out:
+        raise SystemExit(f"a tab failed: {out['error']}")
+    return out["tabs"]
+
+
+def summarise_tabs(tabs: list[dict], load_avg: float) -> dict:
+    lat = np.array([v for t in tabs for v in t["input_to_effect_ms"]])
+    return {
+        "drives": len(tabs),
+        "client_hz_per_drive": [t["client_hz"] for t in tabs],
+        "min_client_hz": min(t["client_hz"] or 0.0 for t in tabs),
+        "server_loop_hz_median_per_drive": [t["server_loop_hz_median"] for t in tabs],
+        "input_to_effect_ms": {"n": int(lat.size), "p50": _pct(lat, 50), "p90": _pct(lat, 90), "p99": _pct(lat, 99),
+                               "max": round(float(lat.max()), 2) if lat.size else None},
+        "load_avg_1min": load_avg,
+    }
+
+
+def _pct(a: np.ndarray, q: float):
+    return round(float(np.percentile(a, q)), 2) if a.size else None
+
+
+# --------------------------------------------------------------------------------- /act
+def act_levels(url: str, bodies, concurrency: list[int], count: int, cap: float) -> list[dict]:
+    load = CLIENTS["raw"]
+    out = []
+    for c in concurrency:
+        lv = asyncio.run(load(url, bodies, c, count, cap))
+        lv["load_avg_1min"] = _load()
+        out.append(lv)
+    return out
+
+
+def compare(levels: list[dict], ref: list[dict]) -> list[dict]:
+    """req/s and p99 of ``levels`` against ``ref`` at the same concurrency (ratio: 1.0 = the same)."""
+    by_c = {lv["concurrency"]: lv for lv in ref}
+    rows = []
+    for lv in levels:
+        r = by_c.get(lv["concurrency"])
+        if r is None:
+            continue
+        rows.append({"concurrency": lv["concurrency"], "rps_ratio": round(lv["rps"] / r["rps"], 3),
+                     "p99_ratio": round(lv["p99_ms"] / r["p99_ms"], 3) if r["p99_ms"] else None})
+    return rows
+
+
+def within(rows: list[dict], frac: float) -> bool:
+    return all(r["rps_ratio"] >= 1 - frac and (r["p99_ratio"] or 0) <= 1 + frac for r in rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.bench_teleop", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="smoke run: short phases, few requests")
+    p.add_argument("--seconds", type=float, default=None, help="length of each drive phase (default 10, quick 3)")
+    p.add_argument("--workers", type=int, default=2, help="edge-serve --workers (serve.json's layout: 2)")
+    p.add_argument("--concurrency", type=int, nargs="+", default=[1, 8, 32])
+    p.add_argument("--requests", type=int, default=None, help="/act requests per level (default 3000, quick 300)")
+    args = p.parse_args(argv)
+    seconds = args.seconds or (3.0 if args.quick else 10.0)
+    count = args.requests or (300 if args.quick else 3000)
+    cap = 5.0 if args.quick else 30.0
+    ref_path = RESULTS / "serve.json"
+    reference = json.loads(ref_path.read_text())["levels"] if ref_path.exists() else []
+
+    from edgebc.testing.serveproc import start_server, stop_server
+
+    with tempfile.TemporaryDirectory(prefix="bench_teleop.") as tmp:
+        bundle = _toy_bundle(Path(tmp))
+        bodies = _bodies()
+        # --max-drives is per worker process: 4 per worker lets the 4 tabs land however the kernel spreads them.
+        proc, url = start_server(bundle, "--teleop", "--workers", str(args.workers), "--max-drives", "4",
+                                 stdout=subprocess.DEVNULL)
+        try:
+            asyncio.run(CLIENTS["raw"](url, bodies, 4, min(100, count), cap))  # warm-up
+            act_alone = act_levels(url, bodies, args.concurrency, count, cap)
+            phases = {}
+            for n in (1, 4):
+                tp, conn = start_tabs(url, n, seconds)
+                phases[f"{n}_drive"] = summarise_tabs(finish_tabs(tp, conn, seconds + 60), _load())
+            # 4 drives for as long as the /act levels take (each level is capped at `cap` seconds)
+            span = seconds + 5 + len(args.concurrency) * cap
+            tp, conn = start_tabs(url, 4, span)
+            time.sleep(seconds / 2 + 3)  # let the drives start (town build, first steps)
+            act_with = act_levels(url, bodies, args.concurrency, count, cap)
+            phases["4_drive_with_act_load"] = summarise_tabs(finish_tabs(tp, conn, span + 60), _load())
+        finally:
+            stop_server(proc)
+
+    vs_ref = compare(act_with, reference)
+    vs_alone = compare(act_with, act_alone)
+    four = phases["4_drive"]
+    meets_rate = four["min_client_hz"] >= TARGET["min_loop_hz"] * 0.98  # 2 % for the client's own clock edges
+    result = {
+        "quick": args.quick,
+        "bundle": "toy (edgebc.testing.toybundle)",
+        "server": {"workers": args.workers, "max_drives_per_worker": 4, "control_hz": 10.0},
+        "drive": "town seed 1000, shared mode, a key pressed/released every 0.5-0.6 s",
+        "phases": phases,
+        "act_without_drives": act_alone,
+        "act_with_4_drives": act_with,
+        "act_with_4_drives_vs_serve_json": vs_ref,
+        "act_with_4_drives_vs_same_run_without": vs_alone,
+        "target": TARGET,
+        "meets_loop_rate": meets_rate,
+        "act_within_20pct_of_serve_json": within(vs_ref, TARGET["act_within"]) if vs_ref else None,
+        "act_within_20pct_of_same_run": within(vs_alone, TARGET["act_within"]),
+        "note": "2 shared cores: the load generator, 4 drives and the server compete for them; "
+                "load_avg_1min is recorded with each figure",
+    }
+    for name, ph in phases.items():
+        print(f"{name}: min {ph['min_client_hz']} Hz per drive, input-to-effect p50 {ph['input_to_effect_ms']['p50']}"
+              f" p99 {ph['input_to_effect_ms']['p99']} ms (load {ph['load_avg_1min']})")
+    print("| concurrency | req/s alone | req/s with 4 drives | p99 ms alone | p99 ms with 4 drives | load avg |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    for a, w in zip(act_alone, act_with):
+        print(f"| {a['concurrency']} | {a['rps']} | {w['rps']} | {a['p99_ms']} | {w['p99_ms']} | "
+              f"{a['load_avg_1min']} / {w['load_avg_1min']} |")
+    write_result("teleop", result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
