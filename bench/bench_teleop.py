@@ -36,7 +36,7 @@ def _load() -> float:
 
 
 # ------------------------------------------------------------------------------- the tabs
-async def _tab(url: str, seconds: float, k: int) -> dict:
+async def _tab(url: str, seconds: float, k: int, stop) -> dict:
     from websockets.asyncio.client import connect
 
     ws_url = url.replace("http://", "ws://") + "/ws/drive"
@@ -52,7 +52,7 @@ async def _tab(url: str, seconds: float, k: int) -> dict:
         seq, held = 0, False
         t_end = time.perf_counter() + seconds
         next_press = time.perf_counter() + 0.5
-        while time.perf_counter() < t_end:
+        while time.perf_counter() < t_end and not stop.is_set():
             now = time.perf_counter()
             if now >= next_press:
                 seq += 1
@@ -81,9 +81,9 @@ async def _tab(url: str, seconds: float, k: int) -> dict:
             "input_to_effect_ms": [round(v * 1e3, 2) for v in latencies]}
 
 
-def _tabs_main(url: str, n: int, seconds: float, conn) -> None:
+def _tabs_main(url: str, n: int, seconds: float, conn, stop) -> None:
     async def run():
-        return await asyncio.gather(*(_tab(url, seconds, k) for k in range(n)))
+        return await asyncio.gather(*(_tab(url, seconds, k, stop) for k in range(n)))
 
     try:
         conn.send({"tabs": asyncio.run(run())})
@@ -92,13 +92,19 @@ def _tabs_main(url: str, n: int, seconds: float, conn) -> None:
 
 
 def start_tabs(url: str, n: int, seconds: float):
-    parent, child = mp.get_context("spawn").Pipe()
-    proc = mp.get_context("spawn").Process(target=_tabs_main, args=(url, n, seconds, child), daemon=True)
+    """``n`` tab clients in a child process, driving for ``seconds`` or until ``finish_tabs(..., stop=True)``."""
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe()
+    stop = ctx.Event()
+    proc = ctx.Process(target=_tabs_main, args=(url, n, seconds, child, stop), daemon=True)
     proc.start()
-    return proc, parent
+    return proc, (parent, stop)
 
 
-def finish_tabs(proc, conn, timeout: float) -> list[dict]:
+def finish_tabs(proc, handle, timeout: float, stop: bool = False) -> list[dict]:
+    conn, event = handle
+    if stop:
+        event.set()
     if not conn.poll(timeout):
         proc.kill()
         raise SystemExit("the tab clients did not report in time")
@@ -137,6 +143,19 @@ def act_levels(url: str, bodies, concurrency: list[int], count: int, cap: float)
     return out
 
 
+def median_levels(rounds: list[list[dict]]) -> list[dict]:
+    """Per concurrency: the median req/s and p99 over rounds, with every round's figures and load average."""
+    out = []
+    for i, first in enumerate(rounds[0]):
+        runs = [r[i] for r in rounds]
+        out.append({"concurrency": first["concurrency"], "rps": round(float(np.median([r["rps"] for r in runs])), 1),
+                    "p50_ms": round(float(np.median([r["p50_ms"] for r in runs])), 3),
+                    "p99_ms": round(float(np.median([r["p99_ms"] for r in runs])), 3),
+                    "errors": sum(r["errors"] for r in runs),
+                    "load_avg_1min": [r["load_avg_1min"] for r in runs], "rounds": runs})
+    return out
+
+
 def compare(levels: list[dict], ref: list[dict]) -> list[dict]:
     """req/s and p99 of ``levels`` against ``ref`` at the same concurrency (ratio: 1.0 = the same)."""
     by_c = {lv["concurrency"]: lv for lv in ref}
@@ -162,6 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=2, help="edge-serve --workers (serve.json's layout: 2)")
     p.add_argument("--concurrency", type=int, nargs="+", default=[1, 8, 32])
     p.add_argument("--requests", type=int, default=None, help="/act requests per level (default 3000, quick 300)")
+    p.add_argument("--rounds", type=int, default=3, help="alternating /act rounds without and with 4 drives")
     args = p.parse_args(argv)
     seconds = args.seconds or (3.0 if args.quick else 10.0)
     count = args.requests or (300 if args.quick else 3000)
@@ -179,17 +199,22 @@ def main(argv: list[str] | None = None) -> int:
                                  stdout=subprocess.DEVNULL)
         try:
             asyncio.run(CLIENTS["raw"](url, bodies, 4, min(100, count), cap))  # warm-up
-            act_alone = act_levels(url, bodies, args.concurrency, count, cap)
             phases = {}
             for n in (1, 4):
                 tp, conn = start_tabs(url, n, seconds)
                 phases[f"{n}_drive"] = summarise_tabs(finish_tabs(tp, conn, seconds + 60), _load())
-            # 4 drives for as long as the /act levels take (each level is capped at `cap` seconds)
-            span = seconds + 5 + len(args.concurrency) * cap
-            tp, conn = start_tabs(url, 4, span)
-            time.sleep(seconds / 2 + 3)  # let the drives start (town build, first steps)
-            act_with = act_levels(url, bodies, args.concurrency, count, cap)
-            phases["4_drive_with_act_load"] = summarise_tabs(finish_tabs(tp, conn, span + 60), _load())
+            # /act alone and beside 4 drives, alternated round by round: on a shared host the neighbours'
+            # load drifts by more than the effect measured, so each pair is taken minutes apart at most.
+            alone_rounds, with_rounds, beside = [], [], []
+            for _ in range(args.rounds):
+                alone_rounds.append(act_levels(url, bodies, args.concurrency, count, cap))
+                span = 6 + len(args.concurrency) * cap
+                tp, conn = start_tabs(url, 4, span)
+                time.sleep(3)  # let the drives start (town build, first steps)
+                with_rounds.append(act_levels(url, bodies, args.concurrency, count, cap))
+                beside.append(finish_tabs(tp, conn, 60, stop=True))  # what the drives saw while /act was loaded
+            phases["4_drive_with_act_load"] = summarise_tabs([t for r in beside for t in r], _load())
+            act_alone, act_with = median_levels(alone_rounds), median_levels(with_rounds)
         finally:
             stop_server(proc)
 
@@ -203,6 +228,7 @@ def main(argv: list[str] | None = None) -> int:
         "server": {"workers": args.workers, "max_drives_per_worker": 4, "control_hz": 10.0},
         "drive": "town seed 1000, shared mode, a key pressed/released every 0.5-0.6 s",
         "phases": phases,
+        "rounds": args.rounds,
         "act_without_drives": act_alone,
         "act_with_4_drives": act_with,
         "act_with_4_drives_vs_serve_json": vs_ref,

@@ -538,7 +538,8 @@ def _main(argv: Sequence[str] | None) -> int:
             file=sys.stderr,
         )
     print(
-        f"edge-serve: {app.state.policy!r} on http://{args.host}:{args.port} (docs at /docs)",
+        f"edge-serve: {app.state.policy!r} on http://{args.host}:{args.port} (docs at /docs"
+        f"{', drive page at /' if args.teleop else ''})",
         file=sys.stderr,
         flush=True,
     )

@@ -23,6 +23,7 @@ cap on concurrent drives (``--max-drives``).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hmac
 import json
 import logging
@@ -271,6 +272,11 @@ def mount_teleop(app: FastAPI, bundle, *, token: str | None, cors_origins: Seque
         except SimError as e:
             await _refuse(ws, BadMessage("bad_route", str(e), 422), 4400)
             return None
+        except Exception as e:  # a bug, not the tab's fault: say so in one line, keep the server up
+            log.exception("could not start a drive for %s", hello.model_dump(exclude={"token"}))
+            await _refuse(ws, BadMessage("internal_error", f"{type(e).__name__}: the drive failed to start; see "
+                                         "the server log", 500), 1011)
+            return None
         await ws.send_text(json.dumps(session.ready))
         return session, _Controls(mode=hello.mode)
 
@@ -368,7 +374,13 @@ def mount_teleop(app: FastAPI, bundle, *, token: str | None, cors_origins: Seque
                 except asyncio.TimeoutError:
                     pass
         except (WebSocketDisconnect, RuntimeError):
-            pass
+            pass  # the tab went away mid-send
+        except Exception as e:
+            log.exception("drive %s failed", session.session_id)
+            with contextlib.suppress(Exception):
+                await send_json(BadMessage("internal_error", f"{type(e).__name__}: the drive failed; see the server "
+                                           "log", 500).body())
+                await ws.close(code=1011, reason="internal error")
         finally:
             receiver.cancel()
             try:

@@ -247,3 +247,12 @@ def test_bad_teleop_flags_are_one_line_errors(toy_bundle, capsys):
     assert main([str(toy_bundle), "--teleop", "--max-drives", "0"]) == 2
     err = capsys.readouterr().err
     assert "--max-drives" in err and "Traceback" not in err and err.count("\n") == 1
+
+
+def test_teleop_without_the_simulator_is_a_one_line_error(toy_bundle, capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "edgebc.simharness.teleop", None)  # as if edgebc[sim] were not installed
+    assert main([str(toy_bundle), "--teleop", "--port", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "pip install 'edgebc[sim]'" in err and "Traceback" not in err and err.count("\n") == 1
