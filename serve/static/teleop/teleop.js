@@ -52,7 +52,8 @@ function connect(spec) {
     if (teleop.ws !== ws) return;
     setConn("disconnected", false);
     if (ev.code === 1006 && !teleop.ready) explainRefusal();
-    else if (ev.reason && ev.code !== 1000) showMessage(`drive closed: ${ev.reason}`);
+    else if (ev.code === 4401) askForToken();
+    else if (ev.reason && ev.code !== 1000 && $("message").hidden) showMessage(`drive closed: ${ev.reason}`);
   };
 }
 
@@ -66,6 +67,13 @@ async function explainRefusal() {
   } catch {
     showMessage("server unreachable");
   }
+}
+
+function askForToken() {
+  sessionStorage.removeItem("edgebc-token");
+  const setup = document.querySelector(".setup");
+  setup.open = true;
+  $("setup").token.focus();
 }
 
 function send(msg) {
@@ -99,7 +107,9 @@ function onJSON(m) {
     renderState(m);
   } else if (m.type === "error") {
     teleop.errors.push(m);
-    showMessage(`${m.error}: ${m.message}`);
+    showMessage(m.error === "unauthorized"
+      ? "this server needs a token: enter it under \u201croute & connection\u201d and press \u201cdrive this route\u201d"
+      : `${m.error}: ${m.message}`);
   } else if (m.type === "ended") {
     showMessage(m.message || `drive ended (${m.reason})`);
   }
