@@ -27,8 +27,8 @@ from .env import DrivingEnv
 from .errors import SimError
 from .judge.report import _town_geometry
 from .judge.scoring import dedup_collisions
-from .judge.suite import HELD_OUT_TOWN_SEED, episode_seed
-from .world.town import generate_town, t_junction
+from .judge.suite import episode_seed
+from .world.town import HELD_OUT_TOWN_SEEDS_FROM, generate_town, t_junction
 
 MODES = ("human", "policy", "shared")
 #: Built-in hand-made towns a tab may ask for by name instead of a generated town seed.
@@ -41,7 +41,7 @@ class DriveSpec:
     """Which town and route a tab drives: a generated town by seed (or a built-in town by name), and a route
     by index in it or by explicit start/goal points (as a suite file pins them)."""
 
-    town_seed: int = HELD_OUT_TOWN_SEED
+    town_seed: int = HELD_OUT_TOWN_SEEDS_FROM
     town: str | None = None
     route_index: int = 0
     start: tuple[float, float] | None = None
