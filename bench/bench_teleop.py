@@ -115,10 +115,12 @@ def finish_tabs(proc, handle, timeout: float, stop: bool = False) -> list[dict]:
     return out["tabs"]
 
 
-def summarise_tabs(tabs: list[dict], load_avg: float) -> dict:
+def summarise_tabs(tabs: list[dict], load_avg: float, drives: int | None = None) -> dict:
+    """Per-drive rates and the pooled input-to-effect latencies of ``tabs`` (several rounds of ``drives`` each)."""
     lat = np.array([v for t in tabs for v in t["input_to_effect_ms"]])
     return {
-        "drives": len(tabs),
+        "drives": drives or len(tabs),
+        "rounds": len(tabs) // (drives or len(tabs)),
         "client_hz_per_drive": [t["client_hz"] for t in tabs],
         "min_client_hz": min(t["client_hz"] or 0.0 for t in tabs),
         "server_loop_hz_median_per_drive": [t["server_loop_hz_median"] for t in tabs],
@@ -213,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
                 time.sleep(3)  # let the drives start (town build, first steps)
                 with_rounds.append(act_levels(url, bodies, args.concurrency, count, cap))
                 beside.append(finish_tabs(tp, conn, 60, stop=True))  # what the drives saw while /act was loaded
-            phases["4_drive_with_act_load"] = summarise_tabs([t for r in beside for t in r], _load())
+            phases["4_drive_with_act_load"] = summarise_tabs([t for r in beside for t in r], _load(), drives=4)
             act_alone, act_with = median_levels(alone_rounds), median_levels(with_rounds)
         finally:
             stop_server(proc)

@@ -3,17 +3,7 @@
 The drive itself (env, policy, modes, e-stop, recording) is ``edgebc.simharness.teleop``; this module is
 the transport: it checks the tab (origin, token, the cap on drives), runs the drive's control loop at the
 control rate with every physics step on a worker thread (so ``/act`` on the event loop is never starved),
-and relays the tab's messages. The protocol (JSON text messages; each ``state`` is followed by its frame
-as one binary message of raw uint8 pixels):
-
-- tab -> server, first message: ``hello`` {token?, town_seed?, town?, route_index?, start?, goal?, mode?};
-  then ``input`` {action: forward|left|right|stop|null, seq?}, ``mode`` {mode: human|policy|shared},
-  ``estop`` {on}, ``record`` {on}, ``reset`` {town_seed?, town?, route_index?, start?, goal?}, ``ping``.
-- server -> tab: ``ready`` (town geometry, route, frame shape) after hello and each reset, ``state``
-  every control step (pose, speed, completion, infractions, the action applied and who chose it, the
-  policy's action/probabilities/latency, loop rate, ``ack`` = seq of the input applied) then the frame,
-  ``error`` {error, message, status?} for a message it refuses (the drive keeps running), ``pong``,
-  ``ended`` {reason} before the server closes the drive.
+and relays the tab's messages (``teleop_protocol`` defines them).
 
 The token travels in ``hello``, never in the URL (URLs end up in logs and browser history, and a browser's
 WebSocket cannot set an Authorization header). Refusals at the handshake are one-line plain-text HTTP
@@ -27,21 +17,23 @@ import contextlib
 import hmac
 import json
 import logging
+import threading
 import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal, Sequence, Union
+from typing import Sequence
 
 from fastapi import FastAPI, WebSocket
 from fastapi.responses import FileResponse, PlainTextResponse
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 from starlette.websockets import WebSocketDisconnect
 
 from edgebc.runtime.actions import action_id
 from edgebc.runtime.errors import EdgeBCError
+
+from .teleop_protocol import BadMessage, Estop, Hello, Input, Mode, Ping, Record, Reset, parse_message
 
 log = logging.getLogger("edgebc.serve.teleop")
 
@@ -49,82 +41,6 @@ STATIC = Path(__file__).parent / "static" / "teleop"
 DEFAULT_MAX_DRIVES = 4
 DEFAULT_IDLE_S = 300.0
 HELLO_TIMEOUT_S = 10.0  # a slot reserved at the handshake is given back if no hello comes within this
-
-
-# ----------------------------------------------------------------------------- messages
-class _Msg(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-class _Route(_Msg):
-    town_seed: int | None = Field(None, ge=0, le=2**31 - 1)
-    town: str | None = Field(None, max_length=64)
-    route_index: int | None = Field(None, ge=0, le=10**6)
-    start: tuple[float, float] | None = None
-    goal: tuple[float, float] | None = None
-
-
-class Hello(_Route):
-    type: Literal["hello"]
-    token: str | None = Field(None, max_length=512)
-    mode: Literal["human", "policy", "shared"] = "human"
-
-
-class Input(_Msg):
-    type: Literal["input"]
-    action: str | int | None = Field(description="the held action, or null when nothing is held")
-    seq: int | None = Field(None, ge=0)
-
-
-class Mode(_Msg):
-    type: Literal["mode"]
-    mode: Literal["human", "policy", "shared"]
-
-
-class Estop(_Msg):
-    type: Literal["estop"]
-    on: bool
-
-
-class Record(_Msg):
-    type: Literal["record"]
-    on: bool
-
-
-class Reset(_Route):
-    type: Literal["reset"]
-
-
-class Ping(_Msg):
-    type: Literal["ping"]
-    t: float | None = None
-
-
-ClientMessage = TypeAdapter(
-    Annotated[Union[Hello, Input, Mode, Estop, Record, Reset, Ping], Field(discriminator="type")]
-)
-
-
-class BadMessage(Exception):
-    def __init__(self, code: str, message: str, status: int = 400):
-        super().__init__(message)
-        self.code, self.message, self.status = code, message, status
-
-    def body(self) -> dict:
-        return {"type": "error", "error": self.code, "message": self.message, "status": self.status}
-
-
-def parse_message(text: str):
-    """One tab message -> its model; BadMessage (bad_json / bad_message) with a one-line reason otherwise."""
-    try:
-        return ClientMessage.validate_json(text)
-    except ValidationError as e:
-        errs = e.errors(include_url=False, include_context=False, include_input=False)
-        if any(err["type"] == "json_invalid" for err in errs):
-            raise BadMessage("bad_json", "message is not valid JSON") from None
-        first = errs[0]
-        where = ".".join(str(p) for p in first["loc"]) or "message"
-        raise BadMessage("bad_message", f"{where}: {first['msg']}") from None
 
 
 # ------------------------------------------------------------------------------ CLI glue
@@ -171,8 +87,6 @@ def mount_teleop(app: FastAPI, bundle, *, token: str | None, cors_origins: Seque
         from edgebc.simharness.teleop import DriveSession, DriveSpec, SimError
     except ImportError as e:
         raise EdgeBCError(f"--teleop needs the simulator ({e.name} is missing): pip install 'edgebc[sim]'") from None
-    import threading
-
     from edgebc.runtime import load
 
     policy = load(bundle, threads=1)
