@@ -79,17 +79,17 @@ class _Controls:
 
 def mount_teleop(app: FastAPI, bundle, *, token: str | None, cors_origins: Sequence[str] = (), recorder=None,
                  max_drives: int = DEFAULT_MAX_DRIVES, idle_s: float = DEFAULT_IDLE_S, control_hz: float = 10.0,
-                 hello_timeout_s: float = HELLO_TIMEOUT_S) -> None:
+                 hello_timeout_s: float = HELLO_TIMEOUT_S, load_kwargs: dict | None = None) -> None:
     """Add ``/``, ``/teleop/*``, ``/teleop/status`` and ``/ws/drive`` to ``app``; ``recorder`` is the app's
-    /demonstrations recorder (None: recording is off). Loads its own copy of the policy: ``Policy.act``
-    reuses one buffer, and the drives must not share /act's."""
+    /demonstrations recorder (None: recording is off). Loads its own copy of the policy, with the app's
+    ``load_kwargs`` (its trust settings): ``Policy.act`` reuses one buffer, and the drives must not share /act's."""
     try:
         from edgebc.simharness.teleop import DriveSession, DriveSpec, SimError
     except ImportError as e:
         raise EdgeBCError(f"--teleop needs the simulator ({e.name} is missing): pip install 'edgebc[sim]'") from None
     from edgebc.runtime import load
 
-    policy = load(bundle, threads=1)
+    policy = load(bundle, threads=1, **(load_kwargs or {}))
     policy_lock = threading.Lock()
     pool = ThreadPoolExecutor(max_workers=max_drives, thread_name_prefix="edgebc-drive")
     token_bytes = token.encode() if token else None

@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from ..cli import ArgumentParser, run_cli
+from ..cli import ArgumentParser, add_trust_args, run_cli, trust_kwargs
 from ..device import load_profile, profile_names
 from ..errors import BundleError
 from .budget import profile_bundle
@@ -54,6 +54,7 @@ def _main(argv: Sequence[str] | None) -> int:
     ap.add_argument("--out", help="output folder; None = ./profile-<bundle>-<profile>")
     ap.add_argument("--strict", action="store_true", help="exit 1 when any budget verdict fails")
     ap.add_argument("--list", action="store_true", help="list the packaged device profiles and exit")
+    add_trust_args(ap)
     args = ap.parse_args(argv)
     if args.list:
         for n in profile_names():
@@ -78,6 +79,7 @@ def _main(argv: Sequence[str] | None) -> int:
         min_seconds=args.min_seconds,
         warmup=args.warmup,
         max_frames=max(1, args.max_frames),
+        **trust_kwargs(args),
     )
     out = Path(args.out or f"profile-{report['bundle']['name']}-{prof.name.replace(':', '-')}")
     write_report(report, out)
