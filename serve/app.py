@@ -58,6 +58,7 @@ from .schemas import (
 )
 from .server import DEFAULT_HEAD_TIMEOUT, ServerConfig
 from .server import run as run_server
+from .teleop_ws import add_teleop_arguments, teleop_options
 from .web import (
     LoopbackHostOnly,
     RequestMetrics,
@@ -92,6 +93,7 @@ def create_app(
     body_timeout: float = DEFAULT_HEAD_TIMEOUT,
     trusted_keys: Sequence[str] | None = None,
     allow_native: bool = False,
+    teleop: dict | None = None,
 ) -> FastAPI:
     """The FastAPI app serving ``bundle``; loads it now, so a bad bundle fails here (BundleError), not on a request.
 
@@ -321,6 +323,11 @@ def create_app(
         return PlainTextResponse(metrics.render(), media_type="text/plain; version=0.0.4; charset=utf-8")
 
     add_offline_docs(app)
+    if teleop is not None:  # the live drive page (edge-serve --teleop); it alone needs the simulator
+        from .teleop_ws import mount_teleop
+
+        mount_teleop(app, bundle, token=token, cors_origins=cors_origins, recorder=recorder,
+                     load_kwargs={"trusted_keys": trusted_keys, "allow_native": allow_native}, **teleop)
 
     if cors_origins:
         from fastapi.middleware.cors import CORSMiddleware
@@ -411,6 +418,7 @@ def build_parser() -> ArgumentParser:
     )
     p.add_argument("--access-log", action="store_true", help="log every request (costs throughput)")
     add_trust_args(p)
+    add_teleop_arguments(p)
     return p
 
 
@@ -453,6 +461,7 @@ def _main(argv: Sequence[str] | None) -> int:
         "loopback_hosts_only": token is None and loopback,
         "body_timeout": args.request_timeout,
         **trust_kwargs(args),
+        "teleop": teleop_options(args),
     }
     app = create_app(**config)  # a bad bundle fails here, before binding
     if token is None and not loopback:
@@ -461,7 +470,8 @@ def _main(argv: Sequence[str] | None) -> int:
             file=sys.stderr,
         )
     print(
-        f"edge-serve: {app.state.policy!r} on http://{args.host}:{args.port} (docs at /docs)",
+        f"edge-serve: {app.state.policy!r} on http://{args.host}:{args.port} (docs at /docs"
+        f"{', drive page at /' if args.teleop else ''})",
         file=sys.stderr,
         flush=True,
     )
