@@ -61,7 +61,7 @@ def test_real_uvicorn_process_serves_refuses_and_recovers(toy_bundle, tmp_path):
         rc = stop_server(proc)
     # uvicorn shuts down gracefully, then re-raises SIGTERM so the exit status says what stopped it.
     err = proc.stderr.read()
-    assert rc in (0, -signal.SIGTERM), err
+    assert rc in (0, -signal.SIGTERM, 128 + signal.SIGTERM), err  # 143: run_cli reports SIGTERM as the shell does
     assert "Traceback" not in err
     from edgebc.runtime.dataset import load_dataset
 

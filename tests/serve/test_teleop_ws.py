@@ -12,12 +12,12 @@ import pytest
 
 pytest.importorskip("pybullet", reason="edge-serve --teleop needs the simulator (pip install 'edgebc[sim]')")
 
-from fastapi.testclient import TestClient  # noqa: E402
 from starlette.testclient import WebSocketDenialResponse  # noqa: E402
 from starlette.websockets import WebSocketDisconnect  # noqa: E402
 
 from edgebc.runtime.dataset import load_dataset  # noqa: E402
 from edgebc.serve.app import create_app, main  # noqa: E402
+from edgebc.testing.serveproc import local_client  # noqa: E402
 
 #: A straight 30 m stretch of the tiny T-junction town's eastbound lane.
 STRAIGHT = {"town": "t_junction", "start": [-45.0, -1.75], "goal": [-15.0, -1.75]}
@@ -53,13 +53,13 @@ def next_of(ws, kind: str, limit: int = 60) -> dict:
 def rec_app(toy_bundle, tmp_path_factory):
     rec = tmp_path_factory.mktemp("teleop") / "rec"
     app = create_app(toy_bundle, record_dir=rec, teleop=FAST)
-    with TestClient(app) as c:
+    with local_client(app) as c:
         yield c, rec
 
 
 def test_ready_then_a_state_and_frame_every_step(rec_app):
     client, _ = rec_app
-    with client.websocket_connect("/ws/drive") as ws:
+    with client.websocket_connect("ws://localhost/ws/drive") as ws:
         ws.send_text(hello(mode="policy"))
         ready = json.loads(ws.receive_text())
         assert ready["type"] == "ready" and ready["frame"] == {"shape": [64, 64], "dtype": "uint8"}
@@ -72,7 +72,7 @@ def test_ready_then_a_state_and_frame_every_step(rec_app):
 
 def test_bad_messages_get_an_error_and_the_drive_keeps_running(rec_app):
     client, _ = rec_app
-    with client.websocket_connect("/ws/drive") as ws:
+    with client.websocket_connect("ws://localhost/ws/drive") as ws:
         ws.send_text(hello())
         assert json.loads(ws.receive_text())["type"] == "ready"
         cases = {
@@ -109,7 +109,7 @@ def ready_png() -> bytes:
 
 def test_the_first_message_must_be_a_hello(rec_app):
     client, _ = rec_app
-    with client.websocket_connect("/ws/drive") as ws:
+    with client.websocket_connect("ws://localhost/ws/drive") as ws:
         ws.send_text(json.dumps({"type": "ping"}))
         assert json.loads(ws.receive_text())["error"] == "hello_first"
         with pytest.raises(WebSocketDisconnect) as e:
@@ -119,7 +119,7 @@ def test_the_first_message_must_be_a_hello(rec_app):
 
 def test_human_mode_recording_is_a_dataset_edge_train_loads(rec_app):
     client, rec = rec_app
-    with client.websocket_connect("/ws/drive") as ws:
+    with client.websocket_connect("ws://localhost/ws/drive") as ws:
         ws.send_text(hello(mode="human"))
         json.loads(ws.receive_text())
         s = next_state(ws)
@@ -150,7 +150,7 @@ def test_human_mode_recording_is_a_dataset_edge_train_loads(rec_app):
 
 def test_estop_wins_over_every_mode(rec_app):
     client, _ = rec_app
-    with client.websocket_connect("/ws/drive") as ws:
+    with client.websocket_connect("ws://localhost/ws/drive") as ws:
         ws.send_text(hello(mode="policy"))
         json.loads(ws.receive_text())
         for _ in range(15):
@@ -167,16 +167,16 @@ def test_estop_wins_over_every_mode(rec_app):
 
 
 def test_token_goes_in_hello(toy_bundle):
-    with TestClient(create_app(toy_bundle, token="s3cret", teleop=FAST)) as client:
+    with local_client(create_app(toy_bundle, token="s3cret", teleop=FAST)) as client:
         for bad in ({}, {"token": "wrong"}):
-            with client.websocket_connect("/ws/drive") as ws:
+            with client.websocket_connect("ws://localhost/ws/drive") as ws:
                 ws.send_text(hello(**bad))
                 err = json.loads(ws.receive_text())
                 assert err["error"] == "unauthorized" and err["status"] == 401
                 with pytest.raises(WebSocketDisconnect) as e:
                     ws.receive_text()
                 assert e.value.code == 4401
-        with client.websocket_connect("/ws/drive") as ws:
+        with client.websocket_connect("ws://localhost/ws/drive") as ws:
             ws.send_text(hello(token="s3cret"))
             assert json.loads(ws.receive_text())["type"] == "ready"
         assert client.get("/teleop/status").json()["token_required"] is True
@@ -184,25 +184,25 @@ def test_token_goes_in_hello(toy_bundle):
 
 def test_foreign_origin_is_refused_and_allowed_origins_pass(toy_bundle):
     app = create_app(toy_bundle, cors_origins=["http://frontend.test"], teleop=FAST)
-    with TestClient(app) as client:
+    with local_client(app) as client:
         with pytest.raises(WebSocketDenialResponse) as e:
-            with client.websocket_connect("/ws/drive", headers={"origin": "http://evil.test"}):
+            with client.websocket_connect("ws://localhost/ws/drive", headers={"origin": "http://evil.test"}):
                 pass
         assert e.value.status_code == 403 and "origin" in e.value.text and e.value.text.count("\n") == 1
-        for origin in ("http://frontend.test", "http://testserver"):
-            with client.websocket_connect("/ws/drive", headers={"origin": origin}) as ws:
+        for origin in ("http://frontend.test", "http://localhost"):
+            with client.websocket_connect("ws://localhost/ws/drive", headers={"origin": origin}) as ws:
                 ws.send_text(hello())
                 assert json.loads(ws.receive_text())["type"] == "ready"
 
 
 def test_cap_on_drives_is_a_one_line_503_and_a_closed_tab_frees_its_slot(toy_bundle):
     app = create_app(toy_bundle, teleop={**FAST, "max_drives": 1})
-    with TestClient(app) as client:
-        with client.websocket_connect("/ws/drive") as ws:
+    with local_client(app) as client:
+        with client.websocket_connect("ws://localhost/ws/drive") as ws:
             ws.send_text(hello())
             json.loads(ws.receive_text())
             with pytest.raises(WebSocketDenialResponse) as e:
-                with client.websocket_connect("/ws/drive"):
+                with client.websocket_connect("ws://localhost/ws/drive"):
                     pass
             assert e.value.status_code == 503 and "--max-drives" in e.value.text
             assert e.value.text.count("\n") == 1
@@ -211,14 +211,14 @@ def test_cap_on_drives_is_a_one_line_503_and_a_closed_tab_frees_its_slot(toy_bun
         while client.get("/teleop/status").json()["drives"] and time.monotonic() < deadline:
             time.sleep(0.05)
         assert client.get("/teleop/status").json()["drives"] == 0
-        with client.websocket_connect("/ws/drive") as ws:
+        with client.websocket_connect("ws://localhost/ws/drive") as ws:
             ws.send_text(hello())
             assert json.loads(ws.receive_text())["type"] == "ready"
 
 
 def test_an_idle_drive_ends(toy_bundle):
-    with TestClient(create_app(toy_bundle, teleop={**FAST, "idle_s": 0.5})) as client:
-        with client.websocket_connect("/ws/drive") as ws:
+    with local_client(create_app(toy_bundle, teleop={**FAST, "idle_s": 0.5})) as client:
+        with client.websocket_connect("ws://localhost/ws/drive") as ws:
             ws.send_text(hello())
             ended = next_of(ws, "ended")
             assert ended["reason"] == "idle"
@@ -226,8 +226,8 @@ def test_an_idle_drive_ends(toy_bundle):
 
 
 def test_record_without_a_record_dir_is_refused(toy_bundle):
-    with TestClient(create_app(toy_bundle, teleop=FAST)) as client:
-        with client.websocket_connect("/ws/drive") as ws:
+    with local_client(create_app(toy_bundle, teleop=FAST)) as client:
+        with client.websocket_connect("ws://localhost/ws/drive") as ws:
             ws.send_text(hello())
             assert json.loads(ws.receive_text())["recording_available"] is False
             ws.send_text(json.dumps({"type": "record", "on": True}))
@@ -236,10 +236,10 @@ def test_record_without_a_record_dir_is_refused(toy_bundle):
 
 
 def test_without_teleop_there_is_no_page(toy_bundle):
-    with TestClient(create_app(toy_bundle)) as client:
+    with local_client(create_app(toy_bundle)) as client:
         assert client.get("/").status_code == 404
         with pytest.raises(WebSocketDisconnect):
-            with client.websocket_connect("/ws/drive") as ws:
+            with client.websocket_connect("ws://localhost/ws/drive") as ws:
                 ws.receive_text()
 
 
