@@ -200,6 +200,12 @@ _PROC_WORKER: Worker | None = None
 
 def _proc_init(init, init_arg, files) -> None:
     global _PROC_WORKER
+    import signal
+
+    # The caller alone handles Ctrl-C and SIGTERM (it removes what it staged and stops the pool), and
+    # stopping the pool sends SIGTERM, which must end a worker quietly, not raise inside it.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     # One core per worker: parallelism comes from the tasks, not from thread pools inside each.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     _PROC_WORKER = Worker(init(init_arg, files) if init else None, dict(files))
@@ -249,8 +255,9 @@ def _run_processes(fn, tasks, backend, init, init_arg, files, ordered, window, e
                 yield done.pop(next_out)
                 next_out += 1
     finally:
-        for f in pending:
-            f.cancel()
+        if pending:  # stopped early (enough results, an error, Ctrl-C): end the work in flight now
+            for proc in list(getattr(pool, "_processes", {}).values()):
+                proc.terminate()
         pool.shutdown(wait=True, cancel_futures=True)
 
 

@@ -27,10 +27,12 @@ import numpy as np
 
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import atomic_write_json, atomic_write_text, staged_dir
-from edgebc.runtime.cli import ArgumentParser, progress, run_cli
+from edgebc.runtime.cli import ArgumentParser, add_trust_args, float_in, int_in, progress, run_cli, trust_kwargs
 from edgebc.runtime.errors import EdgeBCError
+from edgebc.runtime.outputs import OutputKind, check_output_dir
 
 from ..pool import Backend, add_backend_args, backend_from_args, run_tasks
+from ..world.physics import PHYSICS_HZ
 from . import report
 from .scoring import EpisodeResult, Trace, aggregate, score_episode
 from .suite import (
@@ -46,6 +48,11 @@ from .suite import (
 
 #: Frames timed at startup to set the default (median) in-loop latency.
 LATENCY_PROBE_FRAMES = 30
+
+
+RESULTS_FORMAT = "edgebc.closed_loop_results"
+#: How ``edge-run --out`` recognises an earlier results folder it may replace.
+RESULTS_OUTPUT = OutputKind("results folder", "results.json", RESULTS_FORMAT)
 
 
 class EvalError(EdgeBCError):
@@ -69,6 +76,9 @@ class RunConfig:
     suite: str = ""
     # The expert's view only: a bundle is always driven on the image spec in its own manifest.
     image_spec: dict = field(default_factory=dict)
+    trusted_keys: list[str] | None = None  # public keys whose signed bundles may run native code; None: the env's
+    allow_native: bool = False
+    bundle_provenance: dict = field(default_factory=dict)  # signed, signer, trusted, engine of the loaded bundle
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -103,7 +113,9 @@ def make_driver(cfg: RunConfig):
         return ExpertDriver()
     from edgebc.runtime import load
 
-    return PolicyDriver(load(cfg.bundle, threads=cfg.threads))
+    return PolicyDriver(
+        load(cfg.bundle, threads=cfg.threads, trusted_keys=cfg.trusted_keys, allow_native=cfg.allow_native)
+    )
 
 
 def median_latency_ms(policy, frames: int = LATENCY_PROBE_FRAMES) -> float:
@@ -264,8 +276,9 @@ class _EpisodeWorker:
 
 def _init_worker(arg: tuple[RunConfig, bool], files) -> _EpisodeWorker:
     cfg, keep_files = arg
-    if cfg.bundle:
-        cfg = replace(cfg, bundle=files.get("bundle", cfg.bundle))  # the worker's copy on a Ray node
+    if cfg.bundle:  # the worker's copies on a Ray node
+        keys = [files.get(k, k) for k in cfg.trusted_keys] if cfg.trusted_keys is not None else None
+        cfg = replace(cfg, bundle=files.get("bundle", cfg.bundle), trusted_keys=keys)
     return _EpisodeWorker(cfg, make_driver(cfg), EnvCache(cfg), keep_files)  # the bundle is loaded once per worker
 
 
@@ -299,6 +312,7 @@ def run_suite(
     elif backend.kind == "process":
         backend = replace(backend, workers=workers)
     files = {"bundle": cfg.bundle} if cfg.bundle else {}
+    files |= {k: k for k in cfg.trusted_keys or () if cfg.bundle and Path(k).is_file()}
     files |= {c.town_file: c.town_file for c in cases if c.town_file}
     outs: list[dict] = []
     bar = progress(
@@ -327,7 +341,7 @@ def run_suite(
     busy = sum(t["wall_s"] for t in timings)
     sim = sum(t["sim_time_s"] for t in timings)
     return {
-        "format": "edgebc.closed_loop_results",
+        "format": RESULTS_FORMAT,
         "format_version": 1,
         "config": cfg.to_dict() | {"workers": workers, "image_spec": _spec_dict(cfg)},
         "suite": suite.to_dict(),
@@ -393,23 +407,31 @@ def build_parser() -> ArgumentParser:
     )
     g.add_argument(
         "--town-seed",
-        type=int,
+        type=int_in(0, 2**31 - 1),
         default=HELD_OUT_TOWN_SEEDS_FROM,
         help="first town seed of the default suite (edge-collect uses 0..999)",
     )
-    g.add_argument("--routes", type=int, default=10, help="episodes in the default suite")
-    g.add_argument("--routes-per-town", type=int, default=ROUTES_PER_TOWN, help="routes per town before the next seed")
+    g.add_argument("--routes", type=int_in(1, 100_000), default=10, help="episodes in the default suite")
+    g.add_argument(
+        "--routes-per-town",
+        type=int_in(1, 100_000),
+        default=ROUTES_PER_TOWN,
+        help="routes per town before the next seed",
+    )
     g.add_argument("--town", metavar="LAYOUT.json", help="drive a town layout file instead of generated towns")
     g.add_argument(
         "--town-scale", default=None, choices=sorted(SCALES), help="town generator scale (default: the generator's own)"
     )
     g = p.add_argument_group("control and latency")
     g.add_argument(
-        "--control-hz", type=float, default=None, help="control rate (default: the --profile's rate, else 10)"
+        "--control-hz",
+        type=float_in(0, PHYSICS_HZ, lo_open=True),
+        default=None,
+        help="control rate (default: the --profile's rate, else 10)",
     )
     g.add_argument(
         "--latency-ms",
-        type=float,
+        type=float_in(0, 10_000),
         default=None,
         help="fixed in-loop latency per action (default: the bundle's median measured latency; 0 for --expert)",
     )
@@ -425,17 +447,32 @@ def build_parser() -> ArgumentParser:
         help="apply each frame's own measured latency (realistic, not reproducible)",
     )
     g.add_argument(
-        "--threads", type=int, default=None, help="onnxruntime threads per worker (default: 1, or the profile's)"
+        "--threads",
+        type=int_in(1, 1024),
+        default=None,
+        help="onnxruntime threads per worker (default: 1, or the profile's)",
     )
     g.add_argument(
-        "--max-time-s", type=float, default=None, help="episode time limit (default: scaled to route length)"
+        "--max-time-s",
+        type=float_in(0, 86_400, lo_open=True),
+        default=None,
+        help="episode time limit (default: scaled to route length)",
     )
     g = p.add_argument_group("execution and outputs")
-    g.add_argument("--workers", type=int, default=min(4, os.cpu_count() or 1), help="parallel worker processes")
+    g.add_argument(
+        "--workers", type=int_in(1, 1024), default=min(4, os.cpu_count() or 1), help="parallel worker processes"
+    )
     add_backend_args(g)
-    g.add_argument("--out", metavar="DIR", help="output folder (default runs/edge-run-<name>)")
+    g.add_argument(
+        "--out",
+        metavar="DIR",
+        help="output folder (default runs/edge-run-<name>); an existing one is replaced only if it holds "
+        "edge-run results or is empty",
+    )
+    g.add_argument("--force", action="store_true", help="replace an --out folder that does not hold edge-run results")
     g.add_argument("--no-plots", action="store_true", help="skip the per-episode PNG maps")
     g.add_argument("--video", action="store_true", help="also write an MP4 per episode (path images beside the map)")
+    add_trust_args(p)
     return p
 
 
@@ -453,10 +490,6 @@ def _main(argv: Sequence[str] | None) -> int:
         raise EvalError("give either BUNDLE or --expert, not both")
     if not a.expert and not a.bundle and not a.save_suite:
         raise EvalError("nothing to drive: give a BUNDLE folder or --expert (see edge-run --help)")
-    if a.workers < 1:
-        raise EvalError(f"--workers must be >= 1, got {a.workers}")
-    if a.latency_ms is not None and a.latency_ms < 0:
-        raise EvalError(f"--latency-ms must be >= 0, got {a.latency_ms}")
     if sum(x is not None and x is not False for x in (a.latency_ms, a.profile, a.measured_latency or None)) > 1:
         raise EvalError("choose one of --latency-ms, --profile and --measured-latency")
 
@@ -466,16 +499,21 @@ def _main(argv: Sequence[str] | None) -> int:
 
         profile = load_profile(a.profile)
     control_hz = a.control_hz or (profile.budget.control_rate_hz if profile else 10.0)
-    if control_hz <= 0:
-        raise EvalError(f"--control-hz must be > 0, got {control_hz}")
     threads = a.threads or (profile.threads if profile else 1)
 
     policy = None
     if a.bundle:
         from edgebc.runtime import load
 
-        policy = load(a.bundle, threads=threads)  # fail fast (exit 2) on a missing or corrupt bundle
+        policy = load(a.bundle, threads=threads, **trust_kwargs(a))  # fail fast (exit 2) on a bad bundle
 
+    name = "expert" if a.expert else (policy.name or Path(a.bundle).name) if policy else None
+    out = Path(a.out or f"runs/edge-run-{name}")
+    if policy is not None or a.expert:
+        inputs = [a.bundle, a.suite, a.town, a.profile, *(a.trusted_keys or [])]
+        check_output_dir(out, RESULTS_OUTPUT, inputs=inputs, force=a.force)
+        if a.save_suite and Path(a.save_suite).resolve().is_relative_to(out.resolve()):
+            raise EvalError(f"--save-suite {a.save_suite} lies inside --out {out}, which the results replace")
     suite = _build_suite(a)
     if a.save_suite:
         suite = resolve(suite, control_hz=control_hz)
@@ -495,7 +533,6 @@ def _main(argv: Sequence[str] | None) -> int:
     else:
         latency, source = 0.0, "none (expert)"
 
-    name = "expert" if a.expert else (policy.name or Path(a.bundle).name)
     cfg = RunConfig(
         bundle=str(Path(a.bundle).resolve()) if a.bundle else None,
         expert=a.expert,
@@ -508,8 +545,10 @@ def _main(argv: Sequence[str] | None) -> int:
         plots=not a.no_plots,
         video=a.video,
         suite=a.suite or suite.name,
+        trusted_keys=[str(Path(k).resolve()) for k in a.trusted_keys] if a.trusted_keys is not None else None,
+        allow_native=a.allow_native,
+        bundle_provenance=policy.provenance() if policy else {},
     )
-    out = Path(a.out or f"runs/edge-run-{name}")
     results = evaluate(suite, cfg, out, workers=a.workers, backend=backend_from_args(a, a.workers))
     lat = "measured per frame" if a.measured_latency else f"{latency:g} ms ({source})"
     print(f"edge-run {name}: {len(suite)} episodes, latency {lat}, control {control_hz:g} Hz")

@@ -23,6 +23,7 @@ import io
 import json
 import math
 import os
+import shutil
 import sys
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -31,6 +32,7 @@ from typing import Sequence
 
 from edgebc.runtime.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
 from edgebc.runtime.cli import ArgumentParser, progress, run_cli
+from edgebc.runtime.outputs import OutputKind, check_output_dir
 
 from ..pool import Backend, add_backend_args, backend_from_args, run_tasks
 from .report import markdown_table
@@ -41,6 +43,7 @@ from .sweepspec import AXES, PolicyRef, Sweep, SweepError, config_key, folder_di
 OUTPUT_FORMAT = "edgebc.sweep_output"
 OUTPUT_FORMAT_VERSION = 1
 RECORDS = "episodes.jsonl"
+OUTPUT = OutputKind("edge-sweep output", "sweep.json", OUTPUT_FORMAT)
 #: Metrics of a results row, each from one seed replicate's aggregate (edge-run's aggregate of its episodes).
 METRICS = (
     ("success_pct", "success_rate_pct", "success %"),
@@ -176,20 +179,24 @@ def _with_town_file(case: RouteCase, path: str) -> RouteCase:
 # ---- the output folder -----------------------------------------------------------------------
 
 
-def open_output(out: Path, resume: bool) -> dict[str, dict]:
-    """Check that ``out`` may be written, and return the finished records already in it (by key)."""
-    marker = out / "sweep.json"
-    if out.exists() and not out.is_dir():
-        raise SweepError(f"--out {out} is a file, not a folder")
+def open_output(out: Path, resume: bool, fresh: bool = False, inputs=()) -> dict[str, dict]:
+    """Check that ``out`` may be written, and return the finished records already in it (by key).
+
+    A folder that is neither empty nor an edge-sweep output is refused (nothing in it is touched). An earlier
+    sweep there is continued with ``resume``, or started over with ``fresh``, which removes only the files an
+    edge-sweep writes."""
+    # force=True: a folder that is not a sweep is refused below, with the message that fits edge-sweep (it
+    # has no --force); the shared check still refuses an input, the working directory or the home folder
+    check_output_dir(out, OUTPUT, inputs=inputs, force=True)
     if out.is_dir() and any(out.iterdir()):
-        try:
-            ours = json.loads(marker.read_text()).get("format") == OUTPUT_FORMAT
-        except (OSError, ValueError, AttributeError):
-            ours = False
-        if not ours:
+        if not OUTPUT.recognises(out):
             raise SweepError(f"--out {out} is not empty and not an edge-sweep output: choose another folder")
-        if not resume:
-            raise SweepError(f"--out {out} holds a sweep already: pass --resume to continue it, or choose another")
+        if fresh:
+            for name in (RECORDS, "results.csv", "results.md", "sweep.json"):
+                (out / name).unlink(missing_ok=True)
+            shutil.rmtree(out / "plots", ignore_errors=True)
+        elif not resume:
+            raise SweepError(f"--out {out} holds a sweep already: --resume continues it, --fresh starts it over")
     out.mkdir(parents=True, exist_ok=True)
     return read_records(out / RECORDS)
 
@@ -343,12 +350,15 @@ def axis_plots(rows: list[dict], axes: list[str]) -> dict[str, bytes]:
 # ---- the sweep -------------------------------------------------------------------------------
 
 
-def run_sweep(sweep: Sweep, out: str | os.PathLike, backend: Backend, resume: bool = False,
+def run_sweep(sweep: Sweep, out: str | os.PathLike, backend: Backend, resume: bool = False, fresh: bool = False,
               show_progress: bool | None = None) -> dict:
     """Run the sweep's unfinished episodes into ``out`` and write its tables and plots; returns a summary."""
     out = Path(out)
+    inputs = [sweep.source, sweep.suite.get("file"), sweep.suite.get("town_file"),
+              *(p.bundle for p in sweep.policies)]
+    check_output_dir(out, OUTPUT, inputs=inputs, force=True)  # before the bundles load: a bad --out fails first
     episodes, files = expand(sweep)
-    records = open_output(out, resume)
+    records = open_output(out, resume, fresh, inputs)
     axes = [a for a in AXES if a in sweep.axes]
     marker = {"format": OUTPUT_FORMAT, "format_version": OUTPUT_FORMAT_VERSION, "sweep": sweep.to_dict(),
               "episodes": len(episodes)}
@@ -395,7 +405,9 @@ def build_parser() -> ArgumentParser:
     )
     p.add_argument("spec", metavar="SPEC.toml", help="the sweep file")
     p.add_argument("--out", metavar="DIR", help="output folder (default runs/edge-sweep-<name>)")
-    p.add_argument("--resume", action="store_true", help="keep the episodes already in --out and run the rest")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--resume", action="store_true", help="keep the episodes already in --out and run the rest")
+    g.add_argument("--fresh", action="store_true", help="start over: remove an earlier edge-sweep's files in --out")
     p.add_argument("--workers", type=int, default=min(4, os.cpu_count() or 1),
                    help="parallel worker processes (with --backend ray and no address: the local instance's CPUs)")
     add_backend_args(p)
@@ -409,7 +421,7 @@ def _main(argv: Sequence[str] | None) -> int:
     backend = backend_from_args(a, a.workers)
     sweep = load_sweep(a.spec)
     out = Path(a.out or f"runs/edge-sweep-{sweep.name}")
-    res = run_sweep(sweep, out, backend, resume=a.resume)
+    res = run_sweep(sweep, out, backend, resume=a.resume, fresh=a.fresh)
     print(f"edge-sweep {sweep.name}: {res['episodes']} episodes ({res['skipped']} kept from before, {res['ran']} run, "
           f"{res['errors']} errors) on {backend.kind}")
     axes = [x for x in AXES if x in sweep.axes]

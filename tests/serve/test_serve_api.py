@@ -9,10 +9,11 @@ import base64
 import cv2
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
+from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from edgebc.runtime.dataset import load_dataset
 from edgebc.serve.app import create_app
+from edgebc.testing.serveproc import local_client
 
 
 def line_image(x: int, size: int = 64) -> np.ndarray:
@@ -27,11 +28,12 @@ def png(img: np.ndarray) -> bytes:
 
 
 LEFT_PNG = png(line_image(2))
+PNG_TYPE = {"content-type": "image/png"}
 
 
 @pytest.fixture(scope="module")
 def client(toy_bundle):
-    with TestClient(create_app(toy_bundle, max_body_bytes=100_000, max_image_pixels=100_000)) as c:
+    with local_client(create_app(toy_bundle, max_body_bytes=100_000, max_image_pixels=100_000)) as c:
         yield c
 
 
@@ -147,6 +149,15 @@ BAD_INPUTS = {
         400,
         "bad_shape",
     ),
+    "raw shape in arabic-indic digits": (
+        dict(
+            content=b"\0" * 4096,
+            params={"shape": "\u0666\u0664x\u0666\u0664"},
+            headers={"content-type": "application/octet-stream"},
+        ),
+        400,
+        "bad_shape",
+    ),
     "raw wrong size": (
         dict(content=b"\0" * 1024, headers={"content-type": "application/octet-stream", "x-image-shape": "32x32"}),
         422,
@@ -217,7 +228,7 @@ def test_oversized_image_dimensions_refused_before_decoding(toy_bundle):
     # A 4000x4000 black PNG is a few KB on the wire but 16 MB decoded: refused from its header.
     bomb = png(np.zeros((4000, 4000), np.uint8))
     assert len(bomb) < 100_000
-    with TestClient(create_app(toy_bundle, max_image_pixels=1_000_000)) as c:
+    with local_client(create_app(toy_bundle, max_image_pixels=1_000_000)) as c:
         r = c.post("/act", content=bomb, params={"resize": "true"}, headers={"content-type": "image/png"})
         assert r.status_code == 413 and r.json()["error"] == "image_too_large"
         assert_serving(c)
@@ -225,7 +236,7 @@ def test_oversized_image_dimensions_refused_before_decoding(toy_bundle):
 
 def test_token_required_and_checked(toy_bundle, tmp_path):
     app = create_app(toy_bundle, token="s3cret", record_dir=tmp_path / "rec")
-    with TestClient(app) as c:
+    with local_client(app) as c:
         for path, params in (("/act", {}), ("/demonstrations", {"action": "left"})):
             for headers in (
                 {},
@@ -292,7 +303,7 @@ def test_demonstrations_off_without_record_dir(client):
 
 
 def test_cors_origins_configurable(toy_bundle):
-    with TestClient(create_app(toy_bundle, cors_origins=["http://frontend.local"])) as c:
+    with local_client(create_app(toy_bundle, cors_origins=["http://frontend.local"])) as c:
         pre = {
             "origin": "http://frontend.local",
             "access-control-request-method": "POST",
@@ -302,7 +313,7 @@ def test_cors_origins_configurable(toy_bundle):
         assert r.status_code == 200 and r.headers["access-control-allow-origin"] == "http://frontend.local"
         r = c.options("/act", headers={**pre, "origin": "http://evil.example"})
         assert r.headers.get("access-control-allow-origin") != "http://evil.example"
-    with TestClient(create_app(toy_bundle)) as c:  # none configured: no CORS headers at all
+    with local_client(create_app(toy_bundle)) as c:  # none configured: no CORS headers at all
         r = c.post("/act", content=LEFT_PNG, headers={"content-type": "image/png", "origin": "http://frontend.local"})
         assert "access-control-allow-origin" not in r.headers
 
@@ -320,7 +331,7 @@ def test_server_never_imports_torch(toy_bundle):
 
     code = (
         "import sys; from fastapi.testclient import TestClient; from edgebc.serve.app import create_app; "
-        f"c = TestClient(create_app({str(toy_bundle)!r})); "
+        f"c = TestClient(create_app({str(toy_bundle)!r}), base_url='http://localhost'); "
         "assert c.post('/act', content=b'', headers={'content-type': 'image/png'}).status_code == 400; "
         "print('torch' in sys.modules)"
     )
@@ -355,12 +366,147 @@ def test_quick_policies_decide_on_the_event_loop_slow_ones_on_a_thread(
     policy, seen = app.state.policy, []
     act = policy.act
     monkeypatch.setattr(policy, "act", lambda *a, **k: seen.append(threading.current_thread().name) or act(*a, **k))
-    with TestClient(app) as c:
+    with local_client(app) as c:
         assert_serving(c)
         # A big image to resize is never decoded on the event loop, however quick the policy.
         noisy = png(np.random.default_rng(0).integers(0, 256, (400, 400), dtype=np.uint8))
         assert len(noisy) > serve_app.INLINE_MAX_BODY
         r = c.post("/act", content=noisy, params={"resize": "true"}, headers={"content-type": "image/png"})
         assert r.status_code == 200, r.text
-    assert len(seen) == 2 and seen[0].startswith("edgebc-infer") == on_infer_thread, seen
-    assert seen[1].startswith("edgebc-infer"), seen
+        # A small body can declare a big image: what it costs to decode is its pixels, not its bytes.
+        flat = png(np.zeros((1024, 1024), np.uint8))
+        assert len(flat) < serve_app.INLINE_MAX_BODY
+        r = c.post("/act", content=flat, params={"resize": "true"}, headers={"content-type": "image/png"})
+        assert r.status_code == 200, r.text
+    assert len(seen) == 3 and seen[0].startswith("edgebc-infer") == on_infer_thread, seen
+    assert seen[1].startswith("edgebc-infer") and seen[2].startswith("edgebc-infer"), seen
+
+
+def test_wrong_bit_depth_or_alpha_refused_from_the_header_without_decoding(toy_bundle, monkeypatch):
+    decoded = []
+    real = cv2.imdecode
+    monkeypatch.setattr(cv2, "imdecode", lambda *a: decoded.append(1) or real(*a))
+    # 2048x2048 16-bit RGBA: ~36 kB on the wire, 32 MB and ~200 ms to decode.
+    big16 = png(np.zeros((2048, 2048, 4), np.uint16))
+    assert len(big16) < 64_000
+    cases = ((big16, "wrong_dtype"), (png(np.zeros((64, 64, 4), np.uint8)), "wrong_channels"))
+    with local_client(create_app(toy_bundle)) as client:  # the default 2048x2048 pixel limit
+        for body, code in cases:
+            for kw in (
+                dict(content=body, params={"resize": "true"}, headers=PNG_TYPE),
+                dict(json={"image_b64": base64.b64encode(body).decode(), "resize": True}),
+            ):
+                r = client.post("/act", **kw)
+                assert r.status_code == 422 and r.json()["error"] == code, r.text
+        assert decoded == []
+        assert_serving(client)
+
+
+def test_405_names_the_allowed_methods(client):
+    for method, path, allowed in (("get", "/act", "POST"), ("post", "/healthz", "GET"), ("put", "/model", "GET")):
+        r = client.request(method.upper(), path)
+        assert r.status_code == 405 and r.json()["error"] == "method_not_allowed"
+        assert allowed in r.headers["allow"], (path, r.headers)
+
+
+def test_model_shows_no_absolute_paths_of_the_exporting_host(toy_bundle, tmp_path):
+    import json
+    import shutil
+
+    bundle = tmp_path / "bundle"
+    shutil.copytree(toy_bundle, bundle)
+    manifest = json.loads((bundle / "manifest.json").read_text())
+    manifest["source"] = {
+        "checkpoint": "/home/alice/secret-project/runs/r1/policy.pt",
+        "xgboost_head": {"path": "/home/alice/secret-project/runs/r1/head.json", "sha256": "0" * 64},
+        "config": {"data": "/srv/private/datasets/town7", "windows": "C:\\Users\\alice\\runs\\r1"},
+        "held_out": "/home/alice/data (test split in /home/alice/secret-project/runs/r1/split.json)",
+        "docs": "https://example.org/edgebc/manual",
+    }
+    (bundle / "manifest.json").write_text(json.dumps(manifest))
+    with local_client(create_app(bundle)) as c:
+        text = c.get("/model").text
+        src = c.get("/model").json()["source"]
+    for leaked in ("alice", "/home", "/srv", "secret-project", "C:"):
+        assert leaked not in text, leaked
+    assert src["checkpoint"] == "policy.pt" and src["xgboost_head"]["path"] == "head.json"
+    assert src["held_out"] == "data (test split in split.json)"
+    assert src["docs"] == "https://example.org/edgebc/manual"  # a URL is not a host path
+
+
+def test_docs_work_offline(client):
+    import re
+
+    for page in ("/docs", "/redoc"):
+        html = client.get(page)
+        assert html.status_code == 200 and html.headers["content-type"].startswith("text/html")
+        # Nothing is fetched from another host: every src/href is a path on this server.
+        refs = re.findall(r"""(?:src|href)\s*=\s*["']([^"']+)""", html.text) + re.findall(r"url: '([^']+)'", html.text)
+        assert refs, page
+        assert not re.search(r"https?://", html.text), re.findall(r"https?://\S+", html.text)
+        for ref in refs:
+            assert ref.startswith("/"), (page, ref)
+            asset = client.get(ref)
+            assert asset.status_code == 200 and len(asset.content) > 100, (page, ref)
+    js = client.get("/docs-assets/swagger-ui-bundle.js")
+    assert "javascript" in js.headers["content-type"] and b"SwaggerUIBundle" in js.content
+
+
+def test_internal_errors_do_not_show_python_internals(toy_bundle, monkeypatch):
+    app = create_app(toy_bundle)
+
+    def broken(*_a, **_k):
+        raise ValueError("private detail at /home/alice/x.py")
+
+    monkeypatch.setattr(app.state.policy, "act", broken)
+    with local_client(app, raise_server_exceptions=False) as c:
+        r = c.post("/act", content=LEFT_PNG, headers={"content-type": "image/png"})
+    assert r.status_code == 500 and r.json()["error"] == "internal_error"
+    assert "ValueError" not in r.text and "alice" not in r.text and "Traceback" not in r.text
+
+
+@pytest.mark.parametrize("host", ["evil.example", "evil.example:8000", "127.0.0.1.evil.example", "localhost.evil"])
+def test_without_a_token_only_loopback_hosts_are_answered(toy_bundle, tmp_path, host):
+    app = create_app(toy_bundle, record_dir=tmp_path / "rec")
+    with local_client(app) as c:
+        for method, path, kw in (
+            ("POST", "/act", dict(content=LEFT_PNG, headers={"content-type": "image/png"})),
+            ("POST", "/demonstrations", dict(content=LEFT_PNG, params={"action": "left"}, headers=PNG_TYPE)),
+            ("GET", "/model", {}),
+            ("GET", "/docs", {}),
+        ):
+            r = c.request(method, path, **{**kw, "headers": {**kw.get("headers", {}), "host": host}})
+            assert r.status_code == 403 and r.json()["error"] == "host_not_allowed", (path, r.text)
+        for ok in ("localhost", "localhost:8000", "127.0.0.1:1234", "[::1]:8000", "LOCALHOST"):
+            r = c.post("/act", content=LEFT_PNG, headers={"content-type": "image/png", "host": ok})
+            assert r.status_code == 200, (ok, r.text)
+    assert not list((tmp_path / "rec" / "images").iterdir())  # the rebinding page recorded nothing
+
+
+def test_without_a_token_websockets_from_other_hosts_are_refused(toy_bundle):
+    app = create_app(toy_bundle)
+
+    async def echo(ws: WebSocket):
+        await ws.accept()
+        await ws.send_text(await ws.receive_text())
+        await ws.close()
+
+    app.add_api_websocket_route("/echo", echo)
+    with local_client(app) as c:
+        with c.websocket_connect("/echo", headers={"host": "localhost:8000"}) as ws:
+            ws.send_text("hi")
+            assert ws.receive_text() == "hi"
+        with pytest.raises(WebSocketDisconnect):
+            with c.websocket_connect("/echo", headers={"host": "evil.example"}) as ws:
+                ws.send_text("hi")
+                ws.receive_text()
+
+
+def test_with_a_token_any_host_is_answered(toy_bundle):
+    from fastapi.testclient import TestClient
+
+    with TestClient(create_app(toy_bundle, token="tok"), base_url="http://robot.lan:8000") as c:
+        r = c.post("/act", content=LEFT_PNG, headers={"content-type": "image/png", "authorization": "Bearer tok"})
+        assert r.status_code == 200, r.text
+    with pytest.raises(ValueError):
+        create_app(toy_bundle, token="")

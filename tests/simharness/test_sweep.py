@@ -169,3 +169,14 @@ def test_a_ray_address_with_the_process_backend_is_one_line(tmp_path, capsys):
     rc = main([str(write(tmp_path, SWEEP)), "--backend", "process", "--ray-address", "auto"])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and err == "edge-sweep: error: --ray-address needs --backend ray"
+
+
+def test_fresh_starts_an_earlier_sweep_over_and_keeps_other_files(tmp_path):
+    spec = write(tmp_path, SWEEP.replace("seeds = 2", "seeds = 1").replace("[0, 300]", "[0]"))
+    out = tmp_path / "out"
+    run_sweep(load_sweep(spec), out, Backend("process", 1), show_progress=False)
+    (out / "notes.txt").write_text("mine")
+    first = records(out)
+    res = run_sweep(load_sweep(spec), out, Backend("process", 1), fresh=True, show_progress=False)
+    assert (res["skipped"], res["ran"]) == (0, 1) and records(out) == first
+    assert (out / "notes.txt").read_text() == "mine"
