@@ -47,12 +47,14 @@ def _one(spec: Path, tmp: Path, backend: Backend) -> dict:
 
     timings = [json.loads(r)["timing"] for r in recs]
     busy = sum(t["wall_s"] for t in timings)
+    cpu = sum(t["task_cpu_s"] for t in timings)
     steps = sum(t["steps"] for t in timings)
     shutil.rmtree(out, ignore_errors=True)
     n = res["episodes"]
     return {"backend": backend.kind, "workers": backend.workers, "episodes": n, "errors": res["errors"],
             "wall_s": round(wall, 2), "episodes_per_s": round(n / wall, 3), "steps": steps,
-            "episode_busy_s_mean": round(busy / n, 3), "steps_per_s_per_worker": round(steps / busy, 1),
+            "episode_busy_s_mean": round(busy / n, 3), "episode_cpu_s_mean": round(cpu / n, 3),
+            "steps_per_s_per_worker": round(steps / busy, 1),
             "load_avg_1min_before": round(load, 2)}
 
 
@@ -111,19 +113,20 @@ def main(argv=None) -> int:
         k = f"{r['backend']}_{r['workers']}w"
         if k not in best or r["episodes_per_s"] > best[k]["episodes_per_s"]:
             best[k] = r
-    summary = {k: {"episodes_per_s": r["episodes_per_s"], "episode_busy_s_mean": r["episode_busy_s_mean"],
-                   "wall_s": r["wall_s"]} for k, r in sorted(best.items())}
+    keep = ("episodes_per_s", "episode_busy_s_mean", "episode_cpu_s_mean", "wall_s")
+    summary = {k: {f: r[f] for f in keep} for k, r in sorted(best.items())}
     extra = {f"{w}w": round(best[f"ray_{w}w"]["wall_s"] / episodes - best[f"process_{w}w"]["wall_s"] / episodes, 3)
              for w in (1, 2)}
     overhead |= {"ray_local_init_s": ray_init, "ray_minus_process_wall_s_per_episode_best": extra}
-    # Projection: episodes split over N nodes x C cores, each costing the measured busy time plus Ray's
-    # per-task round trip; plus one startup. The busy time is the best process-backend run at 1 worker.
-    cost = best["process_1w"]["episode_busy_s_mean"] + overhead["noop_round_trip_ms"] / 1e3
+    # Projection: episodes split over N nodes x C cores, each costing its CPU time (the same on every backend;
+    # the wall time on a shared host also holds the waits for a core) plus Ray's per-task round trip.
+    cpu = sorted(r["episode_cpu_s_mean"] for r in runs)
+    cost = cpu[len(cpu) // 2] + overhead["noop_round_trip_ms"] / 1e3
     est = {f"{n}_nodes_x_2_cores_min": round(10_000 * cost / (n * 2) / 60, 1) for n in (1, 4, 16, 64)}
     result = {"quick": args.quick, "episodes_per_run": episodes, "best": summary, "runs": runs,
               "ray_overhead": overhead,
               "estimate_10k_episodes": {"episode_cost_s": round(cost, 3), **est,
-                                        "formula": "10000 * (episode busy s + Ray round trip) / (nodes * cores)"}}
+                                        "formula": "10000 * (median episode CPU s + Ray round trip) / (nodes * cores)"}}
     print(result["best"], result["ray_overhead"], result["estimate_10k_episodes"], sep="\n")
     write_result("sweep", result)
     return 0

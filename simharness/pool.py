@@ -103,13 +103,15 @@ def backend_from_args(a, workers: int) -> Backend:
 
 @dataclass
 class Outcome:
-    """One task's end: its index and task, the value it returned or the error it raised, and its wall time."""
+    """One task's end: its index and task, the value it returned or the error it raised, and its wall and CPU
+    time in the worker (on a shared host the two differ by the CPU share the worker got)."""
 
     index: int
     task: Any
     value: Any = None
     error: str | None = None
     wall_s: float = 0.0
+    cpu_s: float = 0.0
 
 
 @dataclass
@@ -163,14 +165,15 @@ def run_tasks(
 
 
 def _call(fn, worker: Worker, index: int, task, errors: str) -> Outcome:
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         value = fn(worker, task)
     except Exception as e:  # noqa: BLE001 - recorded for the caller, which decides
         if errors == "raise":
             raise
-        return Outcome(index, task, error=_one_line(e), wall_s=time.perf_counter() - t0)
-    return Outcome(index, task, value, wall_s=time.perf_counter() - t0)
+        return Outcome(index, task, error=_one_line(e), wall_s=time.perf_counter() - t0,
+                       cpu_s=time.process_time() - c0)
+    return Outcome(index, task, value, wall_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0)
 
 
 def _one_line(e: BaseException, limit: int = 500) -> str:

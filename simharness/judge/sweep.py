@@ -378,7 +378,8 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, backend: Backend, resume: bo
                 rec["error"] = o.error
                 failed += 1
             else:
-                rec |= {"episode": o.value["episode"], "timing": o.value["timing"]}
+                timing = o.value["timing"] | {"task_wall_s": round(o.wall_s, 4), "task_cpu_s": round(o.cpu_s, 4)}
+                rec |= {"episode": o.value["episode"], "timing": timing}
             records[e["key"]] = rec
             log.append(rec)
             ran += 1
