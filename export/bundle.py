@@ -245,6 +245,8 @@ def export_bundle(
         manifest["parity"] = _parity(
             ck, module, tmp, held, hybrid=hybrid, int8=int8, fp32_name=fp32_name, min_agreement=min_agreement
         )
+        if manifest["parity"]["passed"]:
+            manifest["artifacts"].append(record_parity_frames(tmp, held.images))
         atomic_write_json(tmp / MANIFEST, manifest)
         if not manifest["parity"]["passed"]:
             bad = ", ".join(
@@ -256,6 +258,25 @@ def export_bundle(
                 "(try another --calib-method or a larger --calib-size, or lower --min-agreement)"
             )
     return manifest
+
+
+#: Parity frames shipped in the bundle: enough to catch a GPU provider that decides differently, ~10 kB.
+PARITY_FRAMES_SHIPPED = 64
+
+
+def record_parity_frames(bundle: Path, images: np.ndarray, n: int = PARITY_FRAMES_SHIPPED) -> dict:
+    """Write ``parity.npz`` (frames + the bundle's CPU outputs on them) into ``bundle``; returns its artifact entry.
+
+    The runtime runs these frames on an accelerator (CUDA, TensorRT) before first use and refuses it
+    when it decides differently from the CPU on more than the manifest's agreement threshold allows.
+    """
+    from edgebc.runtime.policy import load
+    from edgebc.runtime.providers import PARITY_FRAMES
+
+    frames = np.ascontiguousarray(par.sample(images, None, n)[0])
+    probs = load(bundle).predict_proba(frames)
+    np.savez_compressed(bundle / PARITY_FRAMES, images=frames, probs=probs)
+    return artifact_entry(bundle, PARITY_FRAMES, "reference", "npz", frames=int(len(frames)), outputs="probs (CPU)")
 
 
 def _source(ck) -> dict:

@@ -24,3 +24,7 @@ class ProfileError(EdgeBCError):
 
 class MissingExtra(EdgeBCError, ImportError):
     """An optional part of edgebc is used but its extra (``pip install edgebc[NAME]``) is not installed."""
+
+
+class ProviderError(EdgeBCError):
+    """An execution provider was asked for and cannot be used (missing, not enabled, or failed its parity check)."""

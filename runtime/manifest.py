@@ -26,7 +26,8 @@ ROLES = {
     "backbone": {"onnx"},          # image -> embedding (hybrid bundles)
     "tree_head": {"treelite"},     # embedding -> probs, Treelite checkpoint (portable, gtil fallback)
     "tree_head_lib": {"tl2cgen"},  # embedding -> probs, native library compiled by TL2cgen
-    "reference": {"onnx", "xgboost-json"},  # kept for parity/debugging, not loaded by default
+    # kept for parity/debugging, not loaded by default; npz: parity frames + the CPU outputs recorded on them
+    "reference": {"onnx", "xgboost-json", "npz"},
 }
 #: Roles a device needs; "reference" artifacts ship for parity and debugging and are never loaded.
 RUNTIME_ROLES = ("policy", "backbone", "tree_head", "tree_head_lib")

@@ -8,11 +8,27 @@ import numpy as np
 from .errors import BundleError
 from .manifest import artifacts_by_role
 from .policy import register_backend
+from .providers import CPU, ExecutionConfig, check_used, plan
 
 
 def make_session(path: Path, threads: int | None):
-    """An InferenceSession with the thread cap honoured and full graph optimisation; corrupt files -> BundleError."""
+    """A CPU InferenceSession with the thread cap honoured and full graph optimisation; corrupt files -> BundleError."""
+    return open_session(path, threads)[0]
+
+
+def open_session(path: Path, threads: int | None, execution: ExecutionConfig | None = None, *, int8: bool = False):
+    """``(session, facts)``: a session on the providers ``execution`` asks for, and what it really runs on.
+
+    ``facts`` records the request, the providers and options handed to onnxruntime and
+    ``session.get_providers()``; a fallback from the first choice is warned about (or refused when strict).
+    """
     import onnxruntime as ort
+
+    cfg = execution or ExecutionConfig()
+    if cfg.providers == (CPU,):
+        chosen = {"requested": list(cfg.providers), "missing": [], "providers": [CPU], "provider_options": [{}]}
+    else:
+        chosen = plan(cfg, int8=int8)
 
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
@@ -23,21 +39,28 @@ def make_session(path: Path, threads: int | None):
         # With one thread there is nobody to spin for; spinning only burns the core the control loop needs.
         so.add_session_config_entry("session.intra_op.allow_spinning", "0" if threads == 1 else "1")
     try:
-        return ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])
+        session = ort.InferenceSession(
+            str(path),
+            sess_options=so,
+            providers=list(zip(chosen["providers"], chosen["provider_options"])),
+        )
     except Exception as e:  # onnxruntime raises its own Fail/InvalidProtobuf types
         raise BundleError(
             f"{path}: onnxruntime cannot load this model ({type(e).__name__}: {str(e).splitlines()[0][:200]})"
         ) from None
+    used = check_used(session, chosen["providers"], cfg, str(path))
+    return session, chosen | {"used": used}
 
 
 class OnnxBackend:
     engine = "onnxruntime"
 
-    def __init__(self, bundle_dir: Path, manifest: dict, threads: int | None):
+    def __init__(self, bundle_dir: Path, manifest: dict, threads: int | None, execution: ExecutionConfig | None = None):
         art = artifacts_by_role(manifest).get("policy")
         if art is None:
             raise BundleError(f"{bundle_dir}: an 'onnx' bundle needs an artifact with role 'policy'")
-        self.session = make_session(bundle_dir / art["path"], threads)
+        int8 = manifest.get("precision") == "int8"
+        self.session, self.execution = open_session(bundle_dir / art["path"], threads, execution, int8=int8)
         self.input_name = self.session.get_inputs()[0].name
         self.output_name = manifest.get("output", {}).get("name") or self.session.get_outputs()[0].name
 

@@ -6,11 +6,12 @@ float32 N x 1 x H x W raw pixel values (0..255) into N x 4 action probabilities.
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import TYPE_CHECKING, Callable, Protocol, Sequence
 
 import numpy as np
 
@@ -18,6 +19,9 @@ from .actions import ACTIONS
 from .errors import BundleError, InputError
 from .imagespec import ImageSpec, as_gray
 from .manifest import read_manifest
+
+if TYPE_CHECKING:
+    from .providers import ExecutionConfig
 
 
 @dataclass(frozen=True)
@@ -43,7 +47,10 @@ _BACKENDS: dict[str, BackendFactory] = {}
 
 
 def register_backend(kind: str):
-    """Register a factory ``(bundle_dir, manifest, threads) -> Backend`` for a manifest ``kind``."""
+    """Register a factory ``(bundle_dir, manifest, threads[, execution=ExecutionConfig]) -> Backend`` for a ``kind``.
+
+    A backend that runs ONNX graphs takes ``execution`` and sets ``backend.execution`` (see ``onnx_backend``).
+    """
 
     def deco(factory: BackendFactory) -> BackendFactory:
         _BACKENDS[kind] = factory
@@ -57,6 +64,9 @@ class Policy:
 
     def __init__(self, bundle_dir: Path, manifest: dict, backend: Backend, threads: int | None):
         self.bundle_dir = bundle_dir
+        #: Which execution providers run the bundle (``session.get_providers()``), with the request and options.
+        self.execution: dict = dict(getattr(backend, "execution", None) or {"used": ["CPUExecutionProvider"]})
+        self.providers: list[str] = list(self.execution["used"])
         self.manifest = manifest
         self.backend = backend
         self.threads = threads
@@ -121,8 +131,19 @@ class Policy:
         return self.backend.predict_proba(images[:, None].astype(np.float32))
 
 
-def load(bundle: str | os.PathLike, threads: int | None = None) -> Policy:
-    """Load an exported bundle folder (any kind) after validating its manifest and every artifact hash."""
+def load(
+    bundle: str | os.PathLike,
+    threads: int | None = None,
+    providers: "str | Sequence[str] | ExecutionConfig | None" = None,
+    *,
+    strict: bool = False,
+) -> Policy:
+    """Load an exported bundle folder (any kind) after validating its manifest and every artifact hash.
+
+    ``providers``: onnxruntime execution providers, ``"tensorrt,cuda,cpu"``, ``"auto"``, a list, or an
+    ``ExecutionConfig`` (options); None runs on CPU. A fallback is a warning, with ``strict`` an error.
+    A non-CPU provider must reproduce the bundle's recorded parity outputs before it is used.
+    """
     bundle_dir = Path(bundle)
     manifest = read_manifest(bundle_dir, verify=True)
     _ensure_backends()
@@ -131,7 +152,21 @@ def load(bundle: str | os.PathLike, threads: int | None = None) -> Policy:
         raise BundleError(f"{bundle_dir}: no runtime backend for bundle kind {manifest['kind']!r}")
     if threads is not None and threads < 1:
         raise ValueError(f"threads must be >= 1, got {threads}")
-    return Policy(bundle_dir, manifest, factory(bundle_dir, manifest, threads), threads)
+    from .providers import ExecutionConfig, check_parity, is_accelerated
+
+    cfg = ExecutionConfig.of(providers)
+    if strict and not cfg.strict:
+        cfg = dataclasses.replace(cfg, strict=True)
+    # Without a request the factory is called as before, so a backend that knows nothing of providers still loads.
+    if providers is None and not strict:
+        backend = factory(bundle_dir, manifest, threads)
+    else:
+        backend = factory(bundle_dir, manifest, threads, execution=cfg)
+    policy = Policy(bundle_dir, manifest, backend, threads)
+    policy.execution["config"] = cfg.to_dict()
+    if providers is not None and is_accelerated(policy.providers) and cfg.check_parity:
+        policy.execution["parity"] = check_parity(policy.predict_proba, bundle_dir, manifest, policy.providers)
+    return policy
 
 
 def _ensure_backends() -> None:

@@ -14,17 +14,21 @@ import numpy as np
 
 from .errors import BundleError
 from .manifest import artifacts_by_role
-from .onnx_backend import make_session
+from .onnx_backend import open_session
 from .policy import register_backend
 
 
 class HybridBackend:
-    def __init__(self, bundle_dir: Path, manifest: dict, threads: int | None):
+    def __init__(self, bundle_dir: Path, manifest: dict, threads: int | None, execution=None):
         arts = artifacts_by_role(manifest)
         for role in ("backbone", "tree_head"):
             if role not in arts:
                 raise BundleError(f"{bundle_dir}: a 'hybrid' bundle needs an artifact with role {role!r}")
-        self.session = make_session(bundle_dir / arts["backbone"]["path"], threads)
+        # The backbone runs on the requested execution providers; the tree head always on the CPU.
+        int8 = manifest.get("precision") == "int8"
+        self.session, self.execution = open_session(
+            bundle_dir / arts["backbone"]["path"], threads, execution, int8=int8
+        )
         self.input_name = self.session.get_inputs()[0].name
         self.embedding_name = self.session.get_outputs()[0].name
         self.nthread = int(threads) if threads else -1  # -1: the libraries' default, all cores

@@ -41,6 +41,7 @@ from starlette.requests import ClientDisconnect
 from edgebc.runtime.actions import ACTIONS, action_id
 from edgebc.runtime.cli import ArgumentParser, run_cli
 from edgebc.runtime.errors import EdgeBCError
+from edgebc.runtime.providers import add_provider_arguments, config_from_args
 
 from .decode import BODY_TYPES, JSON_TYPE, RAW_TYPE, ImageDecoder, RequestError, media_type
 from .metrics import Metrics
@@ -255,6 +256,7 @@ def create_app(
     max_body_bytes: int = DEFAULT_MAX_BODY,
     cors_origins: Sequence[str] = (),
     max_image_pixels: int = DEFAULT_MAX_PIXELS,
+    execution: dict | None = None,
 ) -> FastAPI:
     """The FastAPI app serving ``bundle``; loads it now, so a bad bundle fails here (BundleError), not on a request.
 
@@ -272,7 +274,10 @@ def create_app(
 
     if max_body_bytes < 1:
         raise ValueError(f"max_body_bytes must be >= 1, got {max_body_bytes}")
-    policy = load(bundle, threads=threads or 1)
+    from edgebc.runtime.providers import ExecutionConfig
+
+    # ``execution``: an ExecutionConfig as a dict (it travels to --workers processes as JSON); None runs on CPU.
+    policy = load(bundle, threads=threads or 1, providers=ExecutionConfig(**execution) if execution else None)
     recorder = (
         DemoRecorder(record_dir, meta={"image_spec": policy.manifest["image_spec"], "bundle": policy.name})
         if record_dir is not None
@@ -282,7 +287,14 @@ def create_app(
     infer_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="edgebc-infer")
     inline = policy.median_act_ms(frames=5) < INLINE_MAX_MS  # a few ms at start-up
     io_pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="edgebc-io")
-    metrics = Metrics({"name": policy.name, "kind": policy.kind, "precision": policy.precision})
+    metrics = Metrics(
+        {
+            "name": policy.name,
+            "kind": policy.kind,
+            "precision": policy.precision,
+            "providers": ",".join(policy.providers),
+        }
+    )
     token_bytes = token.encode() if token else None
 
     @contextlib.asynccontextmanager
@@ -433,9 +445,9 @@ def create_app(
     async def healthz():
         return {"status": "ok", "model": policy.name, "uptime_s": round(time.time() - metrics.started, 3)}
 
-    @app.get("/model", summary="The bundle manifest the server loaded")
+    @app.get("/model", summary="The bundle manifest the server loaded, and the execution providers it runs on")
     async def model():
-        return policy.manifest
+        return policy.manifest | {"execution": {"providers": policy.providers}}
 
     @app.get("/metrics", response_class=PlainTextResponse, summary="Prometheus text-format metrics")
     async def prom():
@@ -501,6 +513,7 @@ def build_parser() -> ArgumentParser:
         "--log-level", default="warning", choices=["debug", "info", "warning", "error"], help="uvicorn log level"
     )
     p.add_argument("--access-log", action="store_true", help="log every request (costs throughput)")
+    add_provider_arguments(p)
     return p
 
 
@@ -521,6 +534,7 @@ def _main(argv: Sequence[str] | None) -> int:
         "max_body_bytes": args.max_body_bytes,
         "cors_origins": list(args.cors_origin),
         "max_image_pixels": args.max_image_pixels,
+        "execution": cfg.to_dict() if (cfg := config_from_args(args)) else None,
     }
     app = create_app(**config)  # a bad bundle fails here, before binding
     if args.host not in ("127.0.0.1", "localhost", "::1") and token is None:
@@ -529,7 +543,8 @@ def _main(argv: Sequence[str] | None) -> int:
             file=sys.stderr,
         )
     print(
-        f"edge-serve: {app.state.policy!r} on http://{args.host}:{args.port} (docs at /docs)",
+        f"edge-serve: {app.state.policy!r} on {', '.join(app.state.policy.providers)}, "
+        f"http://{args.host}:{args.port} (docs at /docs)",
         file=sys.stderr,
         flush=True,
     )

@@ -47,6 +47,7 @@ def profile_bundle(
     min_seconds: float = 2.0,
     warmup: int = 50,
     max_frames: int = 50_000,
+    providers=None,
 ) -> dict:
     """Measure ``bundle`` under ``profile`` (a DeviceProfile or a name/path) and judge it against the budgets."""
     prof = profile if isinstance(profile, DeviceProfile) else load_profile(profile)
@@ -71,6 +72,7 @@ def profile_bundle(
         warmup=warmup,
         max_frames=max_frames,
         cpus=pin,
+        providers=providers,
     )
 
     samples = {k: (np.asarray(v, dtype=np.float64) / 1e6) for k, v in raw["samples_ns"].items()}
@@ -128,7 +130,7 @@ def profile_bundle(
             "size on disk",
         ),
     ]
-    warnings = _warnings(lat, raw, host, emul)
+    warnings = raw.get("provider_warnings", []) + _warnings(lat, raw, host, emul)
     return {
         "format": REPORT_FORMAT,
         "format_version": REPORT_VERSION,
@@ -138,6 +140,8 @@ def profile_bundle(
         "profile": prof.to_dict(),
         "host": host | {"onnxruntime": raw["onnxruntime"]},
         "emulation": emul,
+        # The execution providers the policy process really ran on (session.get_providers()), with their options.
+        "execution": raw.get("execution") or {"used": ["CPUExecutionProvider"]},
         "inputs": {
             "source": source,
             "unique_frames": int(min(len(imgs), MAX_UNIQUE_FRAMES)),

@@ -9,6 +9,7 @@ from typing import Sequence
 from ..cli import ArgumentParser, run_cli
 from ..device import load_profile, profile_names
 from ..errors import BundleError
+from ..providers import add_provider_arguments, config_from_args
 from .budget import profile_bundle
 from .report import summary_table, write_report
 
@@ -52,7 +53,12 @@ def _main(argv: Sequence[str] | None) -> int:
         "--max-frames", type=_positive(int), default=50_000, help="hard cap on timed frames (keeps profile.json small)"
     )
     ap.add_argument("--out", help="output folder; None = ./profile-<bundle>-<profile>")
-    ap.add_argument("--strict", action="store_true", help="exit 1 when any budget verdict fails")
+    ap.add_argument(
+        "--strict",
+        action="store_true",
+        help="exit 1 when any budget verdict fails; a fallback from --providers is an error (exit 2)",
+    )
+    add_provider_arguments(ap, strict_flag=False)
     ap.add_argument("--list", action="store_true", help="list the packaged device profiles and exit")
     args = ap.parse_args(argv)
     if args.list:
@@ -78,6 +84,7 @@ def _main(argv: Sequence[str] | None) -> int:
         min_seconds=args.min_seconds,
         warmup=args.warmup,
         max_frames=max(1, args.max_frames),
+        providers=config_from_args(args),
     )
     out = Path(args.out or f"profile-{report['bundle']['name']}-{prof.name.replace(':', '-')}")
     write_report(report, out)

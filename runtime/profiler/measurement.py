@@ -13,6 +13,7 @@ from typing import Sequence
 import numpy as np
 
 from ..errors import EdgeBCError, ProfileError
+from ..providers import ExecutionConfig
 
 #: Frames handed to the subprocess (cycled): enough variety, and a buffer small next to the model (~1 MB at 64x64).
 MAX_UNIQUE_FRAMES = 256
@@ -30,13 +31,15 @@ def measure(
     max_frames: int = 50_000,
     cpus: Sequence[int] | None = None,
     timeout: float = 900.0,
+    providers=None,
 ) -> dict:
     """Run one measurement in a fresh subprocess and return its raw result.
 
     ``images``: N x H x W uint8 path images (cycled; at most MAX_UNIQUE_FRAMES are sent).
     Returns pid, import/load/first-inference ms, frames, seconds, CPU use, memory (kB, VmRSS/VmHWM at
     start, after import, after load, end) and per-stage samples in ns. Errors in the subprocess are
-    re-raised here as the same edgebc error type.
+    re-raised here as the same edgebc error type. ``providers``: as for ``load`` (a string, list or
+    ExecutionConfig); the result's ``execution`` says what ran.
     """
     images = np.ascontiguousarray(np.asarray(images)[:MAX_UNIQUE_FRAMES])
     if images.dtype != np.uint8 or images.ndim != 3 or len(images) == 0:
@@ -56,6 +59,7 @@ def measure(
             "warmup": int(warmup),
             "max_frames": int(max(max_frames, 1)),
             "cpus": list(cpus) if cpus else None,
+            "execution": ExecutionConfig.of(providers).to_dict() if providers is not None else None,
         }
         (tmp / "spec.json").write_text(json.dumps(spec))
         env = dict(os.environ)

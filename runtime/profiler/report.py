@@ -16,6 +16,7 @@ def summary_table(report: dict) -> str:
     lat, st, t, m = report["timing"]["latency_ms"], report["timing"]["stages_ms"], report["timing"], report["memory"]
     est = report["estimate"]
     rows = [
+        ("execution providers", _providers_cell(report.get("execution"))),
         ("load", f"{t['load_ms']:.1f} ms"),
         ("first inference", f"{t['first_inference_ms']:.2f} ms"),
         ("frames timed", f"{lat['n']} in {report['run']['seconds']:.2f} s (warm-up {report['run']['warmup']})"),
@@ -52,6 +53,20 @@ def summary_table(report: dict) -> str:
             f"{v['basis']} |"
         )
     return "\n".join(out)
+
+
+def _providers_cell(execution: dict | None) -> str:
+    ex = execution or {"used": ["CPUExecutionProvider"]}
+    used = ", ".join(p.removesuffix("ExecutionProvider") for p in ex["used"])
+    opts = [o for o in ex.get("provider_options", []) if o]
+    par = ex.get("parity")
+    extra = f"; options {opts}" if opts else ""
+    if par:
+        extra += (
+            f"; parity {par['agreement']:.4f} on {par['frames']} recorded frames" if par.get("checked") else
+            "; parity unchecked"
+        )
+    return used + extra
 
 
 def render_markdown(report: dict) -> str:

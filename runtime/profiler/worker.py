@@ -12,6 +12,7 @@ import json
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -33,14 +34,21 @@ def run(spec: dict) -> dict:
     import onnxruntime
 
     from ..policy import load
+    from ..providers import ExecutionConfig, ProviderFallbackWarning
 
     result["import_ms"] = (time.perf_counter() - t) * 1e3
     result["onnxruntime"] = onnxruntime.__version__
     mem["after_import"] = proc_status_kb()
     images = np.load(spec["frames"])
     t = time.perf_counter()
-    policy = load(spec["bundle"], threads=spec["threads"])
+    execution = ExecutionConfig(**spec["execution"]) if spec.get("execution") else None
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ProviderFallbackWarning)
+        policy = load(spec["bundle"], threads=spec["threads"], providers=execution)
+    # A fallback warning would be lost on this process's stderr: it goes into the result and the report.
+    result["provider_warnings"] = [str(w.message) for w in caught if issubclass(w.category, ProviderFallbackWarning)]
     result["load_ms"] = (time.perf_counter() - t) * 1e3
+    result["execution"] = policy.execution
     mem["after_load"] = proc_status_kb()
     resize = images.shape[1:3] != policy.spec.shape
     t = time.perf_counter()

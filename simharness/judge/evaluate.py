@@ -28,6 +28,7 @@ from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import atomic_write_json, atomic_write_text, staged_dir
 from edgebc.runtime.cli import ArgumentParser, progress, run_cli
 from edgebc.runtime.errors import EdgeBCError
+from edgebc.runtime.providers import add_provider_arguments, config_from_args
 
 from . import report
 from .scoring import EpisodeResult, Trace, aggregate, score_episode
@@ -57,6 +58,9 @@ class RunConfig:
     video: bool = False
     suite: str = ""
     image_spec: dict = field(default_factory=dict)
+    #: The execution providers asked for (an ExecutionConfig as a dict; empty: CPU) and those the policy ran on.
+    execution: dict = field(default_factory=dict)
+    providers_used: tuple = ("CPUExecutionProvider",)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -90,8 +94,10 @@ def make_driver(cfg: RunConfig):
     if cfg.expert:
         return ExpertDriver()
     from edgebc.runtime import load
+    from edgebc.runtime.providers import ExecutionConfig
 
-    return PolicyDriver(load(cfg.bundle, threads=cfg.threads))
+    providers = ExecutionConfig(**cfg.execution) if cfg.execution else None
+    return PolicyDriver(load(cfg.bundle, threads=cfg.threads, providers=providers))
 
 
 def median_latency_ms(policy, frames: int = LATENCY_PROBE_FRAMES) -> float:
@@ -393,6 +399,7 @@ def build_parser() -> ArgumentParser:
     g.add_argument("--out", metavar="DIR", help="output folder (default runs/edge-run-<name>)")
     g.add_argument("--no-plots", action="store_true", help="skip the per-episode PNG maps")
     g.add_argument("--video", action="store_true", help="also write an MP4 per episode (path images beside the map)")
+    add_provider_arguments(p)
     return p
 
 
@@ -426,12 +433,14 @@ def _main(argv: Sequence[str] | None) -> int:
     if control_hz <= 0:
         raise EvalError(f"--control-hz must be > 0, got {control_hz}")
     threads = a.threads or (profile.threads if profile else 1)
+    execution = config_from_args(a)
 
     policy = None
     if a.bundle:
         from edgebc.runtime import load
 
-        policy = load(a.bundle, threads=threads)  # fail fast (exit 2) on a missing or corrupt bundle
+        # Fail fast (exit 2) on a missing or corrupt bundle, or on a refused --providers request.
+        policy = load(a.bundle, threads=threads, providers=execution)
 
     suite = _build_suite(a)
     if a.save_suite:
@@ -466,11 +475,14 @@ def _main(argv: Sequence[str] | None) -> int:
         video=a.video,
         suite=a.suite or suite.name,
         image_spec=policy.spec.to_dict() if policy else {},
+        execution=execution.to_dict() if execution else {},
+        providers_used=tuple(policy.providers) if policy else (),
     )
     out = Path(a.out or f"runs/edge-run-{name}")
     results = evaluate(suite, cfg, out, workers=a.workers)
     lat = "measured per frame" if a.measured_latency else f"{latency:g} ms ({source})"
-    print(f"edge-run {name}: {len(suite)} episodes, latency {lat}, control {control_hz:g} Hz")
+    on = f", on {', '.join(cfg.providers_used)}" if cfg.providers_used else ""
+    print(f"edge-run {name}: {len(suite)} episodes, latency {lat}, control {control_hz:g} Hz{on}")
     print(report.summary_terminal(results))
     tm = results["timing"]
     print(

@@ -54,7 +54,15 @@ def test_manifest_says_exactly_what_the_bundle_is(bundles, tiny_runs):
     assert m["input"]["shape"] == [None, 1, 64, 64] and m["input"]["dtype"] == "float32"
     assert m["preprocessing"]["inside_graph"] is True
     roles = {a["path"]: (a["role"], a.get("precision")) for a in m["artifacts"]}
-    assert roles == {"policy.onnx": ("policy", "int8"), "policy.fp32.onnx": ("reference", "fp32")}
+    assert roles == {
+        "policy.onnx": ("policy", "int8"),
+        "policy.fp32.onnx": ("reference", "fp32"),
+        "parity.npz": ("reference", None),
+    }
+    # The parity frames a GPU provider is checked on: the bundle's own CPU outputs on held-out frames.
+    with np.load(bundles["int8"] / "parity.npz") as z:
+        assert z["images"].shape == (64, 64, 64) and z["images"].dtype == np.uint8
+        np.testing.assert_allclose(z["probs"], load(bundles["int8"]).predict_proba(z["images"]), atol=1e-6)
     assert all(m["tools"][t] for t in ("torch", "onnx", "onnxruntime", "treelite", "tl2cgen", "xgboost"))
     assert m["source"]["sha256"] == sha256_file(tiny_runs["mlp"] / "policy.pt")
     assert m["source"]["train"]["source"] == "tests.tinymodels"  # the checkpoint's training config travels along

@@ -261,7 +261,7 @@ def test_health_model_metrics_and_docs(client):
     assert 'edgebc_http_requests_total{method="POST",route="/act",status="200"}' in text
     assert 'edgebc_http_errors_total{route="/act",code="empty_body"}' in text
     assert 'edgebc_http_request_duration_seconds_bucket{route="/act",le="+Inf"}' in text
-    assert 'edgebc_model_info{name="toy",kind="onnx",precision="fp32"} 1' in text
+    assert 'edgebc_model_info{name="toy",kind="onnx",precision="fp32",providers="CPUExecutionProvider"} 1' in text
     # Counts agree with what the app recorded, and the histogram's +Inf bucket counts every /act request.
     metrics = client.app.state.metrics
     inf = [
