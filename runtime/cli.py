@@ -58,8 +58,39 @@ def progress(
     """A tqdm progress bar on stderr (hidden when stderr is not a terminal unless EDGEBC_PROGRESS=1)."""
     import os
 
-    from tqdm.auto import tqdm
-
     if disable is None:
         disable = not (sys.stderr.isatty() or os.environ.get("EDGEBC_PROGRESS") == "1")
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:  # tqdm is the `progress` extra: without it the work runs the same, with no bar
+        return _NoBar(iterable, total=total)
     return tqdm(iterable, desc=desc, total=total, disable=disable, dynamic_ncols=True, leave=False, **kw)
+
+
+class _NoBar:
+    """What ``progress`` returns without tqdm: iterates, counts, and accepts tqdm's calls without drawing."""
+
+    def __init__(self, iterable=None, total=None):
+        self.iterable, self.total, self.n = iterable, total, 0
+
+    def __iter__(self):
+        for x in self.iterable if self.iterable is not None else ():
+            self.n += 1
+            yield x
+
+    def __len__(self):
+        return self.total if self.total is not None else len(self.iterable)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def update(self, n=1):
+        self.n += n
+
+    def set_postfix_str(self, *a, **k):
+        pass
+
+    set_postfix = set_description = set_description_str = refresh = close = write = set_postfix_str

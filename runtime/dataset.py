@@ -53,7 +53,9 @@ def rows_to_csv(rows: list[list[str]], header: bool = True) -> str:
 
 
 def encode_png(image: np.ndarray) -> bytes:
-    import cv2
+    from .extras import require
+
+    cv2 = require("cv2", "images")  # decoding image files is the only use of OpenCV in the runtime
 
     ok, buf = cv2.imencode(".png", image)
     if not ok:  # pragma: no cover - cv2 only fails on invalid arrays
@@ -186,7 +188,9 @@ def load_dataset(
 
     Images must all share one size and be grayscale (3-channel PNGs are converted).
     """
-    import cv2
+    from .extras import require
+
+    cv2 = require("cv2", "images")
 
     from .cli import progress as bar
 

@@ -47,6 +47,16 @@ class ImageSpec:
         return cls(**{k: d[k] for k in ("height", "width", "view", "n_waypoints") if k in d})
 
 
+def rgb_to_gray(image: np.ndarray) -> np.ndarray:
+    """H x W x 3 uint8 RGB -> H x W gray, bit-exact with OpenCV's COLOR_RGB2GRAY (its 15-bit fixed-point weights).
+
+    In numpy so that the runtime needs no OpenCV to take colour arrays.
+    """
+    rgb = image.astype(np.uint32)
+    y = rgb[..., 0] * 9798 + rgb[..., 1] * 19235 + rgb[..., 2] * 3735 + (1 << 14)
+    return (y >> 15).astype(np.uint8)
+
+
 def as_gray(image: np.ndarray, shape: tuple[int, int], *, resize: bool = False) -> np.ndarray:
     """Return ``image`` as a C-contiguous uint8 H x W array of ``shape``.
 
@@ -61,9 +71,7 @@ def as_gray(image: np.ndarray, shape: tuple[int, int], *, resize: bool = False) 
     if image.ndim == 3 and image.shape[2] == 1:
         image = image[:, :, 0]
     elif image.ndim == 3 and image.shape[2] == 3:
-        import cv2
-
-        image = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
+        image = rgb_to_gray(image)
     elif image.ndim != 2:
         raise InputError(f"image must be HxW, HxWx1 or HxWx3, got shape {image.shape}")
     if image.shape != tuple(shape):
@@ -72,7 +80,8 @@ def as_gray(image: np.ndarray, shape: tuple[int, int], *, resize: bool = False) 
                 f"image is {image.shape[0]}x{image.shape[1]}, the policy expects {shape[0]}x{shape[1]} "
                 "(pass resize=True to resize)"
             )
-        import cv2
+        from .extras import require
 
+        cv2 = require("cv2", "images")
         image = cv2.resize(image, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
     return np.ascontiguousarray(image)

@@ -1,9 +1,10 @@
 """The ``hybrid`` bundle kind: ONNX backbone (image -> embedding) + tree head (embedding -> probs).
 
-The tree head runs the TL2cgen-compiled library when the bundle has one built for this OS and CPU
-and it loads; otherwise the portable Treelite checkpoint through ``treelite.gtil``. Which engine
+The tree head runs the TL2cgen-compiled library (through its C ABI, ``treelib``) when the bundle has
+one built for this OS and CPU and it loads; otherwise the portable Treelite checkpoint through
+``treelite.gtil``, which needs the ``trees`` extra. Which engine
 runs, and why, is on ``backend.engine`` / ``backend.engine_reason``. ``threads`` caps onnxruntime's
-intra-op pool and the tree engine's threads for batches; a single frame's trees run on one thread.
+intra-op pool and gtil's threads for batches; a single frame's trees run on one thread.
 """
 from __future__ import annotations
 
@@ -12,10 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import BundleError
+from .errors import BundleError, MissingExtra
+from .extras import available
 from .manifest import artifacts_by_role
 from .onnx_backend import open_session
 from .policy import register_backend
+from .treelib import CompiledTrees
 
 
 class HybridBackend:
@@ -32,16 +35,19 @@ class HybridBackend:
         self.input_name = self.session.get_inputs()[0].name
         self.embedding_name = self.session.get_outputs()[0].name
         self.nthread = int(threads) if threads else -1  # -1: the libraries' default, all cores
-        self.predictor = self.predictor1 = self.model = None
+        self.predictor = self.model = None
         lib = arts.get("tree_head_lib")
         self.engine_reason = "the bundle has no compiled tree library"
         if lib is not None:
             self.engine_reason = self._try_lib(bundle_dir / lib["path"], lib)
         if self.predictor is not None:
-            import tl2cgen
-
-            self.engine, self._tl2cgen = "tl2cgen", tl2cgen
+            self.engine = "tl2cgen"
         else:
+            if not available("treelite"):
+                raise MissingExtra(
+                    f"{bundle_dir}: the tree head cannot run here ({self.engine_reason}) and treelite is not "
+                    "installed for the portable fallback: pip install 'edgebc[trees]'"
+                )
             import treelite.gtil
 
             self.engine, self._gtil = "gtil", treelite.gtil
@@ -56,28 +62,23 @@ class HybridBackend:
                 f"this is {here['system']}/{here['machine']}"
             )
         try:
-            import tl2cgen
-
-            batch = tl2cgen.Predictor(str(path), nthread=self.nthread if self.nthread > 0 else None)
-            # TL2cgen parallelises over rows: one frame gains nothing from a pool, and an OpenMP team
-            # spinning beside onnxruntime's threads tripled act()'s p99 at 2 threads on 2 cores.
-            single = batch if self.nthread == 1 else tl2cgen.Predictor(str(path), nthread=1)
+            # Called through its C ABI, one row per call on this thread: no Python tree package, and no
+            # OpenMP team (TL2cgen's batch predictor spun one beside onnxruntime's threads, tripling
+            # act()'s p99 at 2 threads on 2 cores).
+            self.predictor = CompiledTrees(path)
         except Exception as e:  # a library that does not load here (libc, corrupt) falls back, it does not crash
             return f"cannot load {path.name} ({type(e).__name__}: {str(e).splitlines()[0][:120] if str(e) else ''})"
-        self.predictor, self.predictor1 = batch, single
-        return f"compiled library {path.name}"
+        return f"compiled library {path.name} (ctypes)"
 
     def embed(self, x: np.ndarray) -> np.ndarray:
         return self.session.run([self.embedding_name], {self.input_name: x})[0]
 
     def predict_head(self, emb: np.ndarray) -> np.ndarray:
         """N x D float32 embeddings -> N x 4 probabilities with the chosen tree engine."""
-        one = len(emb) == 1
         if self.predictor is not None:
-            # A DMatrix copies its input, so it cannot be preallocated and refilled; it costs a few us.
-            p = (self.predictor1 if one else self.predictor).predict(self._tl2cgen.DMatrix(emb))
+            p = self.predictor.predict(emb)
         else:
-            p = self._gtil.predict(self.model, emb, nthread=1 if one else self.nthread)
+            p = self._gtil.predict(self.model, emb, nthread=1 if len(emb) == 1 else self.nthread)
         return p.reshape(len(emb), -1)
 
     def predict_proba(self, x: np.ndarray) -> np.ndarray:

@@ -60,3 +60,70 @@ def write_toy_bundle(out: str | Path, h: int = 64, w: int = 64) -> Path:
     }
     atomic_write_json(out / "manifest.json", manifest)
     return out
+
+
+def write_toy_int8_bundle(out: str | Path, calib_frames: int = 64) -> Path:
+    """The toy graph statically quantised to int8 (QDQ) by export's quantiser: a real int8 bundle without torch."""
+    from edgebc.export.quantize import quantize_int8
+    from edgebc.testing.synthpaths import make_arrays
+
+    out = write_toy_bundle(out)
+    (out / "model.onnx").rename(out / "fp32.onnx")
+    quant = quantize_int8(out / "fp32.onnx", out / "model.onnx", make_arrays(calib_frames, seed=5)[0])
+    (out / "fp32.onnx").unlink()
+    m = _manifest(out)
+    m |= {"name": "toy-int8", "precision": "int8", "quantization": quant,
+          "artifacts": [artifact_entry(out, "model.onnx", "policy", "onnx", precision="int8")]}
+    atomic_write_json(out / "manifest.json", m)
+    return out
+
+
+def write_toy_hybrid_bundle(out: str | Path, *, compile_lib: bool = True, rounds: int = 10) -> Path:
+    """A hybrid bundle without torch: a 3-feature ONNX backbone (path mass left/centre/right), XGBoost trees on
+    it, their Treelite checkpoint and (``compile_lib``) the TL2cgen-compiled library, as edge-export lays them out."""
+    import onnx
+    import xgboost as xgb
+    from onnx import TensorProto, helper, numpy_helper
+
+    from edgebc.export import trees
+    from edgebc.testing.synthpaths import make_arrays
+
+    out = write_toy_bundle(out)
+    (out / "model.onnx").unlink()
+    wmat = toy_weights()[0][:, :3] * 20.0  # left/centre/right column masses, 0..~1
+    graph = helper.make_graph(
+        [helper.make_node("Flatten", ["image"], ["flat"], axis=1),
+         helper.make_node("MatMul", ["flat", "W"], ["embedding"])],
+        "toy-backbone",
+        [helper.make_tensor_value_info("image", TensorProto.FLOAT, ["N", 1, 64, 64])],
+        [helper.make_tensor_value_info("embedding", TensorProto.FLOAT, ["N", 3])],
+        initializer=[numpy_helper.from_array(wmat.astype(np.float32), "W")],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.save(model, out / "backbone.onnx")
+    images, actions = make_arrays(400, seed=11)
+    emb = images.reshape(len(images), -1).astype(np.float32) @ wmat
+    booster = xgb.train({"objective": "multi:softprob", "num_class": 4, "max_depth": 3, "nthread": 1, "seed": 0},
+                        xgb.DMatrix(emb, label=actions), rounds)
+    booster.save_model(str(out / "head.xgb.json"))
+    tmodel = trees.convert_xgboost(out / "head.xgb.json", out / "head.treelite")
+    arts = [artifact_entry(out, "backbone.onnx", "backbone", "onnx", precision="fp32"),
+            artifact_entry(out, "head.treelite", "tree_head", "treelite")]
+    if compile_lib:
+        extra = trees.compile_lib(tmodel, out / "head.so")
+        arts.append(artifact_entry(out, "head.so", "tree_head_lib", "tl2cgen", **extra))
+    arts.append(artifact_entry(out, "head.xgb.json", "reference", "xgboost-json"))
+    m = _manifest(out)
+    m |= {"name": "toy-hybrid", "kind": "hybrid", "artifacts": arts,
+          "backbone_output": {"name": "embedding", "shape": [None, 3], "meaning": "path mass left/centre/right"},
+          "tree_head": {"num_tree": int(tmodel.num_tree), "num_feature": 3, "engines": ["tl2cgen", "gtil"],
+                        "compiled": compile_lib}}
+    atomic_write_json(out / "manifest.json", m)
+    return out
+
+
+def _manifest(out: Path) -> dict:
+    import json
+
+    return json.loads((out / "manifest.json").read_text())

@@ -12,3 +12,28 @@ def toy_bundle(tmp_path_factory) -> Path:
     from edgebc.testing.toybundle import write_toy_bundle
 
     return write_toy_bundle(tmp_path_factory.mktemp("toy") / "bundle")
+
+
+@pytest.fixture(scope="session")
+def lean_python(tmp_path_factory) -> Path:
+    """The python of a fresh venv holding only the base install (edgebc.testing.leanvenv); ~25 s, once per session."""
+    from edgebc.testing.leanvenv import make_lean_venv, source_tree
+
+    if source_tree() is None:
+        pytest.skip("needs the edgebc source tree to build the wheel from")
+    root = tmp_path_factory.mktemp("lean")
+    return make_lean_venv(root / "venv", root / "wheels")
+
+
+@pytest.fixture(scope="session")
+def toy_int8_bundle(tmp_path_factory) -> Path:
+    from edgebc.testing.toybundle import write_toy_int8_bundle
+
+    return write_toy_int8_bundle(tmp_path_factory.mktemp("toy8") / "bundle")
+
+
+@pytest.fixture(scope="session")
+def toy_hybrid_bundle(tmp_path_factory) -> Path:
+    from edgebc.testing.toybundle import write_toy_hybrid_bundle
+
+    return write_toy_hybrid_bundle(tmp_path_factory.mktemp("toyh") / "bundle")

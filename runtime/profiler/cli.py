@@ -87,12 +87,14 @@ def _main(argv: Sequence[str] | None) -> int:
         providers=config_from_args(args),
     )
     out = Path(args.out or f"profile-{report['bundle']['name']}-{prof.name.replace(':', '-')}")
-    write_report(report, out)
+    written = write_report(report, out)
     print(f"{report['bundle']['name']} on {prof.name}: {report['emulation']['summary']}")
     print(summary_table(report))
     for w in report["warnings"]:
         print(f"warning: {w}", file=sys.stderr)
-    print(f"verdict: {'PASS' if report['pass'] else 'FAIL'}; wrote {out}/profile.json, profile.md, latency_hist.png")
+    if "latency_hist.png" not in written:
+        print("note: no latency_hist.png (matplotlib missing: pip install 'edgebc[reports]')", file=sys.stderr)
+    print(f"verdict: {'PASS' if report['pass'] else 'FAIL'}; wrote {out}/{', '.join(written)}")
     return 1 if args.strict and not report["pass"] else 0
 
 

@@ -145,10 +145,18 @@ def plot_histogram(report: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def write_report(report: dict, out_dir: str | os.PathLike) -> Path:
-    """profile.json, profile.md and latency_hist.png, written together or not at all."""
+def write_report(report: dict, out_dir: str | os.PathLike) -> list[str]:
+    """profile.json, profile.md and latency_hist.png, written together or not at all; returns the file names.
+
+    Without matplotlib (the ``reports`` extra) the histogram is left out and the JSON and Markdown still written.
+    """
+    from ..extras import available
+
+    names = ["profile.json", "profile.md"]
     with staged_dir(out_dir) as tmp:
         atomic_write_json(tmp / "profile.json", report)
         atomic_write_text(tmp / "profile.md", render_markdown(report))
-        plot_histogram(report, tmp / "latency_hist.png")
-    return Path(out_dir)
+        if available("matplotlib"):
+            plot_histogram(report, tmp / "latency_hist.png")
+            names.append("latency_hist.png")
+    return names
