@@ -7,6 +7,8 @@ from typing import Sequence
 
 from edgebc.runtime.cli import ArgumentParser, progress, run_cli
 
+from . import byo
+from .errors import ExportError
 from .quantize import CALIB_METHODS
 
 
@@ -15,7 +17,7 @@ def build_parser() -> ArgumentParser:
         "Export a checkpoint (run folder or policy.pt) as a bundle: an MLP head gives an 'onnx' bundle, "
         "an XGBoost head (head.xgb.json beside policy.pt) a 'hybrid' one (ONNX backbone + Treelite/TL2cgen trees). "
         "The export fails, leaving nothing behind, when the bundle decides differently from the checkpoint."))
-    p.add_argument("ckpt", help="run folder or policy.pt written by edge-train")
+    p.add_argument("ckpt", nargs="?", help="run folder or policy.pt written by edge-train (or see --onnx/--torch)")
     p.add_argument("--out", required=True, help="bundle folder to write (replaced atomically if it exists)")
     p.add_argument("--name", default=None, help="bundle name in the manifest (default: the folder name)")
     p.add_argument("--int8", action="store_true", help="static int8 quantisation (QDQ, per-channel) of the ONNX graph")
@@ -46,6 +48,7 @@ def build_parser() -> ArgumentParser:
         help="hybrid: ship the Treelite checkpoint only (runtime uses treelite.gtil)",
     )
     p.add_argument("--json", action="store_true", help="print the manifest as JSON instead of the summary table")
+    byo.add_arguments(p)
     return p
 
 
@@ -62,21 +65,26 @@ def _main(argv: Sequence[str] | None) -> int:
             started.append(label)
             bar.set_postfix_str(label)
 
-        m = export_bundle(
-            args.ckpt,
-            args.out,
-            int8=args.int8,
-            calib=args.calib,
-            calib_method=args.calib_method,
-            calib_size=args.calib_size,
-            parity=args.parity,
-            parity_size=args.parity_size,
-            min_agreement=args.min_agreement,
-            compile_trees=not args.no_compile,
-            opset=args.opset,
-            name=args.name,
-            on_step=on_step,
-        )
+        if byo.wants(args):
+            m = byo.export_from_args(args, on_step)
+        elif not args.ckpt:
+            raise ExportError("nothing to export: give CKPT (a run folder or policy.pt), --onnx, --torch or --xgboost")
+        else:
+            m = export_bundle(
+                args.ckpt,
+                args.out,
+                int8=args.int8,
+                calib=args.calib,
+                calib_method=args.calib_method,
+                calib_size=args.calib_size,
+                parity=args.parity,
+                parity_size=args.parity_size,
+                min_agreement=args.min_agreement,
+                compile_trees=not args.no_compile,
+                opset=args.opset,
+                name=args.name,
+                on_step=on_step,
+            )
     if args.json:
         json.dump(m, sys.stdout, indent=2)
         print()
