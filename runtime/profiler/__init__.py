@@ -13,7 +13,8 @@ One job per module:
 - ``measurement``: ``measure(bundle, images, threads=...)``, one run of the worker, and the input frames;
 - ``budget``: ``profile_bundle(bundle, profile, ...)``, measure + budgets + verdicts -> the report dict;
 - ``report``: the table, profile.md, the histogram, ``write_report``;
-- ``cli``: ``edge-profile``.
+- ``compare``: ``edge-profile compare A.json B.json ...``, reports side by side;
+- ``cli``: ``edge-profile`` (``--on PREFIX`` measures on the device itself).
 """
 
 from __future__ import annotations

@@ -48,8 +48,14 @@ def profile_bundle(
     warmup: int = 50,
     max_frames: int = 50_000,
     providers=None,
+    on: str | None = None,
+    remote_python: str = "python3",
 ) -> dict:
-    """Measure ``bundle`` under ``profile`` (a DeviceProfile or a name/path) and judge it against the budgets."""
+    """Measure ``bundle`` under ``profile`` (a DeviceProfile or a name/path) and judge it against the budgets.
+
+    ``on``: a command prefix reaching the device itself (``ssh pi@scooter``); the figures are then
+    MEASURED ON DEVICE with the profile's thread count, and no speed estimate is applied.
+    """
     prof = profile if isinstance(profile, DeviceProfile) else load_profile(profile)
     bundle_dir = Path(bundle)
     manifest = read_manifest(bundle_dir, verify=True)  # fail fast, in one line, before starting a process
@@ -63,6 +69,8 @@ def profile_bundle(
     # Pin to as many cores as the device has when the host has more, so thread pools cannot spread wider.
     cores = prof.default_mode.cores if prof.default_mode else prof.hardware.cores
     pin = avail[:cores] if len(avail) > cores else None
+    if on:  # the device itself: its own cores, the profile's threads, nothing emulated
+        threads, pin = prof.threads, None
     raw = measure(
         bundle_dir,
         imgs,
@@ -73,7 +81,11 @@ def profile_bundle(
         max_frames=max_frames,
         cpus=pin,
         providers=providers,
+        on=on,
+        remote_python=remote_python,
     )
+    if on:
+        host = raw["host"]
 
     samples = {k: (np.asarray(v, dtype=np.float64) / 1e6) for k, v in raw["samples_ns"].items()}
     total = samples["preprocess"] + samples["inference"] + samples["postprocess"]
@@ -86,9 +98,9 @@ def profile_bundle(
     peak_mb = mem["end"]["VmHWM"] / 1024
     facts = _bundle_facts(bundle_dir, manifest)
 
-    emul = _emulation(prof, host, threads, pin, raw)
+    emul = _emulation(prof, host, threads, pin, raw) if not on else _on_device(prof, host, threads, on, raw)
     est = None
-    if prof.speed_estimate is not None:
+    if prof.speed_estimate is not None and not on:
         f = prof.speed_estimate.relative_speed
         est = {
             "relative_speed": f,
@@ -107,8 +119,8 @@ def profile_bundle(
         if est
         else (
             lat["p99"],
-            "measured on this host"
-            + ("" if emul["same_arch"] else f" ({host['machine']}, not {prof.hardware.arch}; no speed estimate)"),
+            ("MEASURED ON DEVICE" if on else "measured on this host")
+            + ("" if emul["same_arch"] or on else f" ({host['machine']}, not {prof.hardware.arch}; no speed estimate)"),
         )
     )
     verdicts = [
@@ -118,7 +130,8 @@ def profile_bundle(
             peak_mb,
             b.memory_mb,
             "MB",
-            f"measured on this host: VmHWM of the policy process (pid {raw['pid']})",
+            f"{'MEASURED ON DEVICE' if on else 'measured on this host'}: VmHWM of the policy process "
+            f"(pid {raw['pid']})",
             "peak RSS of the whole policy process",
         ),
         _verdict(
@@ -140,6 +153,8 @@ def profile_bundle(
         "profile": prof.to_dict(),
         "host": host | {"onnxruntime": raw["onnxruntime"]},
         "emulation": emul,
+        # Where the latency and memory figures come from: this host (emulating the profile) or the device itself.
+        "measured_on": "DEVICE" if on else "host",
         # The execution providers the policy process really ran on (session.get_providers()), with their options.
         "execution": raw.get("execution") or {"used": ["CPUExecutionProvider"]},
         "inputs": {
@@ -200,6 +215,25 @@ def _verdict(name: str, value: float, limit: float, unit: str, basis: str, what:
         "margin": limit - value,
         "margin_pct": 100.0 * (limit - value) / limit,
         "basis": basis,
+    }
+
+
+def _on_device(prof: DeviceProfile, host: dict, threads: int, on: str, raw: dict) -> dict:
+    summary = (
+        f"MEASURED ON DEVICE through `{on}`: {host['machine']} ({host['cpu']}, {host['cpus_available']} cores), "
+        f"{threads} thread{'s' if threads != 1 else ''}, python {raw.get('python')}"
+    )
+    return {
+        "summary": summary,
+        "measured_on_device": True,
+        "prefix": on,
+        "same_arch": arch_family(host["machine"]) == arch_family(prof.hardware.arch),
+        "threads_requested": prof.threads,
+        "threads_used": threads,
+        "cpus_pinned": None,
+        "cpus_seen_by_policy": raw.get("cpus"),
+        "emulated": [],
+        "not_emulated": ["nothing: latency, memory and CPU figures are the device's own"],
     }
 
 

@@ -28,6 +28,11 @@ def _positive(kind):
 
 
 def _main(argv: Sequence[str] | None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["compare"]:
+        from .compare import main as compare
+
+        return compare(argv[1:])
     ap = ArgumentParser(prog="edge-profile", description=DESCRIPTION)
     ap.add_argument("bundle", nargs="?", help="exported bundle folder (made by edge-export)")
     ap.add_argument(
@@ -59,6 +64,13 @@ def _main(argv: Sequence[str] | None) -> int:
         help="exit 1 when any budget verdict fails; a fallback from --providers is an error (exit 2)",
     )
     add_provider_arguments(ap, strict_flag=False)
+    ap.add_argument(
+        "--on",
+        metavar="PREFIX",
+        help="measure on the device itself through a command prefix, e.g. 'ssh pi@scooter' (the device needs "
+        "'pip install edgebc'); the report says MEASURED ON DEVICE",
+    )
+    ap.add_argument("--remote-python", default="python3", help="python with edgebc installed on the --on device")
     ap.add_argument("--list", action="store_true", help="list the packaged device profiles and exit")
     args = ap.parse_args(argv)
     if args.list:
@@ -85,6 +97,8 @@ def _main(argv: Sequence[str] | None) -> int:
         warmup=args.warmup,
         max_frames=max(1, args.max_frames),
         providers=config_from_args(args),
+        on=args.on,
+        remote_python=args.remote_python,
     )
     out = Path(args.out or f"profile-{report['bundle']['name']}-{prof.name.replace(':', '-')}")
     written = write_report(report, out)

@@ -16,6 +16,7 @@ def summary_table(report: dict) -> str:
     lat, st, t, m = report["timing"]["latency_ms"], report["timing"]["stages_ms"], report["timing"], report["memory"]
     est = report["estimate"]
     rows = [
+        ("measured on", _where_cell(report)),
         ("execution providers", _providers_cell(report.get("execution"))),
         ("load", f"{t['load_ms']:.1f} ms"),
         ("first inference", f"{t['first_inference_ms']:.2f} ms"),
@@ -55,6 +56,15 @@ def summary_table(report: dict) -> str:
     return "\n".join(out)
 
 
+def _where_cell(report: dict) -> str:
+    h = report["host"]
+    if report.get("measured_on") == "DEVICE":
+        return f"MEASURED ON DEVICE: {h['machine']}, {h['cpu']} (through `{report['emulation']['prefix']}`)"
+    return f"this host ({h['machine']}, {h['cpu']})" + (
+        ", latency ESTIMATED for the device" if report["estimate"] else ""
+    )
+
+
 def _providers_cell(execution: dict | None) -> str:
     ex = execution or {"used": ["CPUExecutionProvider"]}
     used = ", ".join(p.removesuffix("ExecutionProvider") for p in ex["used"])
@@ -63,8 +73,9 @@ def _providers_cell(execution: dict | None) -> str:
     extra = f"; options {opts}" if opts else ""
     if par:
         extra += (
-            f"; parity {par['agreement']:.4f} on {par['frames']} recorded frames" if par.get("checked") else
-            "; parity unchecked"
+            f"; parity {par['agreement']:.4f} on {par['frames']} recorded frames"
+            if par.get("checked")
+            else "; parity unchecked"
         )
     return used + extra
 
@@ -72,7 +83,8 @@ def _providers_cell(execution: dict | None) -> str:
 def render_markdown(report: dict) -> str:
     p, b, e = report["profile"], report["bundle"], report["emulation"]
     lines = [
-        f"# edge-profile: {b['name']} on {p['name']}",
+        f"# edge-profile: {b['name']} on {p['name']}"
+        + (" (MEASURED ON DEVICE)" if report.get("measured_on") == "DEVICE" else ""),
         "",
         f"Bundle `{b['path']}` ({b['kind']}, {b['precision']}), profile **{p['name']}** — {p['description']}",
         "",

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .stats import proc_status_kb
+from .stats import host_facts, proc_status_kb
 
 #: The policy process must stay torch-free and must not drag in the training or simulator stages.
 HEAVY_MODULES = ("torch", "edgebc.bc", "edgebc.simharness", "matplotlib", "cv2", "scipy", "treelite", "tl2cgen")
@@ -25,7 +25,7 @@ HEAVY_MODULES = ("torch", "edgebc.bc", "edgebc.simharness", "matplotlib", "cv2",
 
 def run(spec: dict) -> dict:
     """Measure as ``spec`` says; returns the raw result (raises EdgeBCError/OSError/ValueError on bad input)."""
-    result: dict = {"pid": os.getpid()}
+    result: dict = {"pid": os.getpid(), "python": sys.executable, "host": host_facts()}
     if spec.get("cpus"):
         os.sched_setaffinity(0, spec["cpus"])
     result["cpus"] = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
