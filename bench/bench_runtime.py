@@ -1,7 +1,7 @@
 """Single-frame latency of ``Policy.act`` for edgecnn fp32, int8 and hybrid bundles at 1 and 2 threads,
 the Python overhead around the model, and the tree head alone.
 
-Targets (issue 4): int8 edgecnn p99 <= 1 ms at one thread; tree head <= 50 us per prediction.
+Targets: int8 edgecnn p99 <= 1 ms at one thread; tree head <= 50 us per prediction.
 Without ``--ckpt`` a small edgecnn is trained inline on synthetic path images (edgebc.testing.synthpaths)
 and an XGBoost head fitted on its embeddings; ``--ckpt RUN`` uses a real run folder instead
 (with head.xgb.json beside it for the hybrid).
@@ -39,7 +39,7 @@ def percentiles(samples_s: list[float], scale: float = 1e3) -> dict:
 def time_policy(bundle: Path, threads: int, frames: np.ndarray, n: int, warmup: int) -> dict:
     from edgebc.runtime import load
 
-    policy = load(bundle, threads=threads)
+    policy = load(bundle, threads=threads, allow_native=True)  # bundles this benchmark exported itself
     for i in range(warmup):
         policy.act(frames[i % len(frames)])
     act, model = [], []
@@ -64,7 +64,7 @@ def time_tree_head(bundle: Path, frames: np.ndarray, n: int, warmup: int) -> dic
     """The tree head alone, one embedding per prediction, through the backend's own engine."""
     from edgebc.runtime import load
 
-    policy = load(bundle, threads=1)
+    policy = load(bundle, threads=1, allow_native=True)
     be = policy.backend
     embs = be.embed(frames[:64, None].astype(np.float32))
     for i in range(warmup):

@@ -6,7 +6,7 @@ on the packaged sample path images. Weights are UNTRAINED (seeded init; the XGBo
 untrained embeddings): this times and weighs the models, it says nothing about how well they drive.
 The paper's ResNet50+MLP figures are quoted, labelled as the paper's, never mixed with ours.
 
-Targets (issue 5): edgecnn int8 >= 100x faster than ResNet50+MLP at p50, <= 100 MB peak RSS for the
+Targets: edgecnn int8 >= 100x faster than ResNet50+MLP at p50, <= 100 MB peak RSS for the
 whole policy process, <= 1 MB on disk.
 
     python -m bench.bench_side_by_side [--quick] [--threads 2] [--keep DIR]
@@ -93,8 +93,9 @@ def run(args) -> dict:
             f"[{name}] exported in {export_s:.0f} s; timing {n}+ frames / {secs:g}+ s at {args.threads} threads",
             flush=True,
         )
-        raw = measure(
-            work / "bundles" / name, frames, threads=args.threads, frames=n, min_seconds=secs, warmup=3 if big else 50
+        raw = measure(  # allow_native: this benchmark compiled the hybrid's tree library itself
+            work / "bundles" / name, frames, threads=args.threads, frames=n, min_seconds=secs, warmup=3 if big else 50,
+            allow_native=True,
         )
         total = (
             np.asarray(raw["samples_ns"]["preprocess"])

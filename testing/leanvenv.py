@@ -107,11 +107,14 @@ print(json.dumps({
 """
 
 
-def probe(py: Path, bundle: Path) -> dict:
-    """Load ``bundle`` and act once in the venv of ``py`` (environment cleared but PATH); returns PROBE's figures."""
+def probe(py: Path, bundle: Path, trusted_key: Path | None = None) -> dict:
+    """Load ``bundle`` and act once in the venv of ``py`` (environment cleared but PATH and, given one, the
+    trusted key in $EDGEBC_TRUSTED_KEYS); returns PROBE's figures."""
     import json
 
     env = {"PATH": os.environ.get("PATH", "/usr/bin:/bin"), "OMP_NUM_THREADS": "1"}
+    if trusted_key is not None:
+        env["EDGEBC_TRUSTED_KEYS"] = str(trusted_key)
     r = subprocess.run([str(py), "-c", PROBE, str(bundle), ",".join(FORBIDDEN)], capture_output=True, text=True,
                        env=env, cwd="/")
     if r.returncode != 0:

@@ -127,3 +127,20 @@ def _manifest(out: Path) -> dict:
     import json
 
     return json.loads((out / "manifest.json").read_text())
+
+
+def sign_toy_bundle(bundle: str | Path, key_dir: str | Path) -> Path:
+    """Sign ``bundle``'s manifest with a key pair made in ``key_dir`` (as edge-export --sign does); returns the
+    public key file a device would trust."""
+    import json
+
+    from edgebc.runtime import signing
+    from edgebc.runtime.atomic import atomic_write_bytes
+
+    priv, pub = signing.generate_keypair(key_dir)
+    key = signing.load_private_key(priv)
+    bundle = Path(bundle)
+    m = json.loads((bundle / "manifest.json").read_text()) | {"signer": signing.signer_entry(key)}
+    atomic_write_json(bundle / "manifest.json", m)
+    atomic_write_bytes(bundle / signing.SIGNATURE, signing.sign((bundle / "manifest.json").read_bytes(), key))
+    return pub

@@ -34,6 +34,10 @@ def toy_int8_bundle(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def toy_hybrid_bundle(tmp_path_factory) -> Path:
-    from edgebc.testing.toybundle import write_toy_hybrid_bundle
+    """A torch-free hybrid bundle with a compiled tree library, signed: its key is ``trusted.pub`` beside it."""
+    from edgebc.testing.toybundle import sign_toy_bundle, write_toy_hybrid_bundle
 
-    return write_toy_hybrid_bundle(tmp_path_factory.mktemp("toyh") / "bundle")
+    root = tmp_path_factory.mktemp("toyh")
+    bundle = write_toy_hybrid_bundle(root / "bundle")
+    sign_toy_bundle(bundle, root / "keys").rename(root / "trusted.pub")
+    return bundle

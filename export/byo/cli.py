@@ -60,6 +60,7 @@ def export_from_args(args, on_step) -> dict:
         parity_size=args.parity_size,
         min_agreement=args.min_agreement,
         name=args.name,
+        sign_key=args.sign,
         on_step=on_step,
     )
     if args.xgboost:

@@ -43,6 +43,7 @@ def export_onnx_model(
     min_agreement: float = 0.99,
     name: str | None = None,
     on_step=None,
+    sign_key=None,
 ) -> dict:
     """Wrap an ONNX classifier (N x C x H x W in, N x K out) as an ``onnx`` bundle; returns the manifest."""
     step = on_step or (lambda label: None)
@@ -86,6 +87,7 @@ def export_onnx_model(
         calib_method=calib_method,
         min_agreement=min_agreement,
         name=name,
+        sign_key=sign_key,
         step=step,
     )
 
@@ -107,6 +109,7 @@ def export_torch_model(
     min_agreement=0.99,
     name=None,
     on_step=None,
+    sign_key=None,
 ) -> dict:
     """``MODULE:CALLABLE`` + state dict -> an ``onnx`` bundle; parity against the torch module itself."""
     step = on_step or (lambda label: None)
@@ -152,6 +155,7 @@ def export_torch_model(
         calib_method=calib_method,
         min_agreement=min_agreement,
         name=name,
+        sign_key=sign_key,
         step=step,
     )
 
@@ -174,6 +178,7 @@ def export_xgboost_hybrid(
     compile_trees=True,
     name=None,
     on_step=None,
+    sign_key=None,
 ) -> dict:
     """External XGBoost trees on a backbone's embeddings (ONNX file or torch factory) -> a ``hybrid`` bundle."""
     from onnx import helper
@@ -265,6 +270,7 @@ def export_xgboost_hybrid(
         calib_method=calib_method,
         min_agreement=min_agreement,
         name=name,
+        sign_key=sign_key,
         step=step,
         kind="hybrid",
         tree=tree,

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import os
 import tempfile
 from pathlib import Path
 
+from edgebc.runtime import signing
 from edgebc.runtime.actions import ACTIONS
-from edgebc.runtime.atomic import atomic_write_json, staged_dir
+from edgebc.runtime.atomic import atomic_write_bytes, atomic_write_json, staged_dir
 from edgebc.runtime.manifest import FORMAT, FORMAT_VERSION, MANIFEST, artifact_entry
 
 from .. import onnx_export, quantize
@@ -49,6 +51,7 @@ def write_bundle(
     step,
     kind="onnx",
     tree=None,
+    sign_key=None,
 ):
     """Save the wrapped graph (fp32 and, with int8, the QDQ one), run parity, write the manifest; atomically."""
     import onnx
@@ -163,4 +166,10 @@ def write_bundle(
             )
         manifest["artifacts"].append(record_parity_frames(tmp, x))
         atomic_write_json(tmp / MANIFEST, manifest)
+        if sign_key is not None:
+            step("sign")
+            key = signing.load_private_key(sign_key) if isinstance(sign_key, (str, os.PathLike)) else sign_key
+            manifest["signer"] = signing.signer_entry(key)
+            atomic_write_json(tmp / MANIFEST, manifest)
+            atomic_write_bytes(tmp / signing.SIGNATURE, signing.sign((tmp / MANIFEST).read_bytes(), key))
     return manifest

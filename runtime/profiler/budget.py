@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +51,8 @@ def profile_bundle(
     providers=None,
     on: str | None = None,
     remote_python: str = "python3",
+    trusted_keys: Sequence[str | os.PathLike] | None = None,
+    allow_native: bool = False,
 ) -> dict:
     """Measure ``bundle`` under ``profile`` (a DeviceProfile or a name/path) and judge it against the budgets.
 
@@ -83,6 +86,8 @@ def profile_bundle(
         providers=providers,
         on=on,
         remote_python=remote_python,
+        trusted_keys=trusted_keys,
+        allow_native=allow_native,
     )
     if on:
         host = raw["host"]
@@ -96,7 +101,7 @@ def profile_bundle(
     stages = {k: latency_stats(samples[k]) for k in STAGES}
     mem = raw["memory_kb"]
     peak_mb = mem["end"]["VmHWM"] / 1024
-    facts = _bundle_facts(bundle_dir, manifest)
+    facts = _bundle_facts(bundle_dir, manifest) | {"provenance": raw["provenance"]}
 
     emul = _emulation(prof, host, threads, pin, raw) if not on else _on_device(prof, host, threads, on, raw)
     est = None

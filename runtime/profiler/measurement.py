@@ -34,6 +34,8 @@ def measure(
     providers=None,
     on: str | None = None,
     remote_python: str = "python3",
+    trusted_keys: Sequence[str | os.PathLike] | None = None,
+    allow_native: bool = False,
 ) -> dict:
     """Run one measurement in a fresh subprocess and return its raw result.
 
@@ -57,6 +59,9 @@ def measure(
         "max_frames": int(max(max_frames, 1)),
         "cpus": list(cpus) if cpus else None,
         "execution": ExecutionConfig.of(providers).to_dict() if providers is not None else None,
+        # None: the measuring process reads $EDGEBC_TRUSTED_KEYS from the environment it inherits.
+        "trusted_keys": None if trusted_keys is None else [str(Path(k).resolve()) for k in trusted_keys],
+        "allow_native": bool(allow_native),
     }
     if on:
         result = _measure_remote(bundle, images, spec, on=on, python=remote_python, timeout=timeout)
@@ -117,15 +122,16 @@ def _measure_remote(bundle, images: np.ndarray, spec: dict, *, on: str, python: 
     import tarfile
 
     buf = io.BytesIO()
+    keys = spec.get("trusted_keys") or []
+    # The trusted public keys travel with the bundle: the device has no access to this host's files.
+    remote = spec | {"bundle": "bundle", "frames": "frames.npy", "result": "result.json"}
+    if keys:
+        remote["trusted_keys"] = [f"keys/{i}.pub" for i in range(len(keys))]
     with tarfile.open(fileobj=buf, mode="w") as tar:
         tar.add(Path(bundle).resolve(), arcname="bundle")
-        for name, data in (
-            ("frames.npy", _npy_bytes(images)),
-            (
-                "spec.json",
-                json.dumps(spec | {"bundle": "bundle", "frames": "frames.npy", "result": "result.json"}).encode(),
-            ),
-        ):
+        for i, k in enumerate(keys):
+            tar.add(k, arcname=f"keys/{i}.pub")
+        for name, data in (("frames.npy", _npy_bytes(images)), ("spec.json", json.dumps(remote).encode())):
             info = tarfile.TarInfo(name)
             info.size = len(data)
             tar.addfile(info, io.BytesIO(data))

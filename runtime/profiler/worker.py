@@ -42,13 +42,15 @@ def run(spec: dict) -> dict:
     images = np.load(spec["frames"])
     t = time.perf_counter()
     execution = ExecutionConfig(**spec["execution"]) if spec.get("execution") else None
+    trust = {"trusted_keys": spec["trusted_keys"], "allow_native": spec["allow_native"]}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ProviderFallbackWarning)
-        policy = load(spec["bundle"], threads=spec["threads"], providers=execution)
+        policy = load(spec["bundle"], threads=spec["threads"], providers=execution, **trust)
     # A fallback warning would be lost on this process's stderr: it goes into the result and the report.
     result["provider_warnings"] = [str(w.message) for w in caught if issubclass(w.category, ProviderFallbackWarning)]
     result["load_ms"] = (time.perf_counter() - t) * 1e3
     result["execution"] = policy.execution
+    result["provenance"] = policy.provenance()
     mem["after_load"] = proc_status_kb()
     resize = images.shape[1:3] != policy.spec.shape
     t = time.perf_counter()

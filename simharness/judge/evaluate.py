@@ -26,16 +26,32 @@ import numpy as np
 
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import atomic_write_json, atomic_write_text, staged_dir
-from edgebc.runtime.cli import ArgumentParser, progress, run_cli
+from edgebc.runtime.cli import ArgumentParser, add_trust_args, float_in, int_in, progress, run_cli, trust_kwargs
 from edgebc.runtime.errors import EdgeBCError
+from edgebc.runtime.outputs import OutputKind, check_output_dir
 from edgebc.runtime.providers import add_provider_arguments, config_from_args
 
+from ..world.physics import PHYSICS_HZ
 from . import report
 from .scoring import EpisodeResult, Trace, aggregate, score_episode
-from .suite import HELD_OUT_TOWN_SEED, ROUTES_PER_TOWN, RouteCase, Suite, SuiteError, default_suite, make_env, resolve
+from .suite import (
+    HELD_OUT_TOWN_SEEDS_FROM,
+    ROUTES_PER_TOWN,
+    RouteCase,
+    Suite,
+    SuiteError,
+    default_suite,
+    make_env,
+    resolve,
+)
 
 #: Frames timed at startup to set the default (median) in-loop latency.
 LATENCY_PROBE_FRAMES = 30
+
+
+RESULTS_FORMAT = "edgebc.closed_loop_results"
+#: How ``edge-run --out`` recognises an earlier results folder it may replace.
+RESULTS_OUTPUT = OutputKind("results folder", "results.json", RESULTS_FORMAT)
 
 
 class EvalError(EdgeBCError):
@@ -57,10 +73,14 @@ class RunConfig:
     plots: bool = True
     video: bool = False
     suite: str = ""
+    # The expert's view only: a bundle is always driven on the image spec in its own manifest.
     image_spec: dict = field(default_factory=dict)
-    #: The execution providers asked for (an ExecutionConfig as a dict; empty: CPU) and those the policy ran on.
+    trusted_keys: list[str] | None = None  # public keys whose signed bundles may run native code; None: the env's
+    allow_native: bool = False
+    bundle_provenance: dict = field(default_factory=dict)  # signed, signer, trusted, engine of the loaded bundle
+    #: The execution providers asked for (an ExecutionConfig as a dict; empty: CPU); those used are in
+    #: bundle_provenance["providers"].
     execution: dict = field(default_factory=dict)
-    providers_used: tuple = ("CPUExecutionProvider",)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -97,7 +117,15 @@ def make_driver(cfg: RunConfig):
     from edgebc.runtime.providers import ExecutionConfig
 
     providers = ExecutionConfig(**cfg.execution) if cfg.execution else None
-    return PolicyDriver(load(cfg.bundle, threads=cfg.threads, providers=providers))
+    return PolicyDriver(
+        load(
+            cfg.bundle,
+            threads=cfg.threads,
+            trusted_keys=cfg.trusted_keys,
+            allow_native=cfg.allow_native,
+            providers=providers,
+        )
+    )
 
 
 def median_latency_ms(policy, frames: int = LATENCY_PROBE_FRAMES) -> float:
@@ -108,12 +136,23 @@ def median_latency_ms(policy, frames: int = LATENCY_PROBE_FRAMES) -> float:
 # ---- one episode ------------------------------------------------------------------------------
 
 
-def env_kwargs(cfg: RunConfig) -> dict:
+def image_spec_for(cfg: RunConfig):
+    """The path images the env must render: a bundle's own spec (from its manifest), so a policy is never
+    fed a view it was not trained on; for the expert ``cfg.image_spec``, or the env's default (None)."""
     from edgebc.runtime.imagespec import ImageSpec
 
+    if cfg.bundle and not cfg.expert:
+        from edgebc.runtime.manifest import read_manifest
+
+        return ImageSpec.from_dict(read_manifest(cfg.bundle, verify=False)["image_spec"])
+    return ImageSpec.from_dict(cfg.image_spec) if cfg.image_spec else None
+
+
+def env_kwargs(cfg: RunConfig) -> dict:
     kw = {"control_hz": cfg.control_hz, "action_latency_s": cfg.latency_ms / 1000.0, "max_time_s": cfg.max_time_s}
-    if cfg.image_spec:
-        kw["image_spec"] = ImageSpec.from_dict(cfg.image_spec)
+    spec = image_spec_for(cfg)
+    if spec is not None:
+        kw["image_spec"] = spec
     return kw
 
 
@@ -299,9 +338,9 @@ def run_suite(
     busy = sum(t["wall_s"] for t in timings)
     sim = sum(t["sim_time_s"] for t in timings)
     return {
-        "format": "edgebc.closed_loop_results",
+        "format": RESULTS_FORMAT,
         "format_version": 1,
-        "config": cfg.to_dict() | {"workers": workers},
+        "config": cfg.to_dict() | {"workers": workers, "image_spec": _spec_dict(cfg)},
         "suite": suite.to_dict(),
         "aggregate": aggregate(results),
         "episodes": episodes,
@@ -321,6 +360,11 @@ def run_suite(
             "note": "wall-clock measurements; they vary run to run and are not part of the score",
         },
     }
+
+
+def _spec_dict(cfg: RunConfig) -> dict:
+    spec = image_spec_for(cfg)
+    return spec.to_dict() if spec is not None else {}
 
 
 def evaluate(suite: Suite, cfg: RunConfig, out: str | os.PathLike, workers: int = 1) -> dict:
@@ -357,23 +401,31 @@ def build_parser() -> ArgumentParser:
     )
     g.add_argument(
         "--town-seed",
-        type=int,
-        default=HELD_OUT_TOWN_SEED,
+        type=int_in(0, 2**31 - 1),
+        default=HELD_OUT_TOWN_SEEDS_FROM,
         help="first town seed of the default suite (edge-collect uses 0..999)",
     )
-    g.add_argument("--routes", type=int, default=10, help="episodes in the default suite")
-    g.add_argument("--routes-per-town", type=int, default=ROUTES_PER_TOWN, help="routes per town before the next seed")
+    g.add_argument("--routes", type=int_in(1, 100_000), default=10, help="episodes in the default suite")
+    g.add_argument(
+        "--routes-per-town",
+        type=int_in(1, 100_000),
+        default=ROUTES_PER_TOWN,
+        help="routes per town before the next seed",
+    )
     g.add_argument("--town", metavar="LAYOUT.json", help="drive a town layout file instead of generated towns")
     g.add_argument(
         "--town-scale", default=None, choices=sorted(SCALES), help="town generator scale (default: the generator's own)"
     )
     g = p.add_argument_group("control and latency")
     g.add_argument(
-        "--control-hz", type=float, default=None, help="control rate (default: the --profile's rate, else 10)"
+        "--control-hz",
+        type=float_in(0, PHYSICS_HZ, lo_open=True),
+        default=None,
+        help="control rate (default: the --profile's rate, else 10)",
     )
     g.add_argument(
         "--latency-ms",
-        type=float,
+        type=float_in(0, 10_000),
         default=None,
         help="fixed in-loop latency per action (default: the bundle's median measured latency; 0 for --expert)",
     )
@@ -389,16 +441,31 @@ def build_parser() -> ArgumentParser:
         help="apply each frame's own measured latency (realistic, not reproducible)",
     )
     g.add_argument(
-        "--threads", type=int, default=None, help="onnxruntime threads per worker (default: 1, or the profile's)"
+        "--threads",
+        type=int_in(1, 1024),
+        default=None,
+        help="onnxruntime threads per worker (default: 1, or the profile's)",
     )
     g.add_argument(
-        "--max-time-s", type=float, default=None, help="episode time limit (default: scaled to route length)"
+        "--max-time-s",
+        type=float_in(0, 86_400, lo_open=True),
+        default=None,
+        help="episode time limit (default: scaled to route length)",
     )
     g = p.add_argument_group("execution and outputs")
-    g.add_argument("--workers", type=int, default=min(4, os.cpu_count() or 1), help="parallel worker processes")
-    g.add_argument("--out", metavar="DIR", help="output folder (default runs/edge-run-<name>)")
+    g.add_argument(
+        "--workers", type=int_in(1, 1024), default=min(4, os.cpu_count() or 1), help="parallel worker processes"
+    )
+    g.add_argument(
+        "--out",
+        metavar="DIR",
+        help="output folder (default runs/edge-run-<name>); an existing one is replaced only if it holds "
+        "edge-run results or is empty",
+    )
+    g.add_argument("--force", action="store_true", help="replace an --out folder that does not hold edge-run results")
     g.add_argument("--no-plots", action="store_true", help="skip the per-episode PNG maps")
     g.add_argument("--video", action="store_true", help="also write an MP4 per episode (path images beside the map)")
+    add_trust_args(p)
     add_provider_arguments(p)
     return p
 
@@ -417,10 +484,6 @@ def _main(argv: Sequence[str] | None) -> int:
         raise EvalError("give either BUNDLE or --expert, not both")
     if not a.expert and not a.bundle and not a.save_suite:
         raise EvalError("nothing to drive: give a BUNDLE folder or --expert (see edge-run --help)")
-    if a.workers < 1:
-        raise EvalError(f"--workers must be >= 1, got {a.workers}")
-    if a.latency_ms is not None and a.latency_ms < 0:
-        raise EvalError(f"--latency-ms must be >= 0, got {a.latency_ms}")
     if sum(x is not None and x is not False for x in (a.latency_ms, a.profile, a.measured_latency or None)) > 1:
         raise EvalError("choose one of --latency-ms, --profile and --measured-latency")
 
@@ -430,8 +493,6 @@ def _main(argv: Sequence[str] | None) -> int:
 
         profile = load_profile(a.profile)
     control_hz = a.control_hz or (profile.budget.control_rate_hz if profile else 10.0)
-    if control_hz <= 0:
-        raise EvalError(f"--control-hz must be > 0, got {control_hz}")
     threads = a.threads or (profile.threads if profile else 1)
     execution = config_from_args(a)
 
@@ -440,8 +501,15 @@ def _main(argv: Sequence[str] | None) -> int:
         from edgebc.runtime import load
 
         # Fail fast (exit 2) on a missing or corrupt bundle, or on a refused --providers request.
-        policy = load(a.bundle, threads=threads, providers=execution)
+        policy = load(a.bundle, threads=threads, providers=execution, **trust_kwargs(a))
 
+    name = "expert" if a.expert else (policy.name or Path(a.bundle).name) if policy else None
+    out = Path(a.out or f"runs/edge-run-{name}")
+    if policy is not None or a.expert:
+        inputs = [a.bundle, a.suite, a.town, a.profile, *(a.trusted_keys or [])]
+        check_output_dir(out, RESULTS_OUTPUT, inputs=inputs, force=a.force)
+        if a.save_suite and Path(a.save_suite).resolve().is_relative_to(out.resolve()):
+            raise EvalError(f"--save-suite {a.save_suite} lies inside --out {out}, which the results replace")
     suite = _build_suite(a)
     if a.save_suite:
         suite = resolve(suite, control_hz=control_hz)
@@ -461,7 +529,6 @@ def _main(argv: Sequence[str] | None) -> int:
     else:
         latency, source = 0.0, "none (expert)"
 
-    name = "expert" if a.expert else (policy.name or Path(a.bundle).name)
     cfg = RunConfig(
         bundle=str(Path(a.bundle).resolve()) if a.bundle else None,
         expert=a.expert,
@@ -474,14 +541,15 @@ def _main(argv: Sequence[str] | None) -> int:
         plots=not a.no_plots,
         video=a.video,
         suite=a.suite or suite.name,
-        image_spec=policy.spec.to_dict() if policy else {},
         execution=execution.to_dict() if execution else {},
-        providers_used=tuple(policy.providers) if policy else (),
+        trusted_keys=[str(Path(k).resolve()) for k in a.trusted_keys] if a.trusted_keys is not None else None,
+        allow_native=a.allow_native,
+        bundle_provenance=policy.provenance() if policy else {},
     )
-    out = Path(a.out or f"runs/edge-run-{name}")
     results = evaluate(suite, cfg, out, workers=a.workers)
     lat = "measured per frame" if a.measured_latency else f"{latency:g} ms ({source})"
-    on = f", on {', '.join(cfg.providers_used)}" if cfg.providers_used else ""
+    used = cfg.bundle_provenance.get("providers")
+    on = f", on {', '.join(used)}" if used else ""
     print(f"edge-run {name}: {len(suite)} episodes, latency {lat}, control {control_hz:g} Hz{on}")
     print(report.summary_terminal(results))
     tm = results["timing"]

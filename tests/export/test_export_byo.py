@@ -135,7 +135,7 @@ def test_external_xgboost_trees_make_a_compiled_hybrid_bundle(tmp_path):
     out = tmp_path / "b"
     assert main(["--xgboost", str(model), "--backbone-onnx", str(backbone), "--input-spec", "64x64,scale=raw",
                  "--out", str(out)]) == 0
-    policy = load(out)
+    policy = load(out, allow_native=True)  # unsigned: the compiled library runs only when allowed
     assert policy.kind == "hybrid" and policy.backend.engine == "tl2cgen"
     assert read_manifest(out)["parity"]["checks"]["bundle"]["agreement"] == 1.0
     images, _ = make_arrays(50, seed=8)

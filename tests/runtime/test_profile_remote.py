@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import json
 
-FAST = ["--frames", "30", "--min-seconds", "0", "--warmup", "2"]
+FAST = ["--frames", "100", "--min-seconds", "0", "--warmup", "2"]
 
 
 def test_profile_through_a_prefix_runs_in_the_lean_venv_and_says_measured_on_device(
@@ -14,15 +14,17 @@ def test_profile_through_a_prefix_runs_in_the_lean_venv_and_says_measured_on_dev
     # A second machine, simulated: an emptied environment whose only python is the runtime-only venv's.
     prefix = f"env -i PATH={lean_python.parent}:/usr/bin:/bin bash -c"
     out = tmp_path / "dev"
+    key = toy_hybrid_bundle.parent / "trusted.pub"  # travels with the bundle: the device cannot read this host
     assert main([str(toy_hybrid_bundle), "--on", prefix, "--remote-python", "python", "--profile", "jetson-nano",
-                 "--out", str(out), *FAST]) == 0
+                 "--trusted-keys", str(key), "--out", str(out), *FAST]) == 0
     r = json.loads((out / "profile.json").read_text())
     assert r["measured_on"] == "DEVICE" and r["estimate"] is None  # measured, so nothing is scaled
     assert r["emulation"]["measured_on_device"] and r["emulation"]["prefix"] == prefix
     assert "MEASURED ON DEVICE" in r["emulation"]["summary"] and str(lean_python.parent) in r["emulation"]["summary"]
     assert r["memory"]["heavy_modules_loaded"] == []  # no treelite/tl2cgen/cv2 there: the library ran via ctypes
+    assert r["bundle"]["provenance"]["engine"] == "tl2cgen" and r["bundle"]["provenance"]["trusted"]
     lat = next(v for v in r["verdicts"] if v["budget"] == "latency_p99_ms")
-    assert lat["basis"].startswith("MEASURED ON DEVICE") and r["timing"]["latency_ms"]["n"] >= 30
+    assert lat["basis"].startswith("MEASURED ON DEVICE") and r["timing"]["latency_ms"]["n"] >= 100
     assert "MEASURED ON DEVICE" in (out / "profile.md").read_text()
     assert "MEASURED ON DEVICE" in capsys.readouterr().out
 

@@ -21,15 +21,23 @@ def test_acts_on_an_int8_and_a_compiled_hybrid_bundle_without_the_heavy_packages
 ):
     from edgebc.runtime import load
 
+    key = toy_hybrid_bundle.parent / "trusted.pub"  # the hybrid bundle is signed: its library may run
     for bundle in (toy_int8_bundle, toy_hybrid_bundle):
-        r = probe(lean_python, bundle)
+        r = probe(lean_python, bundle, trusted_key=key)
         assert r["importable"] == [] and r["loaded"] == [], r  # none of FORBIDDEN can even be imported
         img = np.zeros((64, 64), np.uint8)
         img[:, 32] = 255
-        here = load(bundle).act(img)  # the full install, same frame: the lean one decides the same
+        here = load(bundle, trusted_keys=[key]).act(img)  # the full install, same frame: the lean one decides the same
         assert r["action"] == here.action
         np.testing.assert_allclose(r["probs"], here.probs, atol=1e-6)
-    assert probe(lean_python, toy_hybrid_bundle)["engine"] == "tl2cgen"  # the compiled library, through ctypes
+    assert probe(lean_python, toy_hybrid_bundle, trusted_key=key)["engine"] == "tl2cgen"  # the library, via ctypes
+
+
+def test_an_untrusted_library_without_treelite_is_one_line(lean_python, toy_hybrid_bundle):
+    import pytest
+
+    with pytest.raises(RuntimeError, match=r"treelite is not installed for the portable fallback: pip install"):
+        probe(lean_python, toy_hybrid_bundle)  # no trusted key: head.so is not loaded, and gtil is not there
 
 
 MISSING = r"""

@@ -139,14 +139,14 @@ def test_accelerator_without_recorded_frames_is_warned_unchecked(toy_bundle, fak
 def test_profile_report_records_providers(toy_bundle, tmp_path, monkeypatch):
     from edgebc.runtime.profiler import profile_bundle
 
-    r = profile_bundle(toy_bundle, "cpu-2core", frames=20, min_seconds=0, warmup=1, providers="cpu")
+    r = profile_bundle(toy_bundle, "cpu-2core", frames=100, min_seconds=0, warmup=1, providers="cpu")
     assert r["execution"]["used"] == [CPU] and r["execution"]["requested"] == [CPU]
 
 
 def test_edge_profile_reports_a_fallback_and_strict_refuses_it(toy_bundle, tmp_path, capsys):
     from edgebc.runtime.profiler import main
 
-    fast = ["--frames", "20", "--min-seconds", "0", "--warmup", "1"]
+    fast = ["--frames", "100", "--min-seconds", "0", "--warmup", "1"]
     out = tmp_path / "p"
     # This host's onnxruntime has no CUDA (the test suite runs on CPU): the policy process falls back to CPU.
     assert main([str(toy_bundle), "--providers", "cuda,cpu", "--out", str(out), *fast]) == 0
@@ -179,5 +179,6 @@ def test_edge_serve_model_endpoint_names_the_providers(toy_bundle):
 
     from edgebc.serve.app import create_app
 
-    with TestClient(create_app(toy_bundle, execution=ExecutionConfig().to_dict())) as client:
+    app = create_app(toy_bundle, execution=ExecutionConfig().to_dict())
+    with TestClient(app, base_url="http://localhost") as client:
         assert client.get("/model").json()["execution"]["providers"] == [CPU]
