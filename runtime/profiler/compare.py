@@ -11,10 +11,15 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from ..atomic import atomic_write_text, staged_dir
+from ..atomic import atomic_write_json, atomic_write_text, staged_dir
 from ..cli import ArgumentParser
 from ..errors import ProfileError
 from ..extras import available
+from ..outputs import OutputKind, check_output_dir
+
+COMPARE_FORMAT = "edgebc.profile-compare"
+#: compare.json marks a folder this command wrote, so a later run may replace it and nothing else.
+COMPARE_OUTPUT = OutputKind("profile comparison", "compare.json", COMPARE_FORMAT)
 
 COLUMNS = (
     "report",
@@ -103,12 +108,15 @@ def plot(rows: list[dict], path: Path) -> None:
 def main(argv: Sequence[str]) -> int:
     ap = ArgumentParser(prog="edge-profile compare", description=__doc__.split("\n\n")[0])
     ap.add_argument("reports", nargs="+", help="profile.json files (or the folders edge-profile wrote)")
-    ap.add_argument("--out", default="profile-compare", help="folder for compare.md and compare.png")
+    ap.add_argument("--out", default="profile-compare", help="folder for compare.json, compare.md and compare.png")
+    ap.add_argument("--force", action="store_true", help="replace an --out folder that is not a comparison")
     args = ap.parse_args(argv)
+    check_output_dir(args.out, COMPARE_OUTPUT, inputs=args.reports, force=args.force)
     rows = [row(read_report(p)) for p in args.reports]
     text = table(rows)
-    written = ["compare.md"]
+    written = ["compare.json", "compare.md"]
     with staged_dir(args.out) as tmp:
+        atomic_write_json(tmp / "compare.json", {"format": COMPARE_FORMAT, "format_version": 1, "rows": rows})
         atomic_write_text(tmp / "compare.md", "# edge-profile compare\n\n" + text + "\n")
         if available("matplotlib"):
             plot(rows, tmp / "compare.png")

@@ -51,6 +51,12 @@ def test_compare_puts_reports_side_by_side_and_draws_one_plot(toy_bundle, toy_in
     assert len(rows) == 2 and "toy (onnx, fp32)" in rows[0] and "toy-int8 (onnx, int8)" in rows[1]
     assert "this host" in rows[0] and "ESTIMATED" in rows[1]  # jetson-nano latency is scaled, and says so
     assert (out / "compare.png").read_bytes()[:4] == b"\x89PNG" and "| report |" in (out / "compare.md").read_text()
+    assert json.loads((out / "compare.json").read_text())["rows"][1]["profile"] == "jetson-nano"
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep me")
+    assert main(["compare", str(tmp_path / "a"), "--out", str(mine)]) == 2  # not a comparison: refused, kept
+    assert (mine / "notes.txt").read_text() == "keep me" and "--force" in capsys.readouterr().err
     (tmp_path / "bad.json").write_text("{}")
-    assert main(["compare", str(tmp_path / "bad.json")]) == 2
+    assert main(["compare", str(tmp_path / "bad.json"), "--out", str(tmp_path / "c2")]) == 2
     assert "not an edge-profile report" in capsys.readouterr().err
