@@ -41,7 +41,7 @@ def main(argv=None) -> int:
     runs = 3 if args.quick else args.runs
 
     from edgebc.testing.leanvenv import distributions, installed_bytes, make_lean_venv, probe
-    from edgebc.testing.toybundle import write_toy_hybrid_bundle, write_toy_int8_bundle
+    from edgebc.testing.toybundle import sign_toy_bundle, write_toy_hybrid_bundle, write_toy_int8_bundle
 
     with tempfile.TemporaryDirectory(prefix="bench-lean-") as tmp:
         tmp = Path(tmp)
@@ -50,9 +50,11 @@ def main(argv=None) -> int:
         site_bytes = installed_bytes(next((tmp / "venv" / "lib").glob("python*/site-packages")))
         dists = distributions(py)
         bundles = {"int8": write_toy_int8_bundle(tmp / "int8"), "hybrid_compiled": write_toy_hybrid_bundle(tmp / "h")}
+        # Signed and trusted, as a deployed hybrid bundle is: its compiled library runs (through ctypes).
+        key = sign_toy_bundle(bundles["hybrid_compiled"], tmp / "keys")
         per = {}
         for name, b in bundles.items():
-            rs = [probe(py, b) for _ in range(runs)]
+            rs = [probe(py, b, trusted_key=key) for _ in range(runs)]
             per[name] = {
                 "import_and_load_s": float(np.median([r["import_and_load_s"] for r in rs])),
                 "peak_rss_mb": float(np.median([r["peak_rss_mb"] for r in rs])),
