@@ -52,6 +52,8 @@ def build_wheel(dest: Path) -> Path:
 def make_lean_venv(where: Path, wheels: Path) -> Path:
     """A venv at ``where`` with the base install only; returns its python. ``wheels`` caches the downloaded wheels."""
     wheel = build_wheel(wheels / "edgebc")
+    for stale in wheels.glob("edgebc-*.whl"):  # pip download would reuse an older build's wheel (and its deps)
+        stale.unlink()
     # The base requirements of the built wheel, resolved by pip, as wheels only (nothing compiled here).
     _pip("download", "--only-binary", ":all:", "-d", str(wheels), str(wheel))
     venv.EnvBuilder(with_pip=False, clear=True).create(where)
