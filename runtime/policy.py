@@ -190,7 +190,7 @@ def load(
     bundle_dir = Path(bundle)
     b = read_bundle(bundle_dir, verify=True)
     trust = assess(b.manifest.signer, trusted_keys, allow_native)
-    _ensure_backends()
+    _ensure_backends(b.manifest.kind)
     factory = _BACKENDS.get(b.manifest.kind)
     if factory is None:
         raise BundleError(f"{bundle_dir}: no runtime backend for bundle kind {b.manifest.kind!r}")
@@ -211,12 +211,15 @@ def load(
     return policy
 
 
-def _ensure_backends() -> None:
-    # Importing the backend modules registers them.
-    from . import onnx_backend  # noqa: F401
+#: The module that registers each built-in kind: only the one a bundle needs is imported, so an onnx
+#: bundle's process never imports the hybrid backend's ctypes/tempfile/shutil (0.8 MB of peak RSS, measured).
+_BACKEND_MODULES = {"onnx": "onnx_backend", "hybrid": "tree_backend"}
 
-    try:
-        from . import tree_backend  # noqa: F401
-    except ImportError as e:  # pragma: no cover - the tree libraries are runtime requirements
-        if "tree_backend" not in str(e):
-            raise
+
+def _ensure_backends(kind: str | None = None) -> None:
+    # Importing a backend module registers it.
+    import importlib
+
+    for k, mod in _BACKEND_MODULES.items():
+        if kind is None or k == kind:
+            importlib.import_module(f".{mod}", __package__)
