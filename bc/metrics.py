@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from edgebc.runtime import tables
 from edgebc.runtime.actions import ACTIONS, NUM_ACTIONS
 
 
@@ -39,13 +40,12 @@ def classification_metrics(y_true, y_pred) -> dict:
 
 def markdown_table(metrics_by_part: dict[str, dict]) -> str:
     """A short table for people: one row per split."""
-    lines = ["| split | n | accuracy | macro F1 | weighted F1 |", "|---|---:|---:|---:|---:|"]
-    for part, m in metrics_by_part.items():
-        if m:
-            lines.append(
-                f"| {part} | {m['n']} | {m['accuracy']:.4f} | {m['macro']['f1']:.4f} | {m['weighted']['f1']:.4f} |"
-            )
-    return "\n".join(lines)
+    rows = [
+        (part, m["n"], f"{m['accuracy']:.4f}", f"{m['macro']['f1']:.4f}", f"{m['weighted']['f1']:.4f}")
+        for part, m in metrics_by_part.items()
+        if m
+    ]
+    return tables.markdown_table(("split", "n", "accuracy", "macro F1", "weighted F1"), rows, align="lrrrr")
 
 
 def plot_confusion(confusion, path: str | os.PathLike, title: str = "") -> Path:

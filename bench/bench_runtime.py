@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.common import write_result
+from edgebc.runtime.tables import markdown_table
 
 
 def train_inline(root: Path, n: int, epochs: int) -> Path:
@@ -149,13 +150,13 @@ def main(argv=None) -> int:
             },
         },
     }
-    print("| case | act p50 ms | act p99 ms | model p50 ms | python overhead p50 ms | engine |")
-    print("|---|---:|---:|---:|---:|---|")
-    for k, r in results.items():
-        print(
-            f"| {k} | {r['act_ms']['p50']:.3f} | {r['act_ms']['p99']:.3f} | {r['model_ms']['p50']:.3f} | "
-            f"{r['python_overhead_ms_p50']:.3f} | {r['engine']} |"
-        )
+    rows = [
+        (k, f"{r['act_ms']['p50']:.3f}", f"{r['act_ms']['p99']:.3f}", f"{r['model_ms']['p50']:.3f}",
+         f"{r['python_overhead_ms_p50']:.3f}", r["engine"])
+        for k, r in results.items()
+    ]
+    header = ("case", "act p50 ms", "act p99 ms", "model p50 ms", "python overhead p50 ms", "engine")
+    print(markdown_table(header, rows, align="lrrrrl"))
     for e, r in tree.items():
         print(f"tree head ({e}, {r['num_tree']} trees): p50 {r['us']['p50']:.1f} us, p99 {r['us']['p99']:.1f} us")
     write_result("runtime", out)

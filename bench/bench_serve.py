@@ -25,6 +25,7 @@ import numpy as np
 import psutil
 
 from bench.common import RESULTS, write_result
+from edgebc.runtime.tables import markdown_table
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET = {"concurrency": 8, "min_rps": 500.0, "max_p99_ms": 10.0}
@@ -317,14 +318,11 @@ def main(argv: list[str] | None = None) -> int:
             and at["p99_ms"] <= TARGET["max_p99_ms"]
         )
     )
-    print("| concurrency | requests | errors | req/s | p50 ms | p99 ms | server CPU ms/req | client CPU ms/req |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for lv in levels:
-        print(
-            f"| {lv['concurrency']} | {lv['requests']} | {lv['errors']} | {lv['rps']} | {lv['p50_ms']} | "
-            f"{lv['p99_ms']} "
-            f"| {lv['server_cpu_ms_per_request']} | {lv['client_cpu_ms_per_request']} |"
-        )
+    keys = ("concurrency", "requests", "errors", "rps", "p50_ms", "p99_ms", "server_cpu_ms_per_request",
+            "client_cpu_ms_per_request")
+    header = ("concurrency", "requests", "errors", "req/s", "p50 ms", "p99 ms", "server CPU ms/req",
+              "client CPU ms/req")
+    print(markdown_table(header, [[lv[k] for k in keys] for lv in levels], align="r" * len(keys)))
     print(
         f"target at concurrency {TARGET['concurrency']} (>= {TARGET['min_rps']:g} req/s, p99 <= "
         f"{TARGET['max_p99_ms']:g} ms, "

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.common import RESULTS, write_result
+from edgebc.runtime.tables import markdown_table
 
 #: The reference paper's best model on its host (i7-12700KF), quoted for context only.
 PAPER = {"model": "ResNet50 + MLP", "host": "Intel i7-12700KF (the paper's)", "latency_ms_per_frame": 44.7,
@@ -186,23 +187,20 @@ def markdown(res: dict) -> str:
     out = [
         f"## Side by side at {res['threads']} threads ({res['weights']})",
         "",
-        "| model | precision | p50 ms | p99 ms | peak RSS MB | disk MB | p50 speedup vs ResNet50 | RSS vs ResNet50 | "
-        "disk vs ResNet50 |",
-        "|---|---|---|---|---|---|---|---|---|",
     ]
+    header = ("model", "precision", "p50 ms", "p99 ms", "peak RSS MB", "disk MB", "p50 speedup vs ResNet50",
+              "RSS vs ResNet50", "disk vs ResNet50")
+    rows = []
     for name, r in res["models"].items():
         v = r["vs_resnet50"]
-        out.append(
-            f"| {name} | {r['precision']} | {r['p50_ms']:.3f} | {r['p99_ms']:.3f} | {r['peak_rss_mb']:.1f} | "
-            f"{r['disk_mb']:.3f} | "
-            f"{v['speedup_p50']:.1f}x | {v['rss_ratio']:.2f} | {v['disk_ratio']:.4f} |"
-        )
+        rows.append((name, r["precision"], f"{r['p50_ms']:.3f}", f"{r['p99_ms']:.3f}", f"{r['peak_rss_mb']:.1f}",
+                     f"{r['disk_mb']:.3f}", f"{v['speedup_p50']:.1f}x", f"{v['rss_ratio']:.2f}",
+                     f"{v['disk_ratio']:.4f}"))
     p = res["paper_reference"]
-    out.append(
-        f"| *{p['model']}: the paper's figures, {p['host']}, not measured here* | fp32 | "
-        f"*{p['latency_ms_per_frame']} (per frame)* "
-        f"| – | *{p['ram_gb']} GB* | *{p['disk_mb']:g}* | – | – | – |"
-    )
+    rows.append((f"*{p['model']}: the paper's figures, {p['host']}, not measured here*", "fp32",
+                 f"*{p['latency_ms_per_frame']} (per frame)*", "–", f"*{p['ram_gb']} GB*", f"*{p['disk_mb']:g}*",
+                 "–", "–", "–"))
+    out.append(markdown_table(header, rows))
     out += [
         "",
         f"Paper's figures (for reference, not measured here): {p['model']} on {p['host']}: "

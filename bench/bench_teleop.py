@@ -27,6 +27,7 @@ import numpy as np
 
 from bench.bench_serve import CLIENTS, _bodies, _toy_bundle
 from bench.common import RESULTS, write_result
+from edgebc.runtime.tables import markdown_table
 
 TARGET = {"drives": 4, "min_loop_hz": 10.0, "act_within": 0.20}
 
@@ -245,11 +246,12 @@ def main(argv: list[str] | None = None) -> int:
     for name, ph in phases.items():
         print(f"{name}: min {ph['min_client_hz']} Hz per drive, input-to-effect p50 {ph['input_to_effect_ms']['p50']}"
               f" p99 {ph['input_to_effect_ms']['p99']} ms (load {ph['load_avg_1min']})")
-    print("| concurrency | req/s alone | req/s with 4 drives | p99 ms alone | p99 ms with 4 drives | load avg |")
-    print("|---:|---:|---:|---:|---:|---:|")
-    for a, w in zip(act_alone, act_with):
-        print(f"| {a['concurrency']} | {a['rps']} | {w['rps']} | {a['p99_ms']} | {w['p99_ms']} | "
-              f"{a['load_avg_1min']} / {w['load_avg_1min']} |")
+    rows = [
+        (a["concurrency"], a["rps"], w["rps"], a["p99_ms"], w["p99_ms"], f"{a['load_avg_1min']} / {w['load_avg_1min']}")
+        for a, w in zip(act_alone, act_with)
+    ]
+    header = ("concurrency", "req/s alone", "req/s with 4 drives", "p99 ms alone", "p99 ms with 4 drives", "load avg")
+    print(markdown_table(header, rows, align="rrrrrr"))
     write_result("teleop", result)
     return 0
 

@@ -13,6 +13,7 @@ from edgebc.bc.checkpoint import XGB_HEAD
 from edgebc.runtime import manifest
 from edgebc.runtime.cli import ArgumentParser, float_in, int_in, progress, run_cli
 from edgebc.runtime.outputs import OutputKind, check_output_dir
+from edgebc.runtime.tables import markdown_table
 
 from . import byo
 from .errors import ExportError
@@ -160,18 +161,18 @@ def summary(m: dict, out) -> str:
         f"{m['image_spec']['height']}x{m['image_spec']['width']}",
         f"signed by {m['signer']['fingerprint']}" if m.get("signer") else "unsigned (edge-export --sign KEY signs it)",
         "",
-        "| artifact | role | bytes |",
-        "|---|---|---:|",
-    ]
-    lines += [f"| {a['path']} | {a['role']} | {a['bytes']:,} |" for a in m["artifacts"]]
-    lines += [
+        markdown_table(
+            ("artifact", "role", "bytes"),
+            [(a["path"], a["role"], f"{a['bytes']:,}") for a in m["artifacts"]],
+            align="llr",
+        ),
         "",
         f"parity on {par['set']['frames']} frames ({par['set']['kind']}: {par['set']['source']})",
-        "| check | vs | agreement | max abs prob diff |",
-        "|---|---|---:|---:|",
-    ]
-    lines += [
-        f"| {k} | {c['vs']} | {c['agreement']:.4f} | {c['max_abs_prob_diff']:.2e} |" for k, c in par["checks"].items()
+        markdown_table(
+            ("check", "vs", "agreement", "max abs prob diff"),
+            [(k, c["vs"], f"{c['agreement']:.4f}", f"{c['max_abs_prob_diff']:.2e}") for k, c in par["checks"].items()],
+            align="llrr",
+        ),
     ]
     if "accuracy" in par:
         lines.append("accuracy: " + ", ".join(f"{k} {v:.4f}" for k, v in par["accuracy"].items()))

@@ -26,6 +26,7 @@ from edgebc.runtime.dataset import OUTPUT as DATASET_OUTPUT
 from edgebc.runtime.dataset import DatasetWriter
 from edgebc.runtime.imagespec import VIEWS, ImageSpec
 from edgebc.runtime.outputs import check_output_dir
+from edgebc.runtime.tables import markdown_table
 
 from .errors import SimError
 from .world.layout import TownLayout
@@ -290,9 +291,8 @@ def _expert_params() -> dict:
 
 def balance_table(counts: dict[str, int]) -> str:
     n = max(1, sum(counts.values()))
-    lines = ["| action | frames | share |", "|---|---:|---:|"]
-    lines += [f"| {a} | {c} | {100 * c / n:.1f} % |" for a, c in counts.items()]
-    return "\n".join(lines)
+    rows = [(a, c, f"{100 * c / n:.1f} %") for a, c in counts.items()]
+    return markdown_table(("action", "frames", "share"), rows, align="lrr")
 
 
 def _main(argv=None) -> int:

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic import atomic_write_json, atomic_write_text, staged_dir
+from ..tables import markdown_table
 from .budget import STAGES
 
 
@@ -39,21 +40,23 @@ def summary_table(report: dict) -> str:
                 f"(host x 1/{est['relative_speed']:g}; {est['confidence']} estimate)",
             )
         )
-    out = [
-        "| measure | value |",
-        "|---|---|",
-        *(f"| {a} | {b} |" for a, b in rows),
-        "",
-        "| budget | value | limit | margin | verdict | basis |",
-        "|---|---|---|---|---|---|",
-    ]
-    for v in report["verdicts"]:
-        out.append(
-            f"| {v['budget']} | {v['value']:.3f} {v['unit']} | {v['limit']:g} {v['unit']} | "
-            f"{v['margin']:+.3f} {v['unit']} ({v['margin_pct']:+.0f}%) | {'PASS' if v['pass'] else 'FAIL'} | "
-            f"{v['basis']} |"
+    verdicts = [
+        (
+            v["budget"],
+            f"{v['value']:.3f} {v['unit']}",
+            f"{v['limit']:g} {v['unit']}",
+            f"{v['margin']:+.3f} {v['unit']} ({v['margin_pct']:+.0f}%)",
+            "PASS" if v["pass"] else "FAIL",
+            v["basis"],
         )
-    return "\n".join(out)
+        for v in report["verdicts"]
+    ]
+    return "\n\n".join(
+        (
+            markdown_table(("measure", "value"), rows),
+            markdown_table(("budget", "value", "limit", "margin", "verdict", "basis"), verdicts),
+        )
+    )
 
 
 def _where_cell(report: dict) -> str:

@@ -8,6 +8,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from edgebc.runtime import tables
+
 #: Marker style per event kind on the maps (matplotlib marker, colour).
 EVENT_STYLE = {"collision": ("X", "red"), "red_light": ("s", "orange"), "stop_sign": ("D", "purple")}
 
@@ -27,9 +29,7 @@ def _fmt(v) -> str:
 
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(_fmt(v) for v in r) + " |" for r in rows]
-    return "\n".join(lines)
+    return tables.markdown_table(header, rows, fmt=_fmt)
 
 
 EPISODE_COLUMNS = (("episode", "id"), ("ok", "success"), ("end", "termination"), ("compl %", "completion_pct"),
