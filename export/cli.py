@@ -13,7 +13,10 @@ from edgebc.bc.checkpoint import XGB_HEAD
 from edgebc.runtime import manifest
 from edgebc.runtime.cli import ArgumentParser, float_in, int_in, progress, run_cli
 from edgebc.runtime.outputs import OutputKind, check_output_dir
+from edgebc.runtime.tables import markdown_table
 
+from . import byo
+from .errors import ExportError
 from .onnx_export import MIN_OPSET
 from .quantize import CALIB_METHODS
 
@@ -27,7 +30,7 @@ def build_parser() -> ArgumentParser:
         "an XGBoost head (head.xgb.json beside policy.pt) a 'hybrid' one (ONNX backbone + Treelite/TL2cgen trees). "
         "The export fails, leaving nothing behind, when the bundle decides differently from the checkpoint. "
         "(Make a signing key with: edge-export keygen --out DIR.)"))
-    p.add_argument("ckpt", help="run folder or policy.pt written by edge-train")
+    p.add_argument("ckpt", nargs="?", help="run folder or policy.pt written by edge-train (or see --onnx/--torch)")
     p.add_argument(
         "--out", required=True, help="bundle folder to write; an existing one is replaced only if a bundle or empty"
     )
@@ -71,6 +74,7 @@ def build_parser() -> ArgumentParser:
         "public key load the bundle's compiled tree library",
     )
     p.add_argument("--json", action="store_true", help="print the manifest as JSON instead of the summary table")
+    byo.add_arguments(p)
     return p
 
 
@@ -102,9 +106,14 @@ def _main(argv: Sequence[str] | None) -> int:
     if argv[:1] == ["keygen"]:
         return _keygen(argv[1:])
     args = build_parser().parse_args(argv)
-    ckpt = Path(args.ckpt)
-    xgb_head = ckpt.with_name(XGB_HEAD) if ckpt.is_file() else None  # read from beside a policy.pt given as a file
-    inputs = [ckpt, xgb_head, args.calib, args.parity, args.sign]
+    if byo.wants(args):
+        inputs = [args.onnx, args.weights, args.xgboost, args.backbone_onnx, args.calib, args.parity, args.sign]
+    elif not args.ckpt:
+        raise ExportError("nothing to export: give CKPT (a run folder or policy.pt), --onnx, --torch or --xgboost")
+    else:
+        ckpt = Path(args.ckpt)
+        xgb_head = ckpt.with_name(XGB_HEAD) if ckpt.is_file() else None  # read from beside a policy.pt given as a file
+        inputs = [ckpt, xgb_head, args.calib, args.parity, args.sign]
     check_output_dir(args.out, BUNDLE_OUTPUT, inputs=inputs, force=args.force)
     from .bundle import export_bundle
 
@@ -117,22 +126,25 @@ def _main(argv: Sequence[str] | None) -> int:
             started.append(label)
             bar.set_postfix_str(label)
 
-        m = export_bundle(
-            args.ckpt,
-            args.out,
-            int8=args.int8,
-            calib=args.calib,
-            calib_method=args.calib_method,
-            calib_size=args.calib_size,
-            parity=args.parity,
-            parity_size=args.parity_size,
-            min_agreement=args.min_agreement,
-            compile_trees=not args.no_compile,
-            opset=args.opset,
-            name=args.name,
-            sign_key=args.sign,
-            on_step=on_step,
-        )
+        if byo.wants(args):
+            m = byo.export_from_args(args, on_step)
+        else:
+            m = export_bundle(
+                args.ckpt,
+                args.out,
+                int8=args.int8,
+                calib=args.calib,
+                calib_method=args.calib_method,
+                calib_size=args.calib_size,
+                parity=args.parity,
+                parity_size=args.parity_size,
+                min_agreement=args.min_agreement,
+                compile_trees=not args.no_compile,
+                opset=args.opset,
+                name=args.name,
+                sign_key=args.sign,
+                on_step=on_step,
+            )
     if args.json:
         json.dump(m, sys.stdout, indent=2)
         print()
@@ -149,18 +161,18 @@ def summary(m: dict, out) -> str:
         f"{m['image_spec']['height']}x{m['image_spec']['width']}",
         f"signed by {m['signer']['fingerprint']}" if m.get("signer") else "unsigned (edge-export --sign KEY signs it)",
         "",
-        "| artifact | role | bytes |",
-        "|---|---|---:|",
-    ]
-    lines += [f"| {a['path']} | {a['role']} | {a['bytes']:,} |" for a in m["artifacts"]]
-    lines += [
+        markdown_table(
+            ("artifact", "role", "bytes"),
+            [(a["path"], a["role"], f"{a['bytes']:,}") for a in m["artifacts"]],
+            align="llr",
+        ),
         "",
         f"parity on {par['set']['frames']} frames ({par['set']['kind']}: {par['set']['source']})",
-        "| check | vs | agreement | max abs prob diff |",
-        "|---|---|---:|---:|",
-    ]
-    lines += [
-        f"| {k} | {c['vs']} | {c['agreement']:.4f} | {c['max_abs_prob_diff']:.2e} |" for k, c in par["checks"].items()
+        markdown_table(
+            ("check", "vs", "agreement", "max abs prob diff"),
+            [(k, c["vs"], f"{c['agreement']:.4f}", f"{c['max_abs_prob_diff']:.2e}") for k, c in par["checks"].items()],
+            align="llrr",
+        ),
     ]
     if "accuracy" in par:
         lines.append("accuracy: " + ", ".join(f"{k} {v:.4f}" for k, v in par["accuracy"].items()))

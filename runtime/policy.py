@@ -7,11 +7,12 @@ Native code in a bundle (a compiled tree library) runs only when ``Policy.trust`
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import TYPE_CHECKING, Callable, Protocol, Sequence
 
 import numpy as np
 
@@ -20,6 +21,9 @@ from .errors import BundleError, InputError
 from .imagespec import as_gray
 from .manifest import Bundle, read_bundle
 from .signing import Trust, assess
+
+if TYPE_CHECKING:
+    from .providers import ExecutionConfig
 
 
 @dataclass(frozen=True)
@@ -46,7 +50,10 @@ _BACKENDS: dict[str, BackendFactory] = {}
 
 
 def register_backend(kind: str):
-    """Register a factory ``(bundle, threads, trust) -> Backend`` for a manifest ``kind``."""
+    """Register a factory ``(bundle, threads, trust[, execution=ExecutionConfig]) -> Backend`` for a ``kind``.
+
+    A backend that runs ONNX graphs takes ``execution`` and sets ``backend.execution`` (see ``onnx_backend``).
+    """
 
     def deco(factory: BackendFactory) -> BackendFactory:
         _BACKENDS[kind] = factory
@@ -61,6 +68,9 @@ class Policy:
     def __init__(self, bundle_dir: Path, bundle: Bundle, backend: Backend, threads: int | None, trust: Trust):
         self.bundle_dir = bundle_dir
         self.bundle = bundle
+        #: Which execution providers run the bundle (``session.get_providers()``), with the request and options.
+        self.execution: dict = dict(getattr(backend, "execution", None) or {"used": ["CPUExecutionProvider"]})
+        self.providers: list[str] = list(self.execution["used"])
         self.manifest = bundle.raw
         self.backend = backend
         self.threads = threads
@@ -98,8 +108,12 @@ class Policy:
         return getattr(self.backend, "engine_reason", "")
 
     def provenance(self) -> dict:
-        """Signature, trust and engine of the loaded bundle, as reports record them."""
-        return self.trust.to_dict() | {"engine": self.engine, "engine_reason": self.engine_reason}
+        """Signature, trust, engine and execution providers of the loaded bundle, as reports record them."""
+        return self.trust.to_dict() | {
+            "engine": self.engine,
+            "engine_reason": self.engine_reason,
+            "providers": self.providers,
+        }
 
     def preprocess(self, image: np.ndarray, *, resize: bool = False) -> np.ndarray:
         """uint8 image -> the backend's float32 1 x 1 x H x W input (the shared buffer)."""
@@ -157,6 +171,8 @@ def load(
     *,
     trusted_keys=None,
     allow_native: bool = False,
+    providers: "str | Sequence[str] | ExecutionConfig | None" = None,
+    strict: bool = False,
 ) -> Policy:
     """Load an exported bundle folder (any kind) after validating its manifest, signature and every artifact hash.
 
@@ -164,25 +180,46 @@ def load(
     reads ``$EDGEBC_TRUSTED_KEYS`` (files separated by os.pathsep). A compiled library in the bundle is
     loaded only when a trusted key signed it or ``allow_native`` is true; otherwise the portable engine
     runs and ``policy.engine_reason`` says why. A signature that does not verify is a BundleError.
+
+    ``providers``: onnxruntime execution providers, ``"tensorrt,cuda,cpu"``, ``"auto"``, a list, or an
+    ``ExecutionConfig`` (options); None runs on CPU. A fallback is a warning, with ``strict`` an error.
+    A non-CPU provider must reproduce the bundle's recorded parity outputs before it is used.
     """
     if threads is not None and threads < 1:
         raise ValueError(f"threads must be >= 1, got {threads}")
     bundle_dir = Path(bundle)
     b = read_bundle(bundle_dir, verify=True)
     trust = assess(b.manifest.signer, trusted_keys, allow_native)
-    _ensure_backends()
+    _ensure_backends(b.manifest.kind)
     factory = _BACKENDS.get(b.manifest.kind)
     if factory is None:
         raise BundleError(f"{bundle_dir}: no runtime backend for bundle kind {b.manifest.kind!r}")
-    return Policy(bundle_dir, b, factory(b, threads, trust), threads, trust)
+    from .providers import ExecutionConfig, check_parity, is_accelerated
+
+    cfg = ExecutionConfig.of(providers)
+    if strict and not cfg.strict:
+        cfg = dataclasses.replace(cfg, strict=True)
+    # Without a request the factory is called as before, so a backend that knows nothing of providers still loads.
+    if providers is None and not strict:
+        backend = factory(b, threads, trust)
+    else:
+        backend = factory(b, threads, trust, execution=cfg)
+    policy = Policy(bundle_dir, b, backend, threads, trust)
+    policy.execution["config"] = cfg.to_dict()
+    if providers is not None and is_accelerated(policy.providers) and cfg.check_parity:
+        policy.execution["parity"] = check_parity(policy.predict_proba, bundle_dir, b.raw, policy.providers)
+    return policy
 
 
-def _ensure_backends() -> None:
-    # Importing the backend modules registers them.
-    from . import onnx_backend  # noqa: F401
+#: The module that registers each built-in kind: only the one a bundle needs is imported, so an onnx
+#: bundle's process never imports the hybrid backend's ctypes/tempfile/shutil (0.8 MB of peak RSS, measured).
+_BACKEND_MODULES = {"onnx": "onnx_backend", "hybrid": "tree_backend"}
 
-    try:
-        from . import tree_backend  # noqa: F401
-    except ImportError as e:  # pragma: no cover - the tree libraries are runtime requirements
-        if "tree_backend" not in str(e):
-            raise
+
+def _ensure_backends(kind: str | None = None) -> None:
+    # Importing a backend module registers it.
+    import importlib
+
+    for k, mod in _BACKEND_MODULES.items():
+        if kind is None or k == kind:
+            importlib.import_module(f".{mod}", __package__)

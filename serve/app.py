@@ -40,6 +40,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.cli import ArgumentParser, add_trust_args, run_cli, trust_kwargs
 from edgebc.runtime.errors import EdgeBCError
+from edgebc.runtime.providers import add_provider_arguments, config_from_args
 
 from .decode import JSON_TYPE, RAW_TYPE, ImageBody, ImageDecoder, RequestError
 from .docs import add_offline_docs
@@ -94,6 +95,7 @@ def create_app(
     trusted_keys: Sequence[str] | None = None,
     allow_native: bool = False,
     teleop: dict | None = None,
+    execution: dict | None = None,
 ) -> FastAPI:
     """The FastAPI app serving ``bundle``; loads it now, so a bad bundle fails here (BundleError), not on a request.
 
@@ -119,7 +121,13 @@ def create_app(
         raise ValueError(f"max_body_bytes must be >= 1, got {max_body_bytes}")
     if token is not None and not token:
         raise ValueError("token must not be empty (None for no token)")
-    policy = load(bundle, threads=threads or 1, trusted_keys=trusted_keys, allow_native=allow_native)
+    from edgebc.runtime.providers import ExecutionConfig
+
+    # ``execution``: an ExecutionConfig as a dict (it travels to --workers processes as JSON); None runs on CPU.
+    providers = ExecutionConfig(**execution) if execution else None
+    policy = load(
+        bundle, threads=threads or 1, trusted_keys=trusted_keys, allow_native=allow_native, providers=providers
+    )
     recorder = (
         DemoRecorder(record_dir, meta={"image_spec": policy.manifest["image_spec"], "bundle": policy.name})
         if record_dir is not None
@@ -130,7 +138,14 @@ def create_app(
     infer_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="edgebc-infer")
     inline = policy.median_act_ms(frames=5) < INLINE_MAX_MS  # a few ms at start-up
     io_pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="edgebc-io")
-    metrics = Metrics({"name": policy.name, "kind": policy.kind, "precision": policy.precision})
+    metrics = Metrics(
+        {
+            "name": policy.name,
+            "kind": policy.kind,
+            "precision": policy.precision,
+            "providers": ",".join(policy.providers),
+        }
+    )
     token_bytes = token.encode() if token else None
     manifest = without_host_paths(policy.manifest)
 
@@ -316,7 +331,7 @@ def create_app(
 
     @app.get("/model", summary="The bundle manifest the server loaded (absolute paths cut to file names)")
     async def model():
-        return manifest
+        return manifest | {"execution": {"providers": policy.providers}}
 
     @app.get("/metrics", response_class=PlainTextResponse, summary="Prometheus text-format metrics")
     async def prom():
@@ -419,6 +434,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--access-log", action="store_true", help="log every request (costs throughput)")
     add_trust_args(p)
     add_teleop_arguments(p)
+    add_provider_arguments(p)
     return p
 
 
@@ -462,6 +478,7 @@ def _main(argv: Sequence[str] | None) -> int:
         "body_timeout": args.request_timeout,
         **trust_kwargs(args),
         "teleop": teleop_options(args),
+        "execution": cfg.to_dict() if (cfg := config_from_args(args)) else None,
     }
     app = create_app(**config)  # a bad bundle fails here, before binding
     if token is None and not loopback:
@@ -470,8 +487,8 @@ def _main(argv: Sequence[str] | None) -> int:
             file=sys.stderr,
         )
     print(
-        f"edge-serve: {app.state.policy!r} on http://{args.host}:{args.port} (docs at /docs"
-        f"{', drive page at /' if args.teleop else ''})",
+        f"edge-serve: {app.state.policy!r} on {', '.join(app.state.policy.providers)}, "
+        f"http://{args.host}:{args.port} (docs at /docs{', drive page at /' if args.teleop else ''})",
         file=sys.stderr,
         flush=True,
     )

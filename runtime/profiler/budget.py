@@ -48,10 +48,17 @@ def profile_bundle(
     min_seconds: float = 2.0,
     warmup: int = 50,
     max_frames: int = 50_000,
+    providers=None,
+    on: str | None = None,
+    remote_python: str = "python3",
     trusted_keys: Sequence[str | os.PathLike] | None = None,
     allow_native: bool = False,
 ) -> dict:
-    """Measure ``bundle`` under ``profile`` (a DeviceProfile or a name/path) and judge it against the budgets."""
+    """Measure ``bundle`` under ``profile`` (a DeviceProfile or a name/path) and judge it against the budgets.
+
+    ``on``: a command prefix reaching the device itself (``ssh pi@scooter``); the figures are then
+    MEASURED ON DEVICE with the profile's thread count, and no speed estimate is applied.
+    """
     prof = profile if isinstance(profile, DeviceProfile) else load_profile(profile)
     bundle_dir = Path(bundle)
     manifest = read_manifest(bundle_dir, verify=True)  # fail fast, in one line, before starting a process
@@ -65,6 +72,8 @@ def profile_bundle(
     # Pin to as many cores as the device has when the host has more, so thread pools cannot spread wider.
     cores = prof.default_mode.cores if prof.default_mode else prof.hardware.cores
     pin = avail[:cores] if len(avail) > cores else None
+    if on:  # the device itself: its own cores, the profile's threads, nothing emulated
+        threads, pin = prof.threads, None
     raw = measure(
         bundle_dir,
         imgs,
@@ -74,9 +83,14 @@ def profile_bundle(
         warmup=warmup,
         max_frames=max_frames,
         cpus=pin,
+        providers=providers,
+        on=on,
+        remote_python=remote_python,
         trusted_keys=trusted_keys,
         allow_native=allow_native,
     )
+    if on:
+        host = raw["host"]
 
     samples = {k: (np.asarray(v, dtype=np.float64) / 1e6) for k, v in raw["samples_ns"].items()}
     total = samples["preprocess"] + samples["inference"] + samples["postprocess"]
@@ -89,9 +103,9 @@ def profile_bundle(
     peak_mb = mem["end"]["VmHWM"] / 1024
     facts = _bundle_facts(bundle_dir, manifest) | {"provenance": raw["provenance"]}
 
-    emul = _emulation(prof, host, threads, pin, raw)
+    emul = _emulation(prof, host, threads, pin, raw) if not on else _on_device(prof, host, threads, on, raw)
     est = None
-    if prof.speed_estimate is not None:
+    if prof.speed_estimate is not None and not on:
         f = prof.speed_estimate.relative_speed
         est = {
             "relative_speed": f,
@@ -110,8 +124,8 @@ def profile_bundle(
         if est
         else (
             lat["p99"],
-            "measured on this host"
-            + ("" if emul["same_arch"] else f" ({host['machine']}, not {prof.hardware.arch}; no speed estimate)"),
+            ("MEASURED ON DEVICE" if on else "measured on this host")
+            + ("" if emul["same_arch"] or on else f" ({host['machine']}, not {prof.hardware.arch}; no speed estimate)"),
         )
     )
     verdicts = [
@@ -121,7 +135,8 @@ def profile_bundle(
             peak_mb,
             b.memory_mb,
             "MB",
-            f"measured on this host: VmHWM of the policy process (pid {raw['pid']})",
+            f"{'MEASURED ON DEVICE' if on else 'measured on this host'}: VmHWM of the policy process "
+            f"(pid {raw['pid']})",
             "peak RSS of the whole policy process",
         ),
         _verdict(
@@ -133,7 +148,7 @@ def profile_bundle(
             "size on disk",
         ),
     ]
-    warnings = _warnings(lat, raw, host, emul)
+    warnings = raw.get("provider_warnings", []) + _warnings(lat, raw, host, emul)
     return {
         "format": REPORT_FORMAT,
         "format_version": REPORT_VERSION,
@@ -143,6 +158,10 @@ def profile_bundle(
         "profile": prof.to_dict(),
         "host": host | {"onnxruntime": raw["onnxruntime"]},
         "emulation": emul,
+        # Where the latency and memory figures come from: this host (emulating the profile) or the device itself.
+        "measured_on": "DEVICE" if on else "host",
+        # The execution providers the policy process really ran on (session.get_providers()), with their options.
+        "execution": raw.get("execution") or {"used": ["CPUExecutionProvider"]},
         "inputs": {
             "source": source,
             "unique_frames": int(min(len(imgs), MAX_UNIQUE_FRAMES)),
@@ -201,6 +220,25 @@ def _verdict(name: str, value: float, limit: float, unit: str, basis: str, what:
         "margin": limit - value,
         "margin_pct": 100.0 * (limit - value) / limit,
         "basis": basis,
+    }
+
+
+def _on_device(prof: DeviceProfile, host: dict, threads: int, on: str, raw: dict) -> dict:
+    summary = (
+        f"MEASURED ON DEVICE through `{on}`: {host['machine']} ({host['cpu']}, {host['cpus_available']} cores), "
+        f"{threads} thread{'s' if threads != 1 else ''}, python {raw.get('python')}"
+    )
+    return {
+        "summary": summary,
+        "measured_on_device": True,
+        "prefix": on,
+        "same_arch": arch_family(host["machine"]) == arch_family(prof.hardware.arch),
+        "threads_requested": prof.threads,
+        "threads_used": threads,
+        "cpus_pinned": None,
+        "cpus_seen_by_policy": raw.get("cpus"),
+        "emulated": [],
+        "not_emulated": ["nothing: latency, memory and CPU figures are the device's own"],
     }
 
 

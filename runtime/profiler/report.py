@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic import atomic_write_json, atomic_write_text, staged_dir
+from ..tables import markdown_table
 from .budget import STAGES
 
 
@@ -16,6 +17,8 @@ def summary_table(report: dict) -> str:
     lat, st, t, m = report["timing"]["latency_ms"], report["timing"]["stages_ms"], report["timing"], report["memory"]
     est = report["estimate"]
     rows = [
+        ("measured on", _where_cell(report)),
+        ("execution providers", _providers_cell(report.get("execution"))),
         ("load", f"{t['load_ms']:.1f} ms"),
         ("first inference", f"{t['first_inference_ms']:.2f} ms"),
         ("frames timed", f"{lat['n']} in {report['run']['seconds']:.2f} s (warm-up {report['run']['warmup']})"),
@@ -37,27 +40,54 @@ def summary_table(report: dict) -> str:
                 f"(host x 1/{est['relative_speed']:g}; {est['confidence']} estimate)",
             )
         )
-    out = [
-        "| measure | value |",
-        "|---|---|",
-        *(f"| {a} | {b} |" for a, b in rows),
-        "",
-        "| budget | value | limit | margin | verdict | basis |",
-        "|---|---|---|---|---|---|",
-    ]
-    for v in report["verdicts"]:
-        out.append(
-            f"| {v['budget']} | {v['value']:.3f} {v['unit']} | {v['limit']:g} {v['unit']} | "
-            f"{v['margin']:+.3f} {v['unit']} ({v['margin_pct']:+.0f}%) | {'PASS' if v['pass'] else 'FAIL'} | "
-            f"{v['basis']} |"
+    verdicts = [
+        (
+            v["budget"],
+            f"{v['value']:.3f} {v['unit']}",
+            f"{v['limit']:g} {v['unit']}",
+            f"{v['margin']:+.3f} {v['unit']} ({v['margin_pct']:+.0f}%)",
+            "PASS" if v["pass"] else "FAIL",
+            v["basis"],
         )
-    return "\n".join(out)
+        for v in report["verdicts"]
+    ]
+    return "\n\n".join(
+        (
+            markdown_table(("measure", "value"), rows),
+            markdown_table(("budget", "value", "limit", "margin", "verdict", "basis"), verdicts),
+        )
+    )
+
+
+def _where_cell(report: dict) -> str:
+    h = report["host"]
+    if report.get("measured_on") == "DEVICE":
+        return f"MEASURED ON DEVICE: {h['machine']}, {h['cpu']} (through `{report['emulation']['prefix']}`)"
+    return f"this host ({h['machine']}, {h['cpu']})" + (
+        ", latency ESTIMATED for the device" if report["estimate"] else ""
+    )
+
+
+def _providers_cell(execution: dict | None) -> str:
+    ex = execution or {"used": ["CPUExecutionProvider"]}
+    used = ", ".join(p.removesuffix("ExecutionProvider") for p in ex["used"])
+    opts = [o for o in ex.get("provider_options", []) if o]
+    par = ex.get("parity")
+    extra = f"; options {opts}" if opts else ""
+    if par:
+        extra += (
+            f"; parity {par['agreement']:.4f} on {par['frames']} recorded frames"
+            if par.get("checked")
+            else "; parity unchecked"
+        )
+    return used + extra
 
 
 def render_markdown(report: dict) -> str:
     p, b, e = report["profile"], report["bundle"], report["emulation"]
     lines = [
-        f"# edge-profile: {b['name']} on {p['name']}",
+        f"# edge-profile: {b['name']} on {p['name']}"
+        + (" (MEASURED ON DEVICE)" if report.get("measured_on") == "DEVICE" else ""),
         "",
         f"Bundle `{b['path']}` ({b['kind']}, {b['precision']}), profile **{p['name']}** — {p['description']}",
         "",
@@ -134,10 +164,18 @@ def plot_histogram(report: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def write_report(report: dict, out_dir: str | os.PathLike) -> Path:
-    """profile.json, profile.md and latency_hist.png, written together or not at all."""
+def write_report(report: dict, out_dir: str | os.PathLike) -> list[str]:
+    """profile.json, profile.md and latency_hist.png, written together or not at all; returns the file names.
+
+    Without matplotlib (the ``reports`` extra) the histogram is left out and the JSON and Markdown still written.
+    """
+    from ..extras import available
+
+    names = ["profile.json", "profile.md"]
     with staged_dir(out_dir) as tmp:
         atomic_write_json(tmp / "profile.json", report)
         atomic_write_text(tmp / "profile.md", render_markdown(report))
-        plot_histogram(report, tmp / "latency_hist.png")
-    return Path(out_dir)
+        if available("matplotlib"):
+            plot_histogram(report, tmp / "latency_hist.png")
+            names.append("latency_hist.png")
+    return names

@@ -12,11 +12,12 @@ import json
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 
-from .stats import proc_status_kb
+from .stats import host_facts, proc_status_kb
 
 #: The policy process must stay torch-free and must not drag in the training or simulator stages.
 HEAVY_MODULES = ("torch", "edgebc.bc", "edgebc.simharness", "matplotlib", "cv2", "scipy", "treelite", "tl2cgen")
@@ -24,7 +25,7 @@ HEAVY_MODULES = ("torch", "edgebc.bc", "edgebc.simharness", "matplotlib", "cv2",
 
 def run(spec: dict) -> dict:
     """Measure as ``spec`` says; returns the raw result (raises EdgeBCError/OSError/ValueError on bad input)."""
-    result: dict = {"pid": os.getpid()}
+    result: dict = {"pid": os.getpid(), "python": sys.executable, "host": host_facts()}
     if spec.get("cpus"):
         os.sched_setaffinity(0, spec["cpus"])
     result["cpus"] = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
@@ -33,15 +34,22 @@ def run(spec: dict) -> dict:
     import onnxruntime
 
     from ..policy import load
+    from ..providers import ExecutionConfig, ProviderFallbackWarning
 
     result["import_ms"] = (time.perf_counter() - t) * 1e3
     result["onnxruntime"] = onnxruntime.__version__
     mem["after_import"] = proc_status_kb()
     images = np.load(spec["frames"])
     t = time.perf_counter()
+    execution = ExecutionConfig(**spec["execution"]) if spec.get("execution") else None
     trust = {"trusted_keys": spec["trusted_keys"], "allow_native": spec["allow_native"]}
-    policy = load(spec["bundle"], threads=spec["threads"], **trust)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ProviderFallbackWarning)
+        policy = load(spec["bundle"], threads=spec["threads"], providers=execution, **trust)
+    # A fallback warning would be lost on this process's stderr: it goes into the result and the report.
+    result["provider_warnings"] = [str(w.message) for w in caught if issubclass(w.category, ProviderFallbackWarning)]
     result["load_ms"] = (time.perf_counter() - t) * 1e3
+    result["execution"] = policy.execution
     result["provenance"] = policy.provenance()
     mem["after_load"] = proc_status_kb()
     resize = images.shape[1:3] != policy.spec.shape
