@@ -42,9 +42,10 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Any, Callable, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator
+import msgspec
 
 from edgebc.runtime.errors import EdgeBCError
+from edgebc.runtime.versioned import describe_validation_error
 
 from ..world.town import SCALES
 from .suite import HELD_OUT_TOWN_SEEDS_FROM, RouteCase, Suite, SuiteError, episode_seed
@@ -97,17 +98,64 @@ def _set(section: str, key: str) -> Callable[[EpisodePlan, Any], None]:
     return apply
 
 
-register_axis(Axis("latency_ms", Annotated[float, Field(ge=0.0)], _set("run", "latency_ms"),
+register_axis(Axis("latency_ms", Annotated[float, msgspec.Meta(ge=0.0)], _set("run", "latency_ms"),
                    "fixed in-loop latency per action, ms"))
-register_axis(Axis("control_hz", Annotated[float, Field(gt=0.0, le=120.0)], _set("run", "control_hz"),
+register_axis(Axis("control_hz", Annotated[float, msgspec.Meta(gt=0.0, le=120.0)], _set("run", "control_hz"),
                    "control rate, Hz"))
-register_axis(Axis("town_seed", Annotated[int, Field(ge=0)], lambda p, v: p.suite.update(town_seeds=[v]),
+register_axis(Axis("town_seed", Annotated[int, msgspec.Meta(ge=0)], lambda p, v: p.suite.update(town_seeds=[v]),
                    "generated town seed (one row per town)", suite_level=True))
 register_axis(Axis("town_scale", Literal[tuple(sorted(SCALES))], _set("suite", "town_scale"),
                    "town generator scale", suite_level=True))
 
 
 # ---- the schema ------------------------------------------------------------------------------
+
+
+class SuiteSpec(msgspec.Struct, forbid_unknown_fields=True):
+    file: str | None = None
+    town_seeds: list[Annotated[int, msgspec.Meta(ge=0)]] | str | int = HELD_OUT_TOWN_SEEDS_FROM
+    routes_per_town: Annotated[int, msgspec.Meta(ge=1)] = 2
+    town_scale: Literal[tuple(sorted(SCALES))] | None = None
+    town_file: str | None = None
+
+
+class RunSpec(msgspec.Struct, forbid_unknown_fields=True):
+    max_time_s: Annotated[float, msgspec.Meta(gt=0)] | None = None
+    threads: Annotated[int, msgspec.Meta(ge=1)] = 1
+
+
+def _sweep_model():
+    """The schema of a sweep file, its ``[axes]`` table built from the registered axes."""
+    axes = msgspec.defstruct(
+        "Axes",
+        [(a.name, Annotated[list[a.type], msgspec.Meta(min_length=1)] | None, None) for a in AXES.values()],
+        forbid_unknown_fields=True,
+    )
+    return msgspec.defstruct(
+        "SweepFile",
+        [
+            ("policies", Annotated[list[str], msgspec.Meta(min_length=1)]),
+            ("name", str | None, None),
+            ("seeds", Annotated[int, msgspec.Meta(ge=1)] | list[Annotated[int, msgspec.Meta(ge=0)]], 1),
+            ("suite", SuiteSpec, msgspec.field(default_factory=SuiteSpec)),
+            ("axes", axes | None, None),
+            ("run", RunSpec, msgspec.field(default_factory=RunSpec)),
+        ],
+        forbid_unknown_fields=True,
+    )
+
+
+def _town_seeds(value, where: str) -> list[int]:
+    if isinstance(value, list):
+        seeds = value
+    else:
+        try:
+            seeds = _seed_list(str(value))
+        except ValueError:
+            seeds = []
+    if not seeds or min(seeds) < 0:
+        raise SweepError(f"{where}: suite.town_seeds: expected a list of seeds >= 0 or a range such as \"1000-1003\"")
+    return seeds
 
 
 def _seed_list(text: str) -> list[int]:
@@ -120,67 +168,6 @@ def _seed_list(text: str) -> list[int]:
         else:
             seeds.append(int(part))
     return seeds
-
-
-class SuiteSpec(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    file: str | None = None
-    town_seeds: list[int] = [HELD_OUT_TOWN_SEEDS_FROM]
-    routes_per_town: int = Field(2, ge=1)
-    town_scale: str | None = None
-    town_file: str | None = None
-
-    @field_validator("town_seeds", mode="before")
-    @classmethod
-    def _seeds(cls, v):
-        if isinstance(v, (str, int)):
-            try:
-                v = _seed_list(str(v))
-            except ValueError:
-                raise ValueError("expected a list of seeds, or a range such as \"1000-1003\"") from None
-        if isinstance(v, list) and (not v or any(isinstance(s, int) and s < 0 for s in v)):
-            raise ValueError("town seeds must be a non-empty list of seeds >= 0")
-        return v
-
-
-class RunSpec(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    max_time_s: float | None = Field(None, gt=0)
-    threads: int = Field(1, ge=1)
-
-
-def _axes_model():
-    fields = {}
-    for a in AXES.values():
-        fields[a.name] = (list[a.type] | None, Field(None, min_length=1, description=a.help))
-    return create_model("Axes", __config__=ConfigDict(extra="forbid"), **fields)
-
-
-def _sweep_model():
-    return create_model(
-        "SweepFile",
-        __config__=ConfigDict(extra="forbid"),
-        name=(str | None, None),
-        policies=(list[str], Field(min_length=1)),
-        seeds=(int | list[int], 1),
-        suite=(SuiteSpec, SuiteSpec()),
-        axes=(_axes_model(), None),
-        run=(RunSpec, RunSpec()),
-    )
-
-
-def _error_line(where: str, err: ValidationError) -> str:
-    e = err.errors()[0]
-    key = "".join(f"[{p}]" if isinstance(p, int) else (f".{p}" if i else str(p)) for i, p in enumerate(e["loc"]))
-    msg = e["msg"]
-    if e["type"] == "extra_forbidden":
-        msg = "unknown key" + (f" (axes known: {', '.join(AXES)})" if e["loc"][:1] == ("axes",) else "")
-    elif e["type"] == "missing":
-        msg = "required key is missing"
-    more = f" (and {len(err.errors()) - 1} more)" if len(err.errors()) > 1 else ""
-    return f"{where}: {key or '(top level)'}: {msg}{more}"
 
 
 # ---- the loaded sweep ------------------------------------------------------------------------
@@ -260,11 +247,15 @@ def load_sweep(path: str | os.PathLike) -> Sweep:
 
 def sweep_from_dict(data: dict, base: Path = Path("."), where: str = "sweep") -> Sweep:
     try:
-        spec = _sweep_model().model_validate(data)
-    except ValidationError as e:
-        raise SweepError(_error_line(where, e)) from None
-    axes = {k: v for k, v in (spec.axes.model_dump() if spec.axes else {}).items() if v is not None}
-    suite = spec.suite.model_dump()
+        spec = msgspec.convert(data, _sweep_model())
+    except msgspec.ValidationError as e:
+        msg = describe_validation_error(e)
+        if msg.startswith("axes:") and "unknown field" in msg:
+            msg += f" (the axes are {', '.join(AXES)})"
+        raise SweepError(f"{where}: {msg}") from None
+    axes = {k: v for k, v in (msgspec.structs.asdict(spec.axes) if spec.axes else {}).items() if v is not None}
+    suite = msgspec.structs.asdict(spec.suite)
+    suite["town_seeds"] = _town_seeds(suite["town_seeds"], where)
     if suite["file"] and any(AXES[a].suite_level for a in axes):
         bad = next(a for a in axes if AXES[a].suite_level)
         raise SweepError(f"{where}: axes.{bad}: cannot vary the towns of a pinned suite.file")
@@ -279,8 +270,6 @@ def sweep_from_dict(data: dict, base: Path = Path("."), where: str = "sweep") ->
             Suite.load(suite["file"])
         except SuiteError as e:
             raise SweepError(f"{where}: suite.file: {e}") from None
-    if suite["town_scale"] is not None and suite["town_scale"] not in SCALES:
-        raise SweepError(f"{where}: suite.town_scale: expected one of {', '.join(sorted(SCALES))}")
     seeds = list(range(spec.seeds)) if isinstance(spec.seeds, int) else list(spec.seeds)
     if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
         raise SweepError(f"{where}: seeds: give a count >= 1 or a list of distinct seeds >= 0")
@@ -298,7 +287,7 @@ def sweep_from_dict(data: dict, base: Path = Path("."), where: str = "sweep") ->
         labels.add(ref.label)
         policies.append(ref)
     name = spec.name or Path(where).stem
-    return Sweep(name, policies, seeds, suite, axes, spec.run.model_dump(), source=where)
+    return Sweep(name, policies, seeds, suite, axes, msgspec.structs.asdict(spec.run), source=where)
 
 
 def config_key(config: dict) -> str:

@@ -102,7 +102,7 @@ def test_an_episode_that_raises_is_recorded_and_the_sweep_goes_on(tmp_path):
 
 @pytest.mark.parametrize("text, key", [
     ('policies = ["expert"]\n[axes]\nlatency_ms = [0, -5]\n', "axes.latency_ms[1]"),
-    ('policies = ["expert"]\n[axes]\nlatncy_ms = [0]\n', "axes.latncy_ms"),
+    ('policies = ["expert"]\n[axes]\nlatncy_ms = [0]\n', "axes: object contains unknown field `latncy_ms`"),
     ('policies = ["expert"]\n[axes]\ntown_scale = ["huge"]\n', "axes.town_scale[0]"),
     ('policies = ["expert"]\n[suite]\nroutes_per_town = 0\n', "suite.routes_per_town"),
     ('policies = ["expert"]\nseeds = "many"\n', "seeds"),
