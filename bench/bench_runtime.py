@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.common import write_result
+from edgebc.runtime.tables import markdown_table
 
 
 def train_inline(root: Path, n: int, epochs: int) -> Path:
@@ -30,15 +31,16 @@ def train_inline(root: Path, n: int, epochs: int) -> Path:
 
 
 def percentiles(samples_s: list[float], scale: float = 1e3) -> dict:
-    a = np.asarray(samples_s) * scale
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "mean": float(a.mean()),
-            "min": float(a.min()), "n": int(len(a))}
+    """The profiler's latency statistics of samples in seconds, scaled (1e3: ms, 1e6: us)."""
+    from edgebc.runtime.profiler import latency_stats
+
+    return latency_stats(np.asarray(samples_s) * scale)
 
 
 def time_policy(bundle: Path, threads: int, frames: np.ndarray, n: int, warmup: int) -> dict:
     from edgebc.runtime import load
 
-    policy = load(bundle, threads=threads)
+    policy = load(bundle, threads=threads, allow_native=True)  # bundles this benchmark exported itself
     for i in range(warmup):
         policy.act(frames[i % len(frames)])
     act, model = [], []
@@ -63,7 +65,7 @@ def time_tree_head(bundle: Path, frames: np.ndarray, n: int, warmup: int) -> dic
     """The tree head alone, one embedding per prediction, through the backend's own engine."""
     from edgebc.runtime import load
 
-    policy = load(bundle, threads=1)
+    policy = load(bundle, threads=1, allow_native=True)
     be = policy.backend
     embs = be.embed(frames[:64, None].astype(np.float32))
     for i in range(warmup):
@@ -148,13 +150,13 @@ def main(argv=None) -> int:
             },
         },
     }
-    print("| case | act p50 ms | act p99 ms | model p50 ms | python overhead p50 ms | engine |")
-    print("|---|---:|---:|---:|---:|---|")
-    for k, r in results.items():
-        print(
-            f"| {k} | {r['act_ms']['p50']:.3f} | {r['act_ms']['p99']:.3f} | {r['model_ms']['p50']:.3f} | "
-            f"{r['python_overhead_ms_p50']:.3f} | {r['engine']} |"
-        )
+    rows = [
+        (k, f"{r['act_ms']['p50']:.3f}", f"{r['act_ms']['p99']:.3f}", f"{r['model_ms']['p50']:.3f}",
+         f"{r['python_overhead_ms_p50']:.3f}", r["engine"])
+        for k, r in results.items()
+    ]
+    header = ("case", "act p50 ms", "act p99 ms", "model p50 ms", "python overhead p50 ms", "engine")
+    print(markdown_table(header, rows, align="lrrrrl"))
     for e, r in tree.items():
         print(f"tree head ({e}, {r['num_tree']} trees): p50 {r['us']['p50']:.1f} us, p99 {r['us']['p99']:.1f} us")
     write_result("runtime", out)

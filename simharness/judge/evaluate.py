@@ -17,8 +17,9 @@ reproducible run to run).
 from __future__ import annotations
 
 import os
+import tempfile
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -26,9 +27,13 @@ import numpy as np
 
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import atomic_write_json, atomic_write_text, staged_dir
-from edgebc.runtime.cli import ArgumentParser, progress, run_cli
+from edgebc.runtime.cli import ArgumentParser, add_trust_args, float_in, int_in, progress, run_cli, trust_kwargs
 from edgebc.runtime.errors import EdgeBCError
+from edgebc.runtime.outputs import OutputKind, check_output_dir
+from edgebc.runtime.providers import add_provider_arguments, config_from_args
 
+from ..pool import Backend, add_backend_args, backend_from_args, run_tasks
+from ..world.physics import PHYSICS_HZ
 from . import report
 from .scoring import EpisodeResult, Trace, aggregate, score_episode
 from .suite import (
@@ -45,6 +50,11 @@ from .suite import (
 
 #: Frames timed at startup to set the default (median) in-loop latency.
 LATENCY_PROBE_FRAMES = 30
+
+
+RESULTS_FORMAT = "edgebc.closed_loop_results"
+#: How ``edge-run --out`` recognises an earlier results folder it may replace.
+RESULTS_OUTPUT = OutputKind("results folder", "results.json", RESULTS_FORMAT)
 
 
 class EvalError(EdgeBCError):
@@ -68,6 +78,12 @@ class RunConfig:
     suite: str = ""
     # The expert's view only: a bundle is always driven on the image spec in its own manifest.
     image_spec: dict = field(default_factory=dict)
+    trusted_keys: list[str] | None = None  # public keys whose signed bundles may run native code; None: the env's
+    allow_native: bool = False
+    bundle_provenance: dict = field(default_factory=dict)  # signed, signer, trusted, engine of the loaded bundle
+    #: The execution providers asked for (an ExecutionConfig as a dict; empty: CPU); those used are in
+    #: bundle_provenance["providers"].
+    execution: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -101,8 +117,18 @@ def make_driver(cfg: RunConfig):
     if cfg.expert:
         return ExpertDriver()
     from edgebc.runtime import load
+    from edgebc.runtime.providers import ExecutionConfig
 
-    return PolicyDriver(load(cfg.bundle, threads=cfg.threads))
+    providers = ExecutionConfig(**cfg.execution) if cfg.execution else None
+    return PolicyDriver(
+        load(
+            cfg.bundle,
+            threads=cfg.threads,
+            trusted_keys=cfg.trusted_keys,
+            allow_native=cfg.allow_native,
+            providers=providers,
+        )
+    )
 
 
 def median_latency_ms(policy, frames: int = LATENCY_PROBE_FRAMES) -> float:
@@ -247,30 +273,61 @@ class EnvCache:
 
 # ---- workers ----------------------------------------------------------------------------------
 
-_WORKER: dict = {}
+
+@dataclass
+class _EpisodeWorker:
+    """A worker's state: the config with its local bundle path, the loaded driver, and its towns."""
+
+    cfg: RunConfig
+    driver: object
+    envs: EnvCache
+    keep_files: bool
+
+    def close(self) -> None:
+        self.envs.close()
 
 
-def _init_worker(cfg: RunConfig) -> None:
-    # One core per worker: parallelism comes from the episodes, not from thread pools inside each.
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    _WORKER["cfg"] = cfg
-    _WORKER["driver"] = make_driver(cfg)  # the bundle is loaded once per worker
-    _WORKER["envs"] = EnvCache(cfg)
+def _init_worker(arg: tuple[RunConfig, bool], files) -> _EpisodeWorker:
+    cfg, keep_files = arg
+    if cfg.bundle:  # the worker's copies on a Ray node
+        keys = [files.get(k, k) for k in cfg.trusted_keys] if cfg.trusted_keys is not None else None
+        cfg = replace(cfg, bundle=files.get("bundle", cfg.bundle), trusted_keys=keys)
+    return _EpisodeWorker(cfg, make_driver(cfg), EnvCache(cfg), keep_files)  # the bundle is loaded once per worker
 
 
-def _run_in_worker(case: RouteCase, out_dir: str | None) -> dict:
-    return run_episode(
-        case, _WORKER["cfg"], _WORKER["driver"], Path(out_dir) if out_dir else None, env=_WORKER["envs"].get(case)
-    )
+def _episode_task(worker, case: RouteCase) -> dict:
+    """One episode on a worker. Its maps and videos are written to a local temp folder and returned as bytes,
+    so a worker on another machine never needs the caller's output folder."""
+    w = worker.state
+    if case.town_file:
+        case = replace(case, town_file=worker.path(case.town_file))
+    if not w.keep_files:
+        return run_episode(case, w.cfg, w.driver, None, env=w.envs.get(case)) | {"files": {}}
+    with tempfile.TemporaryDirectory(prefix="edge-run-") as tmp:
+        out = run_episode(case, w.cfg, w.driver, Path(tmp), env=w.envs.get(case))
+        out["files"] = {p.relative_to(tmp).as_posix(): p.read_bytes() for p in Path(tmp).rglob("*") if p.is_file()}
+    return out
 
 
 def run_suite(
-    suite: Suite, cfg: RunConfig, workers: int = 1, out_dir: Path | None = None, show_progress: bool | None = None
+    suite: Suite,
+    cfg: RunConfig,
+    workers: int = 1,
+    out_dir: Path | None = None,
+    show_progress: bool | None = None,
+    backend: Backend | str = "process",
 ) -> dict:
-    """Run every case of ``suite`` (in ``workers`` processes) and return the results dict of results.json."""
+    """Run every case of ``suite`` (on ``workers`` processes, or Ray) and return the results dict of results.json."""
     cases = list(suite.cases)
     workers = max(1, min(int(workers), len(cases)))
-    outs: dict[str, dict] = {}
+    if isinstance(backend, str):
+        backend = Backend(backend, workers)
+    elif backend.kind == "process":
+        backend = replace(backend, workers=workers)
+    files = {"bundle": cfg.bundle} if cfg.bundle else {}
+    files |= {k: k for k in cfg.trusted_keys or () if cfg.bundle and Path(k).is_file()}
+    files |= {c.town_file: c.town_file for c in cases if c.town_file}
+    outs: list[dict] = []
     bar = progress(
         total=len(cases),
         desc=f"edge-run {suite.name}",
@@ -279,43 +336,25 @@ def run_suite(
     )
     t0 = time.perf_counter()
     try:
-        if workers == 1:
-            driver, envs = make_driver(cfg), EnvCache(cfg)
-            try:
-                for c in cases:
-                    outs[c.id] = run_episode(c, cfg, driver, out_dir, env=envs.get(c))
-                    bar.update(1)
-            finally:
-                envs.close()
-        else:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor, as_completed
-
-            with ProcessPoolExecutor(
-                workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=(cfg,)
-            ) as pool:
-                futs = {pool.submit(_run_in_worker, c, str(out_dir) if out_dir else None): c.id for c in cases}
-                try:
-                    for f in as_completed(futs):
-                        outs[futs[f]] = f.result()
-                        bar.update(1)
-                except BaseException:
-                    for f in futs:  # one failed episode (or ^C) fails the run: do not drive the rest
-                        f.cancel()
-                    raise
+        # errors="raise": one failed episode (or ^C) fails the run, and the rest are not driven
+        for o in run_tasks(_episode_task, cases, backend, init=_init_worker, init_arg=(cfg, out_dir is not None),
+                           files=files, bar=bar):
+            for rel, data in o.value.pop("files").items():
+                (Path(out_dir) / rel).parent.mkdir(parents=True, exist_ok=True)
+                (Path(out_dir) / rel).write_bytes(data)
+            outs.append(o.value)
     finally:
         bar.close()
     wall = time.perf_counter() - t0
-    ordered = [outs[c.id] for c in cases]
-    episodes = [o["episode"] for o in ordered]
-    timings = [o["timing"] for o in ordered]
+    episodes = [o["episode"] for o in outs]
+    timings = [o["timing"] for o in outs]
     fields = EpisodeResult.__dataclass_fields__
     results = [EpisodeResult(**{k: e[k] for k in fields}) for e in episodes]
     steps = sum(t["steps"] for t in timings)
     busy = sum(t["wall_s"] for t in timings)
     sim = sum(t["sim_time_s"] for t in timings)
     return {
-        "format": "edgebc.closed_loop_results",
+        "format": RESULTS_FORMAT,
         "format_version": 1,
         "config": cfg.to_dict() | {"workers": workers, "image_spec": _spec_dict(cfg)},
         "suite": suite.to_dict(),
@@ -324,6 +363,7 @@ def run_suite(
         "timing": {
             "wall_s": round(wall, 3),
             "workers": workers,
+            "backend": backend.kind,
             "steps": steps,
             "steps_per_s_per_worker": round(steps / busy, 2) if busy > 0 else None,
             "realtime_factor_per_worker": round(sim / busy, 2) if busy > 0 else None,
@@ -344,10 +384,12 @@ def _spec_dict(cfg: RunConfig) -> dict:
     return spec.to_dict() if spec is not None else {}
 
 
-def evaluate(suite: Suite, cfg: RunConfig, out: str | os.PathLike, workers: int = 1) -> dict:
+def evaluate(
+    suite: Suite, cfg: RunConfig, out: str | os.PathLike, workers: int = 1, backend: Backend | str = "process"
+) -> dict:
     """Run the suite and write ``out/`` atomically: results.json, summary.md, maps/*.png, videos/*.mp4."""
     with staged_dir(out) as tmp:
-        results = run_suite(suite, cfg, workers, tmp)
+        results = run_suite(suite, cfg, workers, tmp, backend=backend)
         atomic_write_json(tmp / "results.json", results)
         atomic_write_text(tmp / "summary.md", report.summary_markdown(results))
     return results
@@ -378,13 +420,18 @@ def build_parser() -> ArgumentParser:
     )
     g.add_argument(
         "--town-seed",
-        type=int,
+        type=int_in(0, 2**31 - 1),
         default=HELD_OUT_TOWN_SEEDS_FROM,
         help="first town seed of the default suite (edge-collect uses 0..999); with --town it seeds the route "
         "sampling in that layout (a layout's own params.seed only records how it was generated)",
     )
-    g.add_argument("--routes", type=int, default=10, help="episodes in the default suite")
-    g.add_argument("--routes-per-town", type=int, default=ROUTES_PER_TOWN, help="routes per town before the next seed")
+    g.add_argument("--routes", type=int_in(1, 100_000), default=10, help="episodes in the default suite")
+    g.add_argument(
+        "--routes-per-town",
+        type=int_in(1, 100_000),
+        default=ROUTES_PER_TOWN,
+        help="routes per town before the next seed",
+    )
     g.add_argument("--town", metavar="LAYOUT.json", help="drive a town layout file instead of generated towns")
     g.add_argument(
         "--town-scale", default=None, choices=sorted(SCALES), help="town generator scale (default: the generator's own)"
@@ -399,11 +446,14 @@ def build_parser() -> ArgumentParser:
     )
     g = p.add_argument_group("control and latency")
     g.add_argument(
-        "--control-hz", type=float, default=None, help="control rate (default: the --profile's rate, else 10)"
+        "--control-hz",
+        type=float_in(0, PHYSICS_HZ, lo_open=True),
+        default=None,
+        help="control rate (default: the --profile's rate, else 10)",
     )
     g.add_argument(
         "--latency-ms",
-        type=float,
+        type=float_in(0, 10_000),
         default=None,
         help="fixed in-loop latency per action (default: the bundle's median measured latency; 0 for --expert)",
     )
@@ -419,16 +469,33 @@ def build_parser() -> ArgumentParser:
         help="apply each frame's own measured latency (realistic, not reproducible)",
     )
     g.add_argument(
-        "--threads", type=int, default=None, help="onnxruntime threads per worker (default: 1, or the profile's)"
+        "--threads",
+        type=int_in(1, 1024),
+        default=None,
+        help="onnxruntime threads per worker (default: 1, or the profile's)",
     )
     g.add_argument(
-        "--max-time-s", type=float, default=None, help="episode time limit (default: scaled to route length)"
+        "--max-time-s",
+        type=float_in(0, 86_400, lo_open=True),
+        default=None,
+        help="episode time limit (default: scaled to route length)",
     )
     g = p.add_argument_group("execution and outputs")
-    g.add_argument("--workers", type=int, default=min(4, os.cpu_count() or 1), help="parallel worker processes")
-    g.add_argument("--out", metavar="DIR", help="output folder (default runs/edge-run-<name>)")
+    g.add_argument(
+        "--workers", type=int_in(1, 1024), default=min(4, os.cpu_count() or 1), help="parallel worker processes"
+    )
+    add_backend_args(g)
+    g.add_argument(
+        "--out",
+        metavar="DIR",
+        help="output folder (default runs/edge-run-<name>); an existing one is replaced only if it holds "
+        "edge-run results or is empty",
+    )
+    g.add_argument("--force", action="store_true", help="replace an --out folder that does not hold edge-run results")
     g.add_argument("--no-plots", action="store_true", help="skip the per-episode PNG maps")
     g.add_argument("--video", action="store_true", help="also write an MP4 per episode (path images beside the map)")
+    add_trust_args(p)
+    add_provider_arguments(p)
     return p
 
 
@@ -448,10 +515,6 @@ def _main(argv: Sequence[str] | None) -> int:
         raise EvalError("give either BUNDLE or --expert, not both")
     if not a.expert and not a.bundle and not a.save_suite:
         raise EvalError("nothing to drive: give a BUNDLE folder or --expert (see edge-run --help)")
-    if a.workers < 1:
-        raise EvalError(f"--workers must be >= 1, got {a.workers}")
-    if a.latency_ms is not None and a.latency_ms < 0:
-        raise EvalError(f"--latency-ms must be >= 0, got {a.latency_ms}")
     if sum(x is not None and x is not False for x in (a.latency_ms, a.profile, a.measured_latency or None)) > 1:
         raise EvalError("choose one of --latency-ms, --profile and --measured-latency")
 
@@ -461,16 +524,23 @@ def _main(argv: Sequence[str] | None) -> int:
 
         profile = load_profile(a.profile)
     control_hz = a.control_hz or (profile.budget.control_rate_hz if profile else 10.0)
-    if control_hz <= 0:
-        raise EvalError(f"--control-hz must be > 0, got {control_hz}")
     threads = a.threads or (profile.threads if profile else 1)
+    execution = config_from_args(a)
 
     policy = None
     if a.bundle:
         from edgebc.runtime import load
 
-        policy = load(a.bundle, threads=threads)  # fail fast (exit 2) on a missing or corrupt bundle
+        # Fail fast (exit 2) on a missing or corrupt bundle, or on a refused --providers request.
+        policy = load(a.bundle, threads=threads, providers=execution, **trust_kwargs(a))
 
+    name = "expert" if a.expert else (policy.name or Path(a.bundle).name) if policy else None
+    out = Path(a.out or f"runs/edge-run-{name}")
+    if policy is not None or a.expert:
+        inputs = [a.bundle, a.suite, a.town, a.profile, *(a.trusted_keys or [])]
+        check_output_dir(out, RESULTS_OUTPUT, inputs=inputs, force=a.force)
+        if a.save_suite and Path(a.save_suite).resolve().is_relative_to(out.resolve()):
+            raise EvalError(f"--save-suite {a.save_suite} lies inside --out {out}, which the results replace")
     suite = _build_suite(a)
     if a.save_suite:
         suite = resolve(suite, control_hz=control_hz)
@@ -490,7 +560,6 @@ def _main(argv: Sequence[str] | None) -> int:
     else:
         latency, source = 0.0, "none (expert)"
 
-    name = "expert" if a.expert else (policy.name or Path(a.bundle).name)
     cfg = RunConfig(
         bundle=str(Path(a.bundle).resolve()) if a.bundle else None,
         expert=a.expert,
@@ -503,11 +572,16 @@ def _main(argv: Sequence[str] | None) -> int:
         plots=not a.no_plots,
         video=a.video,
         suite=a.suite or suite.name,
+        execution=execution.to_dict() if execution else {},
+        trusted_keys=[str(Path(k).resolve()) for k in a.trusted_keys] if a.trusted_keys is not None else None,
+        allow_native=a.allow_native,
+        bundle_provenance=policy.provenance() if policy else {},
     )
-    out = Path(a.out or f"runs/edge-run-{name}")
-    results = evaluate(suite, cfg, out, workers=a.workers)
+    results = evaluate(suite, cfg, out, workers=a.workers, backend=backend_from_args(a, a.workers))
     lat = "measured per frame" if a.measured_latency else f"{latency:g} ms ({source})"
-    print(f"edge-run {name}: {len(suite)} episodes, latency {lat}, control {control_hz:g} Hz")
+    used = cfg.bundle_provenance.get("providers")
+    on = f", on {', '.join(used)}" if used else ""
+    print(f"edge-run {name}: {len(suite)} episodes, latency {lat}, control {control_hz:g} Hz{on}")
     print(report.summary_terminal(results))
     tm = results["timing"]
     print(

@@ -16,19 +16,20 @@ every 0.5 km.
 """
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from edgebc.runtime.atomic import atomic_write_json
 from edgebc.runtime.errors import EdgeBCError
+from edgebc.runtime.versioned import VERSION_KEY, check_format, parse_object, read_bytes
 
 from ..errors import SimError
 from ..world.town import HELD_OUT_TOWN_SEEDS_FROM, ControlMix
 
 FORMAT = "edgebc.suite"
 FORMAT_VERSION = 1
+FIX = "write suites with edge-run --save-suite FILE"
 ROUTES_PER_TOWN = 10
 #: The control mix of edge-run's default suite (a preset of ``ControlMix``).
 DEFAULT_EVAL_CONTROLS = "eval"
@@ -75,7 +76,7 @@ class Suite:
         return len(self.cases)
 
     def to_dict(self) -> dict:
-        return {"format": FORMAT, "format_version": FORMAT_VERSION, "name": self.name,
+        return {"format": FORMAT, VERSION_KEY: FORMAT_VERSION, "name": self.name,
                 "episodes": [c.to_dict() for c in self.cases]}
 
     def save(self, path: str | os.PathLike) -> Path:
@@ -94,23 +95,17 @@ class Suite:
         path = Path(path)
         if not path.is_file():
             raise SuiteError(f"suite file not found: {path} (write one with edge-run --save-suite FILE)")
-        try:
-            d = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise SuiteError(f"{path} is not valid JSON ({e})") from None
+        d = parse_object(read_bytes(path, error=SuiteError, fix=FIX), path, error=SuiteError, fix=FIX)
         return cls.from_dict(d, where=str(path), base=path.parent)
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "suite", base: Path | None = None) -> "Suite":
-        if not isinstance(d, dict) or d.get("format") != FORMAT:
-            raise SuiteError(f"{where}: not an edgebc route suite (expected \"format\": \"{FORMAT}\")")
-        unknown_top = set(d) - {"format", "format_version", "name", "episodes"}
+        if not isinstance(d, dict):
+            raise SuiteError(f"{where}: not an edgebc route suite (a JSON object with \"format\": \"{FORMAT}\")")
+        check_format(d, where, format=FORMAT, versions=FORMAT_VERSION, error=SuiteError, fix=FIX)
+        unknown_top = set(d) - {"format", VERSION_KEY, "name", "episodes"}
         if unknown_top:
             raise SuiteError(f"{where}: unknown key(s) {', '.join(sorted(unknown_top))}")
-        if d.get("format_version") != FORMAT_VERSION:
-            raise SuiteError(
-                f"{where}: format_version {d.get('format_version')!r} is not supported (expected {FORMAT_VERSION})"
-            )
         eps = d.get("episodes")
         if not isinstance(eps, list) or not eps:
             raise SuiteError(f"{where}: 'episodes' must be a non-empty list")

@@ -13,13 +13,13 @@ crossing approaches of one junction must never be green or yellow at the same ti
 from __future__ import annotations
 
 import difflib
-import json
 import math
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from edgebc.runtime.atomic import atomic_write_json
+from edgebc.runtime.versioned import VERSION_KEY, check_format, parse_object, read_bytes
 
 from ..errors import SimError
 
@@ -29,6 +29,7 @@ FORMAT_VERSION = 1
 KEYS = frozenset({"format", "format_version", "params", "sidewalk_m", "nodes", "roads", "traffic_lights",
                   "stop_signs", "obstacles", "buildings", "junctions"})
 LEGACY_VERSION_KEY = "version"
+FIX = "see edgebc.simharness.world.layout for the format (TownLayout.save writes it)"
 
 
 @dataclass(frozen=True)
@@ -149,7 +150,7 @@ class TownLayout:
 
     # ---- file format ---------------------------------------------------------------------
     def to_dict(self) -> dict:
-        d = {"format": FORMAT, "format_version": FORMAT_VERSION, "params": self.params, "sidewalk_m": self.sidewalk_m}
+        d = {"format": FORMAT, VERSION_KEY: FORMAT_VERSION, "params": self.params, "sidewalk_m": self.sidewalk_m}
         for key in ("nodes", "roads", "traffic_lights", "stop_signs", "obstacles", "buildings"):
             d[key] = [asdict(o) for o in getattr(self, key)]
         d["junctions"] = [n.id for n in self.junctions]  # informational; derived from road degrees
@@ -196,20 +197,19 @@ class TownLayout:
         path = Path(path)
         if not path.exists():
             raise SimError(f"town layout not found: {path}")
-        try:
-            d = json.loads(path.read_text())
-        except (UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise SimError(f"{path}: not a JSON town layout ({e})") from None
+        d = parse_object(read_bytes(path, error=SimError, fix=FIX), path, error=SimError, fix=FIX)
         return cls.from_dict(d, source=str(path))
 
 
 def _check_header(d: dict, source: str) -> None:
-    """One-line errors for an unsupported version and for unknown top-level keys (with the likely meant one)."""
-    if "format_version" in d and LEGACY_VERSION_KEY in d:
-        raise SimError(f"{source}: give format_version only (version is its old name)")
-    version = d.get("format_version", d.get(LEGACY_VERSION_KEY, FORMAT_VERSION))
-    if type(version) is not int or version != FORMAT_VERSION:
-        raise SimError(f"{source}: format_version {version!r} is not supported (expected {FORMAT_VERSION})")
+    """edgebc's one format/version check (``runtime.versioned``), then unknown top-level keys, each one line.
+    A hand-written layout may leave out format and version (it is read as the current one), and one written
+    before the key was renamed says ``version``."""
+    if VERSION_KEY in d and LEGACY_VERSION_KEY in d:
+        raise SimError(f"{source}: give {VERSION_KEY} only ({LEGACY_VERSION_KEY} is its old name)")
+    version = d.get(VERSION_KEY, d.get(LEGACY_VERSION_KEY, FORMAT_VERSION))
+    header = {"format": d.get("format", FORMAT), VERSION_KEY: version}
+    check_format(header, source, format=FORMAT, versions=FORMAT_VERSION, error=SimError, fix=FIX)
     for key in sorted(set(d) - KEYS - {LEGACY_VERSION_KEY}):
         near = difflib.get_close_matches(key, sorted(KEYS), n=1)
         hint = f" (did you mean {near[0]!r}?)" if near else ""
