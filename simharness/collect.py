@@ -1,9 +1,10 @@
 """``edge-collect``: drive the expert over routes and write a behavior-cloning dataset.
 
 Routes come in pairs A->B and B->A so that left and right turns balance. Work is split by route
-pair over worker processes; every pair has its own seed, and results are written in pair order,
-so the dataset depends on ``--seed`` and the town, never on ``--workers``. With DART noise
-(``--dart-prob``) the executed steering is sometimes perturbed while the label stays the expert's.
+pair over worker processes or Ray tasks (``simharness.pool``); every pair has its own seed, and results
+are written in pair order, so the dataset depends on ``--seed`` and the town, never on ``--workers``
+or ``--backend``. With DART noise (``--dart-prob``) the executed steering is sometimes perturbed while
+the label stays the expert's.
 
 Town seeds 0..999 are for collection (the default is 0); 1000 and up are kept for closed-loop
 evaluation, so a policy is judged in towns it never saw.
@@ -11,11 +12,11 @@ evaluation, so a policy is judged in towns it never saw.
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
-import signal
 import sys
 import time
-from collections import Counter, deque
+from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,8 +27,10 @@ from edgebc.runtime.dataset import OUTPUT as DATASET_OUTPUT
 from edgebc.runtime.dataset import DatasetWriter
 from edgebc.runtime.imagespec import VIEWS, ImageSpec
 from edgebc.runtime.outputs import check_output_dir
+from edgebc.runtime.tables import markdown_table
 
 from .errors import SimError
+from .pool import Backend, add_backend_args, backend_from_args, run_tasks
 from .world.layout import TownLayout
 from .world.town import CONTROL_PRESETS, HELD_OUT_TOWN_SEEDS_FROM, SCALES, ControlMix, generate_town
 
@@ -54,41 +57,43 @@ class Episode:
 
 
 # ---- worker side ---------------------------------------------------------------------------
-_ENVS: dict = {}
-_CFG: dict = {}
+@dataclass
+class _CollectWorker:
+    """A worker's state: the collection settings and the envs it built, one per town seed."""
+
+    cfg: dict
+    envs: dict = field(default_factory=dict)
+
+    def env_for(self, town_seed: int):
+        from .env import DrivingEnv
+
+        if town_seed not in self.envs:
+            cfg = self.cfg
+            layout = TownLayout.from_dict(cfg["layout"]) if cfg.get("layout") else generate_town(
+                town_seed, cfg["scale"], obstacles=cfg["obstacles"], controls=cfg["controls"])
+            self.envs[town_seed] = DrivingEnv(layout, town_seed=town_seed,
+                                              image_spec=ImageSpec.from_dict(cfg["image_spec"]))
+        return self.envs[town_seed]
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
+        self.envs.clear()
 
 
-def _init_pool_worker(cfg: dict) -> None:
-    # The driver process alone handles Ctrl-C and SIGTERM: it removes the staged dataset and stops the
-    # pool (Pool.terminate sends SIGTERM, which must end a worker quietly, not raise inside it).
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    _init_worker(cfg)
+def _init_worker(cfg: dict, files=None) -> _CollectWorker:
+    return _CollectWorker(cfg)
 
 
-def _init_worker(cfg: dict) -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    _CFG.clear()
-    _CFG.update(cfg)
-    _ENVS.clear()
+def _pair_task(worker, pair: int) -> list[Episode]:
+    return drive_pair(worker.state, pair)
 
 
-def _env_for(town_seed: int):
-    from .env import DrivingEnv
-
-    if town_seed not in _ENVS:
-        cfg = _CFG
-        layout = TownLayout.from_dict(cfg["layout"]) if cfg.get("layout") else generate_town(
-            town_seed, cfg["scale"], obstacles=cfg["obstacles"], controls=cfg["controls"])
-        _ENVS[town_seed] = DrivingEnv(layout, town_seed=town_seed, image_spec=ImageSpec.from_dict(cfg["image_spec"]))
-    return _ENVS[town_seed]
-
-
-def drive_pair(pair: int) -> list[Episode]:
+def drive_pair(state: _CollectWorker, pair: int) -> list[Episode]:
     """Drive route pair ``pair`` (A->B then B->A) with the expert; deterministic in (seed, town, pair)."""
-    cfg = _CFG
+    cfg = state.cfg
     town_seed = cfg["town_seeds"][pair % len(cfg["town_seeds"])]
-    env = _env_for(town_seed)
+    env = state.env_for(town_seed)
     rng = np.random.default_rng(np.random.SeedSequence([cfg["seed"], town_seed, pair]))
     a, b = env.sample_endpoints(rng)
     out = []
@@ -126,25 +131,11 @@ def drive_pair(pair: int) -> list[Episode]:
 
 
 # ---- driver side ---------------------------------------------------------------------------
-def _pairs(cfg: dict, workers: int):
+def _pairs(cfg: dict, backend: Backend):
     """Yield route-pair results in pair order, ``workers + 1`` pairs in flight (little wasted work at the end)."""
-    if workers <= 1:
-        _init_worker(cfg)
-        j = 0
-        while True:
-            yield drive_pair(j)
-            j += 1
-    import multiprocessing as mp
-
-    ctx = mp.get_context("spawn" if sys.platform == "darwin" else "fork")
-    with ctx.Pool(workers, initializer=_init_pool_worker, initargs=(cfg,)) as pool:
-        pending: deque = deque()
-        j = 0
-        while True:
-            while len(pending) < workers + 1:
-                pending.append(pool.apply_async(drive_pair, (j,)))
-                j += 1
-            yield pending.popleft().get()
+    window = backend.workers + 1 if backend.kind == "process" else None
+    for outcome in run_tasks(_pair_task, itertools.count(), backend, init=_init_worker, init_arg=cfg, window=window):
+        yield outcome.value
 
 
 def parse_town_seeds(text: str) -> list[int]:
@@ -180,6 +171,8 @@ def collect(
     obstacles: int = 2,
     max_repeats: int = 3,
     show_progress: bool = True,
+    backend: str = "process",
+    ray_address: str | None = None,
     controls: "ControlMix | str | None" = None,
 ) -> dict:
     """Collect a dataset into ``out``; returns its meta (class counts, episodes, timings)."""
@@ -242,7 +235,7 @@ def collect(
         bar = progress(
             total=total, desc="collect", unit="frame" if frames else "route", disable=None if show_progress else True
         )
-        pairs = _pairs(cfg, workers)
+        pairs = _pairs(cfg, Backend(backend, workers, ray_address))
         try:
             for pair_eps in pairs:
                 for ep in pair_eps:
@@ -296,9 +289,8 @@ def _expert_params() -> dict:
 
 def balance_table(counts: dict[str, int]) -> str:
     n = max(1, sum(counts.values()))
-    lines = ["| action | frames | share |", "|---|---:|---:|"]
-    lines += [f"| {a} | {c} | {100 * c / n:.1f} % |" for a, c in counts.items()]
-    return "\n".join(lines)
+    rows = [(a, c, f"{100 * c / n:.1f} %") for a, c in counts.items()]
+    return markdown_table(("action", "frames", "share"), rows, align="lrr")
 
 
 def _main(argv=None) -> int:
@@ -347,6 +339,7 @@ def _main(argv=None) -> int:
         "--dart-prob", type=float_in(0, 1), default=0.0, help="probability that a step's steering is perturbed"
     )
     ap.add_argument("--workers", type=int_in(1, 1024), default=os.cpu_count() or 1, help="worker processes")
+    add_backend_args(ap)
     ap.add_argument("--seed", type=int_in(0, 2**32 - 1), default=0, help="route and noise seed")
     ap.add_argument(
         "--max-repeats", type=MAX_REPEATS_RANGE, default=3, help="keep at most this many identical consecutive frames"
@@ -373,6 +366,8 @@ def _main(argv=None) -> int:
         size=args.size,
         dart_prob=args.dart_prob,
         workers=args.workers,
+        backend=backend_from_args(args, max(args.workers, 1)).kind,
+        ray_address=args.ray_address,
         seed=args.seed,
         obstacles=args.obstacles,
         max_repeats=args.max_repeats,
