@@ -6,6 +6,10 @@ latencies queue), so a slow policy pays for its slowness in closed loop. Infract
 red light = crossing a stop line while its light is red; stop sign = crossing its stop line without
 having been below 0.1 m/s within 4 m before it. Collisions come from PyBullet contact points,
 off-road from the road geometry. The same town, route and actions give identical infos.
+
+Perturbations (``localization``, ``dynamics``) are drawn from the episode's own seed: under a
+localization error the path image is drawn from the estimated pose (and a second planner projects
+that pose), while judging, the expert's decision and ``info`` keep the true pose.
 """
 from __future__ import annotations
 
@@ -24,8 +28,10 @@ from edgebc.runtime.imagespec import ImageSpec
 from .drivers.expert import HEADING_THRESHOLD_DEG, Expert
 from .errors import SimError
 from .world.controls import ControlTarget, controls_for
+from .world.dynamics import DRY_FRICTION, DynamicsSpec
 from .world.layout import TownLayout
-from .world.physics import PHYSICS_HZ, World
+from .world.localization import LocalizationSpec, Localizer
+from .world.physics import GROUND_FRICTION, PHYSICS_HZ, World
 from .world.planner import LocalPlanner, Route, RouteStop, plan_route
 from .world.render import CameraSpec, PathRenderer
 from .world.roads import RoadNetwork
@@ -69,7 +75,8 @@ class DrivingEnv(gym.Env):
     def __init__(self, town: TownLayout | str | os.PathLike | None = None, *, town_seed: int = 0,
                  image_spec: ImageSpec = ImageSpec(), control_hz: float = 10.0, action_latency_s: float = 0.0,
                  max_time_s: float | None = None, physics_hz: float = PHYSICS_HZ,
-                 scooter: ScooterSpec = ScooterSpec(), camera: CameraSpec = CameraSpec()):
+                 scooter: ScooterSpec = ScooterSpec(), camera: CameraSpec = CameraSpec(),
+                 localization: LocalizationSpec | None = None, dynamics: DynamicsSpec | None = None):
         if town is None:
             town = generate_town(town_seed)
         elif not isinstance(town, TownLayout):
@@ -85,6 +92,10 @@ class DrivingEnv(gym.Env):
         self.action_latency_s = float(action_latency_s)
         self.max_time_s = max_time_s
         self.scooter_spec = scooter
+        self.localization = None if localization is None or localization.is_truth else localization
+        self.dynamics = None if dynamics is None or dynamics.is_nominal else dynamics
+        self.plant: DynamicsSpec | None = None  # this episode's dynamics (a draw of ``dynamics``)
+        self.est_pose: tuple[float, float, float] | None = None
         self.net = RoadNetwork(town)
         self.world = World(town, physics_hz=physics_hz, scooter=scooter)
         self.renderer = PathRenderer(image_spec, camera)
@@ -115,7 +126,18 @@ class DrivingEnv(gym.Env):
             self.route = self.route_for_index(int(options["route_index"]))
         else:
             self.route = self.sample_route(self.np_random)
+        # Perturbations draw from the episode seed (never from worker order or an earlier episode).
+        base = None
+        if self.dynamics is not None or self.localization is not None:
+            base = seed if seed is not None else int(self.np_random.integers(2**63))
+        if self.dynamics is not None:
+            self.plant = self.dynamics.sample(np.random.default_rng(np.random.SeedSequence([base, 0xD1A])))
+            self.world.spec = self.plant.scooter(self.scooter_spec)
+            self.world.ground_friction = GROUND_FRICTION * self.plant.friction / DRY_FRICTION
         self.world.rebuild()
+        if self.plant is not None:
+            self.world.scooter.accel_factor = self.plant.accel_factor(self.scooter_spec)
+            self.world.scooter.brake_factor = self.plant.brake_factor(self.scooter_spec)
         r = self.route
         x0, y0 = r.start
         yaw0 = r.heading_at(0.0)
@@ -135,6 +157,13 @@ class DrivingEnv(gym.Env):
         self._limit = self.max_time_s if self.max_time_s is not None else 60.0 + r.length_m / 1.5
         self.termination = None
         self.state = self._observe()
+        if self.localization is not None:
+            st = self.state
+            self._localizer = Localizer(self.localization)
+            self._est_planner = LocalPlanner(r, self.image_spec.n_waypoints)
+            self._prev_yaw = st.yaw
+            rng = np.random.default_rng(np.random.SeedSequence([base, 0x10C]))
+            self.est_pose = self._localizer.reset(rng, self.t, st.x, st.y, st.yaw)
         obs = self._render()
         return obs, self._info([])
 
@@ -170,6 +199,10 @@ class DrivingEnv(gym.Env):
         x, y, yaw, speed = sc.state()
         events += self._stop_line_events(x, y, yaw, speed)
         self.state = self._observe(x, y, yaw, speed)
+        if self.localization is not None:
+            yaw_rate = math.remainder(yaw - self._prev_yaw, 2 * math.pi) / (self.t - t0)  # what the IMU's gyro sees
+            self._prev_yaw = yaw
+            self.est_pose = self._localizer.update(self.t, x, y, yaw, speed, yaw_rate)
         c2 = clock()
         obs = self._render()
         c3 = clock()
@@ -302,8 +335,14 @@ class DrivingEnv(gym.Env):
         img = r.render_path(st.x, st.y, st.yaw, st.waypoints)
         st.path_offset_px = r.path_offset(img, self._lookahead_row)
         st.steer_threshold_px = self._steer_thr
+        x, y, yaw = st.x, st.y, st.yaw
+        if self.localization is not None:
+            # The observation comes from the estimated pose; the expert's cue above stays on the true one.
+            x, y, yaw = self.est_pose
+            s_est, _ = self._est_planner.project(x, y)
+            img = r.render_path(x, y, yaw, self._est_planner.waypoints(s_est))
         if st.active_stop is not None:
-            r.draw_stop(img, st.x, st.y, st.yaw, (st.active_stop.x, st.active_stop.y))
+            r.draw_stop(img, x, y, yaw, (st.active_stop.x, st.active_stop.y))
         return img
 
     def _termination(self) -> str | None:
@@ -340,7 +379,14 @@ class DrivingEnv(gym.Env):
             "events": events,
             "termination": self.termination,
             "time_limit_s": self._limit,
+            **({"pose_error_m": self.pose_error_m()} if self.localization is not None else {}),
         }
+
+    def pose_error_m(self) -> float:
+        """Distance between the estimated and the true position now (0 without a localization model)."""
+        if self.est_pose is None or self.localization is None:
+            return 0.0
+        return float(math.hypot(self.est_pose[0] - self.state.x, self.est_pose[1] - self.state.y))
 
     def expert_action(self) -> int:
         """What the expert would do in the current state."""

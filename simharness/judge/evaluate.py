@@ -11,11 +11,17 @@ It is recorded in results.json (``config.latency_ms``): pass it back with ``--la
 run exactly. (The env applies a delayed action at the next physics substep, 1/120 s, so every latency
 within one substep has the same effect: a sub-millisecond model's runs repeat exactly anyway.)
 ``--measured-latency`` applies each frame's own measured latency instead (realistic, but not
-reproducible run to run).
+reproducible run to run); ``--latency-from PROFILE.json`` replays edge-profile's raw samples, one per
+frame, drawn from the episode's seed (the tail in the loop, and reproducible).
+
+``--noise`` (localization error) and ``--dynamics`` (the plant) take a preset or a file (see
+``simharness.perturb``); each is drawn per episode from the episode's seed and recorded in results.json
+(``config.noise``, ``config.dynamics``; a randomised plant per episode under ``episodes[i].perturbation``).
 """
 
 from __future__ import annotations
 
+import functools
 import os
 import time
 from dataclasses import asdict, dataclass, field
@@ -30,6 +36,7 @@ from edgebc.runtime.cli import ArgumentParser, add_trust_args, float_in, int_in,
 from edgebc.runtime.errors import EdgeBCError
 from edgebc.runtime.outputs import OutputKind, check_output_dir
 
+from ..perturb import load_dynamics, load_latency_replay, load_noise
 from ..world.physics import PHYSICS_HZ
 from . import report
 from .scoring import EpisodeResult, Trace, aggregate, score_episode
@@ -77,6 +84,12 @@ class RunConfig:
     trusted_keys: list[str] | None = None  # public keys whose signed bundles may run native code; None: the env's
     allow_native: bool = False
     bundle_provenance: dict = field(default_factory=dict)  # signed, signer, trusted, engine of the loaded bundle
+    noise: str = "none"  # localization preset name or file
+    noise_model: dict = field(default_factory=dict)  # its LocalizationSpec fields; {} = the true pose
+    dynamics: str = "nominal"  # dynamics preset name or file
+    dynamics_model: dict = field(default_factory=dict)  # its DynamicsSpec fields; {} = nominal
+    latency_from: str | None = None  # an edge-profile report whose raw samples are replayed per frame
+    latency_replay: dict = field(default_factory=dict)  # what that replay holds (n, scale, p50, p99, max)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -137,7 +150,16 @@ def image_spec_for(cfg: RunConfig):
 
 
 def env_kwargs(cfg: RunConfig) -> dict:
+    import msgspec
+
+    from ..world.dynamics import DynamicsSpec
+    from ..world.localization import LocalizationSpec
+
     kw = {"control_hz": cfg.control_hz, "action_latency_s": cfg.latency_ms / 1000.0, "max_time_s": cfg.max_time_s}
+    if cfg.noise_model:
+        kw["localization"] = msgspec.convert(cfg.noise_model, LocalizationSpec)
+    if cfg.dynamics_model:
+        kw["dynamics"] = msgspec.convert(cfg.dynamics_model, DynamicsSpec)
     spec = image_spec_for(cfg)
     if spec is not None:
         kw["image_spec"] = spec
@@ -150,6 +172,10 @@ def run_episode(case: RouteCase, cfg: RunConfig, driver, out_dir: Path | None = 
     own_env = env is None
     if own_env:
         env = make_env(case, **env_kwargs(cfg))
+    replay = _replay_for(cfg.latency_from) if cfg.latency_from else None
+    replay_rng = replay.rng(case.seed) if replay is not None else None
+    replayed_ms: list[float] = []
+    pose_err: list[float] = []
     trace = Trace()
     video = None
     act_s = env_s = 0.0
@@ -168,7 +194,12 @@ def run_episode(case: RouteCase, cfg: RunConfig, driver, out_dir: Path | None = 
             t1 = time.perf_counter()
             if cfg.per_frame_latency:
                 env.action_latency_s = lat_ms / 1000.0
+            elif replay is not None:
+                replayed_ms.append(replay.draw_ms(replay_rng))
+                env.action_latency_s = replayed_ms[-1] / 1000.0
             obs, _reward, terminated, truncated, info = env.step(action)
+            if "pose_error_m" in info:
+                pose_err.append(info["pose_error_m"])
             t2 = time.perf_counter()
             act_s += t1 - t0
             env_s += t2 - t1
@@ -211,6 +242,9 @@ def run_episode(case: RouteCase, cfg: RunConfig, driver, out_dir: Path | None = 
         "goal": [round(float(v), 3) for v in route_xy[-1]],
         **result.to_dict(),
     }
+    perturbation = _perturbation_record(env, replayed_ms, pose_err)
+    if perturbation:
+        episode["perturbation"] = perturbation
     steps = result.steps
     timing = {
         "id": case.id,
@@ -222,6 +256,27 @@ def run_episode(case: RouteCase, cfg: RunConfig, driver, out_dir: Path | None = 
         "sim_time_s": result.time_s,
     }
     return {"episode": episode, "timing": timing}
+
+
+@functools.lru_cache(maxsize=4)
+def _replay_for(path: str):
+    return load_latency_replay(path)
+
+
+def _perturbation_record(env, replayed_ms: list[float], pose_err: list[float]) -> dict:
+    """What this episode's perturbations were and did: its plant, its pose error, its replayed latency."""
+    out: dict = {}
+    if getattr(env, "dynamics", None) is not None and env.plant is not None:
+        out["dynamics"] = {k: env.plant.to_dict()[k] for k in ("mass_kg", "friction", "motor", "brake", "steer_rate")}
+    if pose_err:
+        e = np.asarray(pose_err)
+        out["pose_error_m"] = {"mean": round(float(e.mean()), 4), "p95": round(float(np.percentile(e, 95)), 4),
+                               "max": round(float(e.max()), 4)}
+    if replayed_ms:
+        x = np.asarray(replayed_ms)
+        out["latency_ms"] = {"mean": round(float(x.mean()), 4), "p99": round(float(np.percentile(x, 99)), 4),
+                             "max": round(float(x.max()), 4)}
+    return out
 
 
 def _route_xy(env) -> list[tuple[float, float]]:
@@ -429,6 +484,11 @@ def build_parser() -> ArgumentParser:
         help="apply each frame's own measured latency (realistic, not reproducible)",
     )
     g.add_argument(
+        "--latency-from",
+        metavar="PROFILE.json",
+        help="replay the raw per-frame latencies an edge-profile report measured (one per frame, seeded per episode)",
+    )
+    g.add_argument(
         "--threads",
         type=int_in(1, 1024),
         default=None,
@@ -439,6 +499,24 @@ def build_parser() -> ArgumentParser:
         type=float_in(0, 86_400, lo_open=True),
         default=None,
         help="episode time limit (default: scaled to route length)",
+    )
+    g = p.add_argument_group("perturbations (each drawn per episode from its seed; judging keeps the truth)")
+    g.add_argument(
+        "--noise",
+        metavar="PRESET|FILE",
+        help="localization error of the pose the path is drawn from: none, rtk, dual-band, consumer, "
+        "urban-canyon, or a TOML/JSON file (default: none)",
+    )
+    g.add_argument(
+        "--localizer",
+        choices=("raw", "fused"),
+        default=None,
+        help="use the GNSS fixes as they come (raw) or fuse them with odometry and gyro in an EKF (fused)",
+    )
+    g.add_argument(
+        "--dynamics",
+        metavar="PRESET|FILE",
+        help="vehicle dynamics: nominal, heavy-rider, wet, worn-brakes, random, or a TOML/JSON file (default: nominal)",
     )
     g = p.add_argument_group("execution and outputs")
     g.add_argument(
@@ -471,8 +549,12 @@ def _main(argv: Sequence[str] | None) -> int:
         raise EvalError("give either BUNDLE or --expert, not both")
     if not a.expert and not a.bundle and not a.save_suite:
         raise EvalError("nothing to drive: give a BUNDLE folder or --expert (see edge-run --help)")
-    if sum(x is not None and x is not False for x in (a.latency_ms, a.profile, a.measured_latency or None)) > 1:
-        raise EvalError("choose one of --latency-ms, --profile and --measured-latency")
+    latency_opts = (a.latency_ms, a.profile, a.measured_latency or None, a.latency_from)
+    if sum(x is not None and x is not False for x in latency_opts) > 1:
+        raise EvalError("choose one of --latency-ms, --profile, --measured-latency and --latency-from")
+    noise, noise_name = load_noise(a.noise, a.localizer)  # bad names and files fail here, before any work
+    dynamics, dynamics_name = load_dynamics(a.dynamics)
+    replay = load_latency_replay(a.latency_from) if a.latency_from else None
 
     profile = None
     if a.profile:
@@ -491,7 +573,8 @@ def _main(argv: Sequence[str] | None) -> int:
     name = "expert" if a.expert else (policy.name or Path(a.bundle).name) if policy else None
     out = Path(a.out or f"runs/edge-run-{name}")
     if policy is not None or a.expert:
-        inputs = [a.bundle, a.suite, a.town, a.profile, *(a.trusted_keys or [])]
+        inputs = [a.bundle, a.suite, a.town, a.profile, a.latency_from, *(a.trusted_keys or [])]
+        inputs += [f for f in (a.noise, a.dynamics) if f and Path(f).suffix.lower() in (".toml", ".json")]
         check_output_dir(out, RESULTS_OUTPUT, inputs=inputs, force=a.force)
         if a.save_suite and Path(a.save_suite).resolve().is_relative_to(out.resolve()):
             raise EvalError(f"--save-suite {a.save_suite} lies inside --out {out}, which the results replace")
@@ -505,6 +588,8 @@ def _main(argv: Sequence[str] | None) -> int:
 
     if a.latency_ms is not None:
         latency, source = a.latency_ms, "fixed (--latency-ms)"
+    elif replay is not None:
+        latency, source = replay.summary()["p50_ms"], f"replayed per frame from {replay.source}"
     elif profile is not None:
         latency, source = profile.budget.latency_p99_ms, f"profile {profile.name} p99 budget"
     elif a.measured_latency:
@@ -529,10 +614,17 @@ def _main(argv: Sequence[str] | None) -> int:
         trusted_keys=[str(Path(k).resolve()) for k in a.trusted_keys] if a.trusted_keys is not None else None,
         allow_native=a.allow_native,
         bundle_provenance=policy.provenance() if policy else {},
+        noise=noise_name,
+        noise_model=noise.to_dict() if noise is not None else {},
+        dynamics=dynamics_name,
+        dynamics_model=dynamics.to_dict() if dynamics is not None else {},
+        latency_from=replay.source if replay is not None else None,
+        latency_replay=replay.summary() if replay is not None else {},
     )
     results = evaluate(suite, cfg, out, workers=a.workers)
     lat = "measured per frame" if a.measured_latency else f"{latency:g} ms ({source})"
-    print(f"edge-run {name}: {len(suite)} episodes, latency {lat}, control {control_hz:g} Hz")
+    print(f"edge-run {name}: {len(suite)} episodes, latency {lat}, control {control_hz:g} Hz, "
+          f"noise {noise_name}{f' ({noise.localizer})' if noise is not None else ''}, dynamics {dynamics_name}")
     print(report.summary_terminal(results))
     tm = results["timing"]
     print(

@@ -16,14 +16,19 @@ from .scooter import Scooter, ScooterSpec, import_pybullet
 #: within the 500 steps/s target; 120 Hz measured ~850-1250 and brakes, accelerates and turns the
 #: same to within centimetres (see bench/bench_sim.py).
 PHYSICS_HZ = 120.0
+#: Measured: with friction 1.0 x 1.0 the sphere wheels saturate at 4.9 m/s^2 in a straight-line
+#: brake; 1.5 lets the 6 m/s^2 hard brake through with margin (dry asphalt grip).
+GROUND_FRICTION = 1.5
 _COMPOUND_MAX = 16
 
 
 class World:
     """One town in its own PyBullet client. ``rebuild()`` resets it exactly (for deterministic episodes)."""
 
-    def __init__(self, layout: TownLayout, *, physics_hz: float = PHYSICS_HZ, scooter: ScooterSpec = ScooterSpec()):
+    def __init__(self, layout: TownLayout, *, physics_hz: float = PHYSICS_HZ, scooter: ScooterSpec = ScooterSpec(),
+                 ground_friction: float = GROUND_FRICTION):
         p = import_pybullet()
+        self.ground_friction = float(ground_friction)  # read by rebuild(): a caller may change it between episodes
 
         self.p = p
         self.layout = layout
@@ -41,9 +46,7 @@ class World:
         p.setTimeStep(1.0 / self.physics_hz, physicsClientId=c)
         p.setPhysicsEngineParameter(deterministicOverlappingPairs=1, physicsClientId=c)
         self.ground = p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c), physicsClientId=c)
-        # Measured: with friction 1.0 x 1.0 the sphere wheels saturate at 4.9 m/s^2 in a straight-line
-        # brake; 1.5 lets the 6 m/s^2 hard brake through with margin (dry asphalt grip).
-        p.changeDynamics(self.ground, -1, lateralFriction=1.5, physicsClientId=c)
+        p.changeDynamics(self.ground, -1, lateralFriction=self.ground_friction, physicsClientId=c)
         self.kind_of = {}
         boxes = [(b.x, b.y, b.sx, b.sy, b.height, b.yaw) for b in self.layout.buildings]
         for body in self._static_boxes(boxes):

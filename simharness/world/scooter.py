@@ -160,6 +160,9 @@ class Scooter:
         self._wheels = [self.front_joint, *self.rear_joints]
         self.v_cmd = 0.0
         self._torque = spec.mass * G * spec.wheel_radius  # enough to track the ramp; friction limits the rest
+        # What the motor and the brake deliver of what the controller asks (world.dynamics sets them): 1 = nominal.
+        self.accel_factor = 1.0
+        self.brake_factor = 1.0
 
     def place(self, x: float, y: float, yaw: float) -> None:
         p, c = self.p, self.client
@@ -192,7 +195,7 @@ class Scooter:
         s = self.spec
         target = min(max(speed_target, 0.0), s.top_speed)
         dv = target - self.v_cmd
-        self.v_cmd += min(dv, accel * dt) if dv > 0 else max(dv, -decel * dt)
+        self.v_cmd += min(dv, accel * self.accel_factor * dt) if dv > 0 else max(dv, -decel * self.brake_factor * dt)
         v = self.v_cmd
         k = math.tan(steer) / s.wheelbase  # curvature of the rear axle's path
         half = s.rear_track / 2

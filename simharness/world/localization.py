@@ -1,0 +1,218 @@
+"""Localization error: the pose the planner and the renderer use is the true pose seen through a GNSS
+receiver model, optionally fused with wheel odometry and the IMU's yaw rate.
+
+The receiver delivers fixes at ``fix_hz``. A fix is the true position plus white noise (``sigma_m`` per
+axis), a Gauss–Markov bias (``bias_sigma_m`` per axis, correlation time ``bias_tau_s``) and, now and then,
+a multipath jump (``jump_m`` in a random direction, held ``jump_s``); its heading is the true yaw plus
+white noise (``heading_sigma_deg``). A fix is lost with an outage that starts with probability
+``dropout_prob`` per fix and lasts ``dropout_s``. Between fixes the ``raw`` localizer holds the last fix
+(``between_fixes = "hold"``) or dead-reckons from it with odometry (``"dead-reckon"``); the ``fused``
+localizer is an EKF over (x, y, yaw) predicted by odometry every control step and corrected by every fix
+that passes a chi-square gate (which is what throws most multipath jumps away).
+
+Odometry: wheel speed with a relative error ``odo_speed_sigma`` and a gyro with white noise
+``gyro_sigma_dps``, the sensors a scooter's controller already reads. Judging never sees any of this.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+
+#: 2 degrees of freedom, p = 0.999: a fix further than this (in Mahalanobis distance^2) from the
+#: prediction is a jump, not information.
+_GATE_CHI2 = 13.8
+#: Wheel slip and lean the odometry model ignores, as a position random walk (m/s): without it an RTK-grade
+#: filter trusts its prediction so much that the gate throws good fixes away.
+_SLIP_MPS = 0.3
+
+
+@dataclass(frozen=True)
+class LocalizationSpec:
+    """One localization error model (SI units, angles in degrees); every field 0 is the true pose."""
+
+    sigma_m: float = 0.0
+    bias_sigma_m: float = 0.0
+    bias_tau_s: float = 30.0
+    heading_sigma_deg: float = 0.0
+    fix_hz: float = 10.0
+    between_fixes: str = "hold"  # hold | dead-reckon
+    dropout_prob: float = 0.0  # per fix: an outage starts
+    dropout_s: float = 0.0
+    jump_prob: float = 0.0  # per fix: a multipath jump starts
+    jump_m: float = 0.0
+    jump_s: float = 0.0
+    localizer: str = "raw"  # raw | fused
+    odo_speed_sigma: float = 0.02  # relative
+    gyro_sigma_dps: float = 0.3
+
+    def __post_init__(self):
+        for k in ("sigma_m", "bias_sigma_m", "heading_sigma_deg", "dropout_s", "jump_m", "jump_s",
+                  "odo_speed_sigma", "gyro_sigma_dps"):
+            if not getattr(self, k) >= 0:
+                raise ValueError(f"{k} must be >= 0, got {getattr(self, k)}")
+        if not self.bias_tau_s > 0:
+            raise ValueError(f"bias_tau_s must be > 0, got {self.bias_tau_s}")
+        if not 0 < self.fix_hz <= 100:
+            raise ValueError(f"fix_hz must be in (0, 100], got {self.fix_hz}")
+        for k in ("dropout_prob", "jump_prob"):
+            if not 0 <= getattr(self, k) < 1:
+                raise ValueError(f"{k} must be in [0, 1), got {getattr(self, k)}")
+        if self.between_fixes not in ("hold", "dead-reckon"):
+            raise ValueError(f"between_fixes must be 'hold' or 'dead-reckon', got {self.between_fixes!r}")
+        if self.localizer not in ("raw", "fused"):
+            raise ValueError(f"localizer must be 'raw' or 'fused', got {self.localizer!r}")
+
+    @property
+    def is_truth(self) -> bool:
+        """True when this model returns the true pose every step (the env then skips it entirely)."""
+        errs = (self.sigma_m, self.bias_sigma_m, self.heading_sigma_deg, self.dropout_prob, self.jump_prob)
+        return self.localizer == "raw" and not any(errs) and self.fix_hz >= 100
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+#: The named presets. σ is per axis (a 2.5 m CEP receiver has σ = 2.5 / 1.18 = 2.1 m).
+LOCALIZATION_PRESETS: dict[str, LocalizationSpec] = {
+    "none": LocalizationSpec(fix_hz=100.0),
+    "rtk": LocalizationSpec(sigma_m=0.02, heading_sigma_deg=0.2, fix_hz=10.0),
+    "dual-band": LocalizationSpec(sigma_m=0.5, bias_sigma_m=0.2, bias_tau_s=60.0, heading_sigma_deg=1.0, fix_hz=10.0),
+    "consumer": LocalizationSpec(sigma_m=2.1, bias_sigma_m=1.0, bias_tau_s=30.0, heading_sigma_deg=3.0, fix_hz=5.0),
+    "urban-canyon": LocalizationSpec(
+        sigma_m=5.0, bias_sigma_m=2.0, bias_tau_s=30.0, heading_sigma_deg=8.0, fix_hz=5.0,
+        dropout_prob=0.01, dropout_s=3.0, jump_prob=0.02, jump_m=15.0, jump_s=2.0,
+    ),
+}
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+class GnssReceiver:
+    """Fixes of the true pose under ``spec``'s error model, drawn from ``rng`` (one per episode)."""
+
+    def __init__(self, spec: LocalizationSpec, rng: np.random.Generator):
+        self.spec, self.rng = spec, rng
+        s = spec
+        self.period = 1.0 / s.fix_hz
+        self.bias = rng.normal(0.0, s.bias_sigma_m, 2) if s.bias_sigma_m else np.zeros(2)
+        self._next_t = 0.0
+        self._last_t = 0.0
+        self._outage_until = -math.inf
+        self._jump_until = -math.inf
+        self._jump = np.zeros(2)
+
+    def due(self, t: float) -> bool:
+        return t >= self._next_t - 1e-9
+
+    def fix(self, t: float, x: float, y: float, yaw: float, *, force: bool = False):
+        """The fix at ``t`` as (x, y, yaw), or None when it is lost in an outage. Call when ``due(t)``."""
+        s, rng = self.spec, self.rng
+        dt = t - self._last_t
+        self._last_t = t
+        self._next_t = t + self.period
+        if s.bias_sigma_m and dt > 0:  # exact discretisation of the first-order Gauss–Markov process
+            phi = math.exp(-dt / s.bias_tau_s)
+            self.bias = phi * self.bias + s.bias_sigma_m * math.sqrt(1 - phi * phi) * rng.normal(size=2)
+        if not force:
+            if t < self._outage_until - 1e-9:
+                return None
+            if s.dropout_prob and rng.random() < s.dropout_prob:
+                self._outage_until = t + s.dropout_s
+                return None
+        if t >= self._jump_until - 1e-9:
+            self._jump = np.zeros(2)
+            if s.jump_prob and rng.random() < s.jump_prob:
+                a = rng.uniform(-math.pi, math.pi)
+                self._jump = s.jump_m * np.array([math.cos(a), math.sin(a)])
+                self._jump_until = t + s.jump_s
+        err = self.bias + self._jump + (rng.normal(0.0, s.sigma_m, 2) if s.sigma_m else 0.0)
+        hdg = yaw + (math.radians(s.heading_sigma_deg) * rng.normal() if s.heading_sigma_deg else 0.0)
+        return float(x + err[0]), float(y + err[1]), _wrap(hdg)
+
+
+class Localizer:
+    """The pose estimate a scooter would have: call ``reset`` with the start pose, then ``update`` once per
+    control step with the true state (and the odometry it implies); both return (x, y, yaw) estimated."""
+
+    def __init__(self, spec: LocalizationSpec):
+        self.spec = spec
+        self.pose = (0.0, 0.0, 0.0)
+
+    def reset(self, rng: np.random.Generator, t: float, x: float, y: float, yaw: float) -> tuple[float, float, float]:
+        s = self.spec
+        self.rng = rng
+        self.gnss = GnssReceiver(s, rng)
+        self._t = t
+        # The first fix always arrives: a scooter does not start its ride before the receiver has one.
+        fx = self.gnss.fix(t, x, y, yaw, force=True)
+        self.pose = fx
+        self.fixes = 1
+        if s.localizer == "fused":
+            pos_var = s.sigma_m**2 + s.bias_sigma_m**2 + 1e-4
+            self.P = np.diag([pos_var, pos_var, math.radians(s.heading_sigma_deg) ** 2 + 1e-6])
+        return self.pose
+
+    def odometry(self, speed: float, yaw_rate: float) -> tuple[float, float]:
+        """What the wheel encoder and the gyro read for the true ``speed`` and ``yaw_rate``."""
+        s, rng = self.spec, self.rng
+        v = speed * (1 + s.odo_speed_sigma * rng.normal()) if s.odo_speed_sigma else speed
+        w = yaw_rate + (math.radians(s.gyro_sigma_dps) * rng.normal() if s.gyro_sigma_dps else 0.0)
+        return v, w
+
+    def update(self, t: float, x: float, y: float, yaw: float, speed: float, yaw_rate: float):
+        s = self.spec
+        dt = t - self._t
+        self._t = t
+        v, w = self.odometry(speed, yaw_rate)
+        fx = self.gnss.fix(t, x, y, yaw) if self.gnss.due(t) else None
+        if fx is not None:
+            self.fixes += 1
+        if s.localizer == "fused":
+            self._predict(v, w, dt)
+            if fx is not None:
+                self._correct(fx)
+        elif fx is not None:
+            self.pose = fx
+        elif s.between_fixes == "dead-reckon":
+            px, py, pyaw = self.pose
+            mid = pyaw + 0.5 * w * dt
+            self.pose = (px + v * dt * math.cos(mid), py + v * dt * math.sin(mid), _wrap(pyaw + w * dt))
+        return self.pose
+
+    # ---- the EKF (state x, y, yaw; odometry is the input, a fix the measurement) ----------------------
+    def _predict(self, v: float, w: float, dt: float) -> None:
+        s = self.spec
+        px, py, pyaw = self.pose
+        mid = pyaw + 0.5 * w * dt
+        c, si = math.cos(mid), math.sin(mid)
+        self.pose = (px + v * dt * c, py + v * dt * si, _wrap(pyaw + w * dt))
+        F = np.array([[1.0, 0.0, -v * dt * si], [0.0, 1.0, v * dt * c], [0.0, 0.0, 1.0]])
+        sv = max(s.odo_speed_sigma * abs(v), 0.01)
+        sw = max(math.radians(s.gyro_sigma_dps), 1e-3)
+        G = np.array([[dt * c, 0.0], [dt * si, 0.0], [0.0, dt]])
+        # The bias is not in the state: a little extra position noise keeps the filter from trusting
+        # its own prediction so much that it cannot follow the bias as it wanders.
+        q_bias = (s.bias_sigma_m**2) * 2 * dt / s.bias_tau_s + (_SLIP_MPS * dt) ** 2
+        self.P = F @ self.P @ F.T + G @ np.diag([sv * sv, sw * sw]) @ G.T + np.diag([q_bias, q_bias, 0.0])
+
+    def _correct(self, fx: tuple[float, float, float]) -> None:
+        s = self.spec
+        r_pos = max(s.sigma_m**2, 1e-4)
+        r_hdg = max(math.radians(s.heading_sigma_deg) ** 2, 1e-6)
+        z = np.array([fx[0] - self.pose[0], fx[1] - self.pose[1], _wrap(fx[2] - self.pose[2])])
+        S = self.P + np.diag([r_pos, r_pos, r_hdg])
+        if float(z[:2] @ np.linalg.solve(S[:2, :2], z[:2])) > _GATE_CHI2:
+            return  # a multipath jump: trust the odometry
+        K = self.P @ np.linalg.inv(S)
+        dx = K @ z
+        self.pose = (self.pose[0] + dx[0], self.pose[1] + dx[1], _wrap(self.pose[2] + dx[2]))
+        self.P = (np.eye(3) - K) @ self.P
+
+
+def with_localizer(spec: LocalizationSpec, localizer: str | None) -> LocalizationSpec:
+    """``spec`` with its localizer replaced (``None`` keeps it)."""
+    return spec if localizer is None else replace(spec, localizer=localizer)

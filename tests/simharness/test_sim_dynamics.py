@@ -1,0 +1,65 @@
+"""The dynamics presets change the measured braking distance the way physics says they should, the nominal
+plant is today's scooter exactly, and ``random`` draws one plant per episode from the episode seed."""
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from edgebc.runtime.actions import Action
+from edgebc.simharness.env import DrivingEnv
+from edgebc.simharness.world.dynamics import DYNAMICS_PRESETS, DynamicsSpec
+from edgebc.simharness.world.town import t_junction
+
+ROUTE = {"route": ((-75.0, -1.75), (75.0, -1.75))}
+
+
+def braking_distance(dynamics: DynamicsSpec | None) -> tuple[float, list[dict]]:
+    """Metres from 20 km/h to a standstill under a hard brake, and the step infos."""
+    env = DrivingEnv(t_junction(arm_m=80), dynamics=dynamics)
+    try:
+        env.reset(seed=1, options=ROUTE)
+        infos = [env.step(a)[4] for a in [Action.FORWARD] * 60 + [Action.STOP] * 40]
+    finally:
+        env.close()
+    before = infos[59]
+    assert before["speed"] > 5.3  # at (nearly) top speed before braking
+    stopped = next(i for i in infos[60:] if abs(i["speed"]) < 0.02)
+    return math.hypot(stopped["x"] - before["x"], stopped["y"] - before["y"]), infos
+
+
+@pytest.fixture(scope="module")
+def nominal():
+    return braking_distance(None)
+
+
+def test_nominal_preset_is_the_unperturbed_scooter(nominal):
+    dist, infos = braking_distance(DYNAMICS_PRESETS["nominal"])
+    assert infos == nominal[1]
+
+
+@pytest.mark.parametrize("preset", ["wet", "worn-brakes", "heavy-rider"])
+def test_presets_lengthen_the_braking_distance(nominal, preset):
+    dist, _ = braking_distance(DYNAMICS_PRESETS[preset])
+    assert dist > 1.1 * nominal[0], (preset, dist, nominal[0])
+
+
+def test_stronger_brakes_and_a_light_rider_shorten_it(nominal):
+    dist, _ = braking_distance(DynamicsSpec(mass_kg=70.0, brake=1.2))
+    assert dist < 0.95 * nominal[0]
+
+
+def test_random_draws_one_plant_per_episode_seed():
+    env = DrivingEnv(t_junction(arm_m=80), dynamics=DYNAMICS_PRESETS["random"])
+    try:
+        plants = {}
+        for seed in (1, 2, 1):
+            env.reset(seed=seed, options=ROUTE)
+            p = env.plant
+            assert 60 <= p.mass_kg <= 140 and 0.5 <= p.friction <= 0.9 and 0.8 <= p.brake <= 1.2
+            assert env.world.scooter.brake_factor == pytest.approx(p.brake * 90.0 / p.mass_kg)
+            plants.setdefault(seed, p)
+            assert plants[seed] == p
+        assert plants[1] != plants[2]
+    finally:
+        env.close()
