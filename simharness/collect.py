@@ -7,6 +7,14 @@ so the dataset depends on ``--seed`` and the town, never on ``--workers``. With 
 
 Town seeds 0..999 are for collection (the default is 0); 1000 and up are kept for closed-loop
 evaluation, so a policy is judged in towns it never saw.
+
+Perturbations (``--noise``, ``--localizer``, ``--dynamics``, ``--latency-from``, as in edge-run) are drawn
+per episode from its seed. Under localization noise the stored image is the one a policy would see on
+the road: the path drawn from the *estimated* pose. The label is the expert's decision on the *true*
+state: its steering cue is read from a path image drawn from the true pose, which is never stored, and
+it stops for the true stop. The expert drives on that decision (plus DART), so the visited states are
+the expert's; the context columns (x, y, yaw, speed) are the true ones. Under a latency replay the
+expert's actions take effect after a replayed latency, so the data includes the drift that latency causes.
 """
 from __future__ import annotations
 
@@ -17,6 +25,7 @@ import sys
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -28,6 +37,7 @@ from edgebc.runtime.imagespec import VIEWS, ImageSpec
 from edgebc.runtime.outputs import check_output_dir
 
 from .errors import SimError
+from .perturb import LatencyReplay, load_dynamics, load_latency_replay, load_noise
 from .world.layout import TownLayout
 from .world.town import HELD_OUT_TOWN_SEEDS_FROM, SCALES, generate_town
 
@@ -80,8 +90,23 @@ def _env_for(town_seed: int):
         cfg = _CFG
         layout = TownLayout.from_dict(cfg["layout"]) if cfg.get("layout") else generate_town(
             town_seed, cfg["scale"], obstacles=cfg["obstacles"])
-        _ENVS[town_seed] = DrivingEnv(layout, town_seed=town_seed, image_spec=ImageSpec.from_dict(cfg["image_spec"]))
+        _ENVS[town_seed] = DrivingEnv(layout, town_seed=town_seed, image_spec=ImageSpec.from_dict(cfg["image_spec"]),
+                                      **_perturbation_kwargs(cfg))
     return _ENVS[town_seed]
+
+
+def _perturbation_kwargs(cfg: dict) -> dict:
+    import msgspec
+
+    from .world.dynamics import DynamicsSpec
+    from .world.localization import LocalizationSpec
+
+    kw = {}
+    if cfg.get("noise_model"):
+        kw["localization"] = msgspec.convert(cfg["noise_model"], LocalizationSpec)
+    if cfg.get("dynamics_model"):
+        kw["dynamics"] = msgspec.convert(cfg["dynamics_model"], DynamicsSpec)
+    return kw
 
 
 def drive_pair(pair: int) -> list[Episode]:
@@ -95,8 +120,11 @@ def drive_pair(pair: int) -> list[Episode]:
     for direction, (start, goal) in enumerate(((a, b), (b, a))):
         ep = Episode(pair, direction, town_seed)
         dart = np.random.default_rng(np.random.SeedSequence([cfg["seed"], town_seed, pair, direction, 0xDA27]))
-        obs, info = env.reset(seed=int(rng.integers(2**31)), options={"route": (start, goal)})
+        ep_seed = int(rng.integers(2**31))
+        obs, info = env.reset(seed=ep_seed, options={"route": (start, goal)})
         ep.route_length_m = info["route_length_m"]
+        replay = LatencyReplay.from_dict(cfg["latency_replay"]) if cfg.get("latency_replay") else None
+        replay_rng = replay.rng(ep_seed) if replay is not None else None
         repeats = 0
         for step in range(100_000):
             label = info["expert_action"]
@@ -113,6 +141,8 @@ def drive_pair(pair: int) -> list[Episode]:
             if cfg["dart_prob"] > 0 and label != Action.STOP and dart.uniform() < cfg["dart_prob"]:
                 # perturb the steering only: a random stop teaches nothing about recovering from drift
                 action = int(dart.choice([a_ for a_ in (Action.FORWARD, Action.LEFT, Action.RIGHT) if a_ != label]))
+            if replay is not None:
+                env.action_latency_s = replay.draw_ms(replay_rng) / 1000.0
             obs, _, term, trunc, info = env.step(action)
             ep.events += info["events"]
             if term or trunc:
@@ -180,8 +210,13 @@ def collect(
     obstacles: int = 2,
     max_repeats: int = 3,
     show_progress: bool = True,
+    noise: str | None = None,
+    localizer: str | None = None,
+    dynamics: str | None = None,
+    latency_from: str | None = None,
 ) -> dict:
-    """Collect a dataset into ``out``; returns its meta (class counts, episodes, timings)."""
+    """Collect a dataset into ``out``; returns its meta (class counts, episodes, timings). ``noise``,
+    ``dynamics`` (preset names or files) and ``latency_from`` (a profile.json) perturb every episode."""
     if (frames is None) == (routes is None):
         raise SimError("give exactly one of --frames N or --routes N")
     if (frames is not None and frames <= 0) or (routes is not None and routes <= 0):
@@ -199,6 +234,9 @@ def collect(
         raise SimError(f"bad image settings: {e}") from None
     if workers < 1:
         raise SimError(f"--workers must be >= 1, got {workers}")
+    noise_spec, noise_name = load_noise(noise, localizer)
+    dyn_spec, dyn_name = load_dynamics(dynamics)
+    replay = load_latency_replay(latency_from) if latency_from else None
     town_seeds = list(town_seeds)
     if layout is not None:
         town_seeds = [int(layout.params.get("seed", town_seeds[0]))]
@@ -212,6 +250,9 @@ def collect(
         "dart_prob": dart_prob,
         "max_repeats": max_repeats,
         "max_frames": frames if frames is not None else 10**9,
+        "noise_model": noise_spec.to_dict() if noise_spec is not None else {},
+        "dynamics_model": dyn_spec.to_dict() if dyn_spec is not None else {},
+        "latency_replay": replay.to_dict() if replay is not None else {},
     }
     towns = [
         layout.params if layout is not None else generate_town(s, scale, obstacles=obstacles).params for s in town_seeds
@@ -227,6 +268,16 @@ def collect(
         "max_repeats": max_repeats,
         "expert": _expert_params(),
     }
+    if noise_spec is not None or dyn_spec is not None or replay is not None:
+        meta["perturbations"] = {
+            "noise": noise_name,
+            "noise_model": cfg["noise_model"],
+            "dynamics": dyn_name,
+            "dynamics_model": cfg["dynamics_model"],
+            "latency_replay": replay.summary() if replay is not None else {},
+            "image": "drawn from the estimated pose (what a policy sees on the road)",
+            "label": "the expert's decision on the true state",
+        }
     t0 = time.perf_counter()
     total = frames if frames is not None else routes
     episodes = Counter()
@@ -334,9 +385,19 @@ def _main(argv=None) -> int:
     ap.add_argument(
         "--max-repeats", type=MAX_REPEATS_RANGE, default=3, help="keep at most this many identical consecutive frames"
     )
+    g = ap.add_argument_group("perturbations (as in edge-run; the label stays the expert's on the true state)")
+    g.add_argument("--noise", metavar="PRESET|FILE", default=none,
+                   help="localization error of the pose the stored image is drawn from (see edge-run --help)")
+    g.add_argument("--localizer", choices=("raw", "fused"), default=none, help="raw GNSS fixes or the EKF")
+    g.add_argument("--dynamics", metavar="PRESET|FILE", default=none,
+                   help="vehicle dynamics preset or file; random: one plant per episode")
+    g.add_argument("--latency-from", metavar="PROFILE.json", default=none,
+                   help="delay the expert's actions by latencies replayed from an edge-profile report")
     args = ap.parse_args(argv)
     args.frames, args.routes, args.layout = (getattr(args, k, None) for k in ("frames", "routes", "layout"))
-    check_output_dir(args.out, DATASET_OUTPUT, inputs=[args.layout], force=args.force)
+    perturb = {k: getattr(args, k, None) for k in ("noise", "localizer", "dynamics", "latency_from")}
+    files = [v for k, v in perturb.items() if v and k != "localizer" and Path(v).suffix.lower() in (".toml", ".json")]
+    check_output_dir(args.out, DATASET_OUTPUT, inputs=[args.layout, *files], force=args.force)
     seeds = parse_town_seeds(args.town_seed)
     layout = TownLayout.load(args.layout) if args.layout else None
     if layout is None and max(seeds) >= HELD_OUT_TOWN_SEEDS_FROM:
@@ -359,6 +420,7 @@ def _main(argv=None) -> int:
         seed=args.seed,
         obstacles=args.obstacles,
         max_repeats=args.max_repeats,
+        **perturb,
     )
     print(f"wrote {meta['frames']} frames from {meta['episodes']} routes to {args.out} in {meta['wall_s']} s")
     print(balance_table(meta["class_counts"]))
