@@ -149,3 +149,33 @@ def load_latency_replay(arg: str | os.PathLike) -> LatencyReplay:
     speed = est.get("relative_speed") if isinstance(est, dict) else None
     scale = 1.0 / float(speed) if isinstance(speed, (int, float)) and speed > 0 else 1.0
     return LatencyReplay(samples, scale, str(path.resolve()))
+
+
+def suite_record(noise: LocalizationSpec | None, noise_name: str, dynamics: DynamicsSpec | None, dynamics_name: str,
+                 replay: LatencyReplay | None) -> dict:
+    """The ``perturbations`` a suite file carries: the models themselves (a file named here may not travel
+    with the suite) and the replayed profile's path."""
+    rec: dict = {}
+    if noise is not None:
+        rec |= {"noise": noise_name, "noise_model": noise.to_dict()}
+    if dynamics is not None:
+        rec |= {"dynamics": dynamics_name, "dynamics_model": dynamics.to_dict()}
+    if replay is not None:
+        rec["latency_from"] = replay.source
+    return rec
+
+
+def from_suite_record(rec: dict, where: str):
+    """(noise, noise_name, dynamics, dynamics_name, latency_from) from a suite's ``perturbations``; a field the
+    record lacks is None."""
+    known = {"noise", "noise_model", "dynamics", "dynamics_model", "latency_from"}
+    if set(rec) - known:
+        raise SimError(f"{where}: unknown perturbation key(s) {', '.join(sorted(set(rec) - known))}")
+    out = []
+    for key, model in (("noise", LocalizationSpec), ("dynamics", DynamicsSpec)):
+        d = rec.get(f"{key}_model")
+        try:
+            out += [msgspec.convert(d, model) if d else None, str(rec.get(key, "suite"))]
+        except msgspec.ValidationError as e:
+            raise SimError(f"{where}: perturbations.{key}_model.{describe_validation_error(e)}") from None
+    return (*out, rec.get("latency_from"))

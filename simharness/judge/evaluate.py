@@ -21,6 +21,7 @@ frame, drawn from the episode's seed (the tail in the loop, and reproducible).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 import time
@@ -36,7 +37,7 @@ from edgebc.runtime.cli import ArgumentParser, add_trust_args, float_in, int_in,
 from edgebc.runtime.errors import EdgeBCError
 from edgebc.runtime.outputs import OutputKind, check_output_dir
 
-from ..perturb import load_dynamics, load_latency_replay, load_noise
+from ..perturb import from_suite_record, load_dynamics, load_latency_replay, load_noise, suite_record
 from ..world.physics import PHYSICS_HZ
 from . import report
 from .scoring import EpisodeResult, Trace, aggregate, score_episode
@@ -579,8 +580,19 @@ def _main(argv: Sequence[str] | None) -> int:
         if a.save_suite and Path(a.save_suite).resolve().is_relative_to(out.resolve()):
             raise EvalError(f"--save-suite {a.save_suite} lies inside --out {out}, which the results replace")
     suite = _build_suite(a)
+    if suite.perturbations:  # a suite's perturbations hold unless a flag names another
+        s_noise, s_noise_name, s_dyn, s_dyn_name, s_latency = from_suite_record(suite.perturbations, a.suite)
+        if a.noise is None and s_noise is not None:
+            noise, noise_name = s_noise, s_noise_name
+            if a.localizer is not None:
+                noise = dataclasses.replace(noise, localizer=a.localizer)
+        if a.dynamics is None and s_dyn is not None:
+            dynamics, dynamics_name = s_dyn, s_dyn_name
+        if s_latency and replay is None and not any(x for x in latency_opts[:3] if x not in (None, False)):
+            replay = load_latency_replay(s_latency)
     if a.save_suite:
         suite = resolve(suite, control_hz=control_hz)
+        suite.perturbations = suite_record(noise, noise_name, dynamics, dynamics_name, replay)
         suite.save(a.save_suite)
         print(f"wrote suite {a.save_suite} ({len(suite)} routes)")
         if policy is None and not a.expert:

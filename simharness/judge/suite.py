@@ -10,6 +10,9 @@ uses seeds 0..999 by default, so evaluation never drives a town the policy was t
 
 An episode may instead name ``town_file`` (a layout JSON, relative to the suite file) or ``town_scale``;
 without ``start``/``goal`` the env's ``route_index`` picks the route (``edge-run --save-suite`` pins it).
+A suite may also carry ``perturbations`` (``noise``/``noise_model``, ``dynamics``/``dynamics_model``,
+``latency_from``), written by ``edge-run --save-suite`` with ``--noise``/``--dynamics``/``--latency-from``,
+so every model is judged under the same ones.
 """
 from __future__ import annotations
 
@@ -63,13 +66,15 @@ class RouteCase:
 class Suite:
     name: str
     cases: list[RouteCase] = field(default_factory=list)
+    perturbations: dict = field(default_factory=dict)  # what edge-run perturbs every episode with; {} = none
 
     def __len__(self) -> int:
         return len(self.cases)
 
     def to_dict(self) -> dict:
-        return {"format": FORMAT, "format_version": FORMAT_VERSION, "name": self.name,
-                "episodes": [c.to_dict() for c in self.cases]}
+        d = {"format": FORMAT, "format_version": FORMAT_VERSION, "name": self.name,
+             "episodes": [c.to_dict() for c in self.cases]}
+        return d | ({"perturbations": self.perturbations} if self.perturbations else {})
 
     def save(self, path: str | os.PathLike) -> Path:
         return atomic_write_json(path, self.to_dict())
@@ -117,7 +122,10 @@ class Suite:
                 cases.append(RouteCase(**e))
             except (TypeError, ValueError, IndexError) as err:
                 raise SuiteError(f"{where}: episode {e.get('id')!r} is malformed ({err})") from None
-        return cls(name=str(d.get("name", "suite")), cases=cases)
+        perturbations = d.get("perturbations", {})
+        if not isinstance(perturbations, dict):
+            raise SuiteError(f"{where}: 'perturbations' must be an object")
+        return cls(name=str(d.get("name", "suite")), cases=cases, perturbations=perturbations)
 
 
 def episode_seed(town_seed: int, route_index: int) -> int:
@@ -194,4 +202,4 @@ def resolve(suite: Suite, **env_kwargs) -> Suite:
     finally:
         for env in envs.values():
             env.close()
-    return Suite(suite.name, out)
+    return Suite(suite.name, out, suite.perturbations)

@@ -123,3 +123,24 @@ def test_cli_records_the_perturbations(tmp_path, suite):
     for e in res["episodes"]:
         assert 30.0 <= e["perturbation"]["latency_ms"]["mean"] <= 120.0
         assert e["perturbation"]["pose_error_m"]["mean"] > 0.1  # the expert is judged on the truth, the image is not
+
+
+def test_a_saved_suite_carries_its_perturbations(tmp_path, suite):
+    """--save-suite with perturbations writes them into the suite; a run of that suite uses them, a flag overrides."""
+    src = suite.save(tmp_path / "routes.json")
+    saved = tmp_path / "perturbed.json"
+    assert main(["--suite", str(src), "--save-suite", str(saved), "--noise", "dual-band", "--dynamics", "wet"]) == 0
+    rec = json.loads(saved.read_text())["perturbations"]
+    assert rec["noise"] == "dual-band" and rec["noise_model"]["sigma_m"] == 0.5 and rec["dynamics_model"]["friction"]
+    out = tmp_path / "out"
+    assert main(["--expert", "--suite", str(saved), "--workers", "1", "--no-plots", "--localizer", "fused",
+                 "--dynamics", "heavy-rider", "--out", str(out)]) == 0
+    c = json.loads((out / "results.json").read_text())["config"]
+    assert (c["noise"], c["noise_model"]["localizer"], c["dynamics"]) == ("dual-band", "fused", "heavy-rider")
+
+
+def test_a_suite_with_a_bad_perturbation_is_one_line(capsys, tmp_path, suite):
+    d = suite.to_dict() | {"perturbations": {"noise_model": {"sigma_m": -1}}}
+    (tmp_path / "s.json").write_text(json.dumps(d))
+    err = one_line_error(capsys, ["--expert", "--suite", str(tmp_path / "s.json"), "--out", str(tmp_path / "o")])
+    assert "perturbations.noise_model" in err and "sigma_m must be >= 0" in err
