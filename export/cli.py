@@ -14,6 +14,8 @@ from edgebc.runtime import manifest
 from edgebc.runtime.cli import ArgumentParser, float_in, int_in, progress, run_cli
 from edgebc.runtime.outputs import OutputKind, check_output_dir
 
+from . import byo
+from .errors import ExportError
 from .onnx_export import MIN_OPSET
 from .quantize import CALIB_METHODS
 
@@ -27,7 +29,7 @@ def build_parser() -> ArgumentParser:
         "an XGBoost head (head.xgb.json beside policy.pt) a 'hybrid' one (ONNX backbone + Treelite/TL2cgen trees). "
         "The export fails, leaving nothing behind, when the bundle decides differently from the checkpoint. "
         "(Make a signing key with: edge-export keygen --out DIR.)"))
-    p.add_argument("ckpt", help="run folder or policy.pt written by edge-train")
+    p.add_argument("ckpt", nargs="?", help="run folder or policy.pt written by edge-train (or see --onnx/--torch)")
     p.add_argument(
         "--out", required=True, help="bundle folder to write; an existing one is replaced only if a bundle or empty"
     )
@@ -71,6 +73,7 @@ def build_parser() -> ArgumentParser:
         "public key load the bundle's compiled tree library",
     )
     p.add_argument("--json", action="store_true", help="print the manifest as JSON instead of the summary table")
+    byo.add_arguments(p)
     return p
 
 
@@ -102,9 +105,14 @@ def _main(argv: Sequence[str] | None) -> int:
     if argv[:1] == ["keygen"]:
         return _keygen(argv[1:])
     args = build_parser().parse_args(argv)
-    ckpt = Path(args.ckpt)
-    xgb_head = ckpt.with_name(XGB_HEAD) if ckpt.is_file() else None  # read from beside a policy.pt given as a file
-    inputs = [ckpt, xgb_head, args.calib, args.parity, args.sign]
+    if byo.wants(args):
+        inputs = [args.onnx, args.weights, args.xgboost, args.backbone_onnx, args.calib, args.parity, args.sign]
+    elif not args.ckpt:
+        raise ExportError("nothing to export: give CKPT (a run folder or policy.pt), --onnx, --torch or --xgboost")
+    else:
+        ckpt = Path(args.ckpt)
+        xgb_head = ckpt.with_name(XGB_HEAD) if ckpt.is_file() else None  # read from beside a policy.pt given as a file
+        inputs = [ckpt, xgb_head, args.calib, args.parity, args.sign]
     check_output_dir(args.out, BUNDLE_OUTPUT, inputs=inputs, force=args.force)
     from .bundle import export_bundle
 
@@ -117,22 +125,25 @@ def _main(argv: Sequence[str] | None) -> int:
             started.append(label)
             bar.set_postfix_str(label)
 
-        m = export_bundle(
-            args.ckpt,
-            args.out,
-            int8=args.int8,
-            calib=args.calib,
-            calib_method=args.calib_method,
-            calib_size=args.calib_size,
-            parity=args.parity,
-            parity_size=args.parity_size,
-            min_agreement=args.min_agreement,
-            compile_trees=not args.no_compile,
-            opset=args.opset,
-            name=args.name,
-            sign_key=args.sign,
-            on_step=on_step,
-        )
+        if byo.wants(args):
+            m = byo.export_from_args(args, on_step)
+        else:
+            m = export_bundle(
+                args.ckpt,
+                args.out,
+                int8=args.int8,
+                calib=args.calib,
+                calib_method=args.calib_method,
+                calib_size=args.calib_size,
+                parity=args.parity,
+                parity_size=args.parity_size,
+                min_agreement=args.min_agreement,
+                compile_trees=not args.no_compile,
+                opset=args.opset,
+                name=args.name,
+                sign_key=args.sign,
+                on_step=on_step,
+            )
     if args.json:
         json.dump(m, sys.stdout, indent=2)
         print()

@@ -11,6 +11,7 @@ from ..device import load_profile, profile_names
 from ..errors import BundleError
 from ..manifest import read_manifest
 from ..outputs import OutputKind, check_output_dir
+from ..providers import add_provider_arguments, config_from_args
 from .budget import REPORT_FORMAT, profile_bundle
 from .report import summary_table, write_report
 
@@ -22,6 +23,11 @@ PROFILE_OUTPUT = OutputKind("profile", "profile.json", REPORT_FORMAT)
 
 
 def _main(argv: Sequence[str] | None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["compare"]:
+        from .compare import main as compare
+
+        return compare(argv[1:])
     ap = ArgumentParser(prog="edge-profile", description=DESCRIPTION)
     ap.add_argument("bundle", nargs="?", help="exported bundle folder (made by edge-export)")
     ap.add_argument(
@@ -52,7 +58,19 @@ def _main(argv: Sequence[str] | None) -> int:
     )
     ap.add_argument("--out", help="output folder; None = ./profile-<bundle>-<profile>")
     ap.add_argument("--force", action="store_true", help="replace an --out folder that is not a profile")
-    ap.add_argument("--strict", action="store_true", help="exit 1 when any budget verdict fails")
+    ap.add_argument(
+        "--strict",
+        action="store_true",
+        help="exit 1 when any budget verdict fails; a fallback from --providers is an error (exit 2)",
+    )
+    add_provider_arguments(ap, strict_flag=False)
+    ap.add_argument(
+        "--on",
+        metavar="PREFIX",
+        help="measure on the device itself through a command prefix, e.g. 'ssh pi@scooter' (the device needs "
+        "'pip install edgebc'); the report says MEASURED ON DEVICE",
+    )
+    ap.add_argument("--remote-python", default="python3", help="python with edgebc installed on the --on device")
     ap.add_argument("--list", action="store_true", help="list the packaged device profiles and exit")
     add_trust_args(ap)
     args = ap.parse_args(argv)
@@ -83,14 +101,19 @@ def _main(argv: Sequence[str] | None) -> int:
         min_seconds=args.min_seconds,
         warmup=args.warmup,
         max_frames=args.max_frames,
+        providers=config_from_args(args),
+        on=args.on,
+        remote_python=args.remote_python,
         **trust_kwargs(args),
     )
-    write_report(report, out)
+    written = write_report(report, out)
     print(f"{report['bundle']['name']} on {prof.name}: {report['emulation']['summary']}")
     print(summary_table(report))
     for w in report["warnings"]:
         print(f"warning: {w}", file=sys.stderr)
-    print(f"verdict: {'PASS' if report['pass'] else 'FAIL'}; wrote {out}/profile.json, profile.md, latency_hist.png")
+    if "latency_hist.png" not in written:
+        print("note: no latency_hist.png (matplotlib missing: pip install 'edgebc[reports]')", file=sys.stderr)
+    print(f"verdict: {'PASS' if report['pass'] else 'FAIL'}; wrote {out}/{', '.join(written)}")
     return 1 if args.strict and not report["pass"] else 0
 
 

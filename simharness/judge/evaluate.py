@@ -36,6 +36,7 @@ from edgebc.runtime.atomic import atomic_write_json, atomic_write_text, staged_d
 from edgebc.runtime.cli import ArgumentParser, add_trust_args, float_in, int_in, progress, run_cli, trust_kwargs
 from edgebc.runtime.errors import EdgeBCError
 from edgebc.runtime.outputs import OutputKind, check_output_dir
+from edgebc.runtime.providers import add_provider_arguments, config_from_args
 
 from ..perturb import from_suite_record, load_dynamics, load_latency_replay, load_noise, suite_record
 from ..world.physics import PHYSICS_HZ
@@ -85,6 +86,9 @@ class RunConfig:
     trusted_keys: list[str] | None = None  # public keys whose signed bundles may run native code; None: the env's
     allow_native: bool = False
     bundle_provenance: dict = field(default_factory=dict)  # signed, signer, trusted, engine of the loaded bundle
+    #: The execution providers asked for (an ExecutionConfig as a dict; empty: CPU); those used are in
+    #: bundle_provenance["providers"].
+    execution: dict = field(default_factory=dict)
     noise: str = "none"  # localization preset name or file
     noise_model: dict = field(default_factory=dict)  # its LocalizationSpec fields; {} = the true pose
     dynamics: str = "nominal"  # dynamics preset name or file
@@ -124,9 +128,17 @@ def make_driver(cfg: RunConfig):
     if cfg.expert:
         return ExpertDriver()
     from edgebc.runtime import load
+    from edgebc.runtime.providers import ExecutionConfig
 
+    providers = ExecutionConfig(**cfg.execution) if cfg.execution else None
     return PolicyDriver(
-        load(cfg.bundle, threads=cfg.threads, trusted_keys=cfg.trusted_keys, allow_native=cfg.allow_native)
+        load(
+            cfg.bundle,
+            threads=cfg.threads,
+            trusted_keys=cfg.trusted_keys,
+            allow_native=cfg.allow_native,
+            providers=providers,
+        )
     )
 
 
@@ -533,6 +545,7 @@ def build_parser() -> ArgumentParser:
     g.add_argument("--no-plots", action="store_true", help="skip the per-episode PNG maps")
     g.add_argument("--video", action="store_true", help="also write an MP4 per episode (path images beside the map)")
     add_trust_args(p)
+    add_provider_arguments(p)
     return p
 
 
@@ -564,12 +577,14 @@ def _main(argv: Sequence[str] | None) -> int:
         profile = load_profile(a.profile)
     control_hz = a.control_hz or (profile.budget.control_rate_hz if profile else 10.0)
     threads = a.threads or (profile.threads if profile else 1)
+    execution = config_from_args(a)
 
     policy = None
     if a.bundle:
         from edgebc.runtime import load
 
-        policy = load(a.bundle, threads=threads, **trust_kwargs(a))  # fail fast (exit 2) on a bad bundle
+        # Fail fast (exit 2) on a missing or corrupt bundle, or on a refused --providers request.
+        policy = load(a.bundle, threads=threads, providers=execution, **trust_kwargs(a))
 
     name = "expert" if a.expert else (policy.name or Path(a.bundle).name) if policy else None
     out = Path(a.out or f"runs/edge-run-{name}")
@@ -623,6 +638,7 @@ def _main(argv: Sequence[str] | None) -> int:
         plots=not a.no_plots,
         video=a.video,
         suite=a.suite or suite.name,
+        execution=execution.to_dict() if execution else {},
         trusted_keys=[str(Path(k).resolve()) for k in a.trusted_keys] if a.trusted_keys is not None else None,
         allow_native=a.allow_native,
         bundle_provenance=policy.provenance() if policy else {},
@@ -635,7 +651,9 @@ def _main(argv: Sequence[str] | None) -> int:
     )
     results = evaluate(suite, cfg, out, workers=a.workers)
     lat = "measured per frame" if a.measured_latency else f"{latency:g} ms ({source})"
-    print(f"edge-run {name}: {len(suite)} episodes, latency {lat}, control {control_hz:g} Hz, "
+    used = cfg.bundle_provenance.get("providers")
+    on = f", on {', '.join(used)}" if used else ""
+    print(f"edge-run {name}: {len(suite)} episodes, latency {lat}, control {control_hz:g} Hz{on}, "
           f"noise {noise_name}{f' ({noise.localizer})' if noise is not None else ''}, dynamics {dynamics_name}")
     print(report.summary_terminal(results))
     tm = results["timing"]
