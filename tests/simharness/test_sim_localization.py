@@ -118,3 +118,27 @@ def test_one_seed_gives_one_error_sequence():
     spec = replace(LOCALIZATION_PRESETS["urban-canyon"], localizer="fused")
     assert np.array_equal(scripted_drive(spec, 30, seed=5), scripted_drive(spec, 30, seed=5))
     assert not np.array_equal(scripted_drive(spec, 30, seed=5), scripted_drive(spec, 30, seed=6))
+
+
+def test_the_env_draws_the_image_from_the_estimate_and_judges_on_the_truth():
+    from edgebc.runtime.actions import Action
+    from edgebc.simharness.env import DrivingEnv
+    from edgebc.simharness.world.town import t_junction
+
+    route = {"route": ((-75.0, -1.75), (75.0, -1.75))}
+    actions = [Action.FORWARD] * 30 + [Action.LEFT] * 3 + [Action.FORWARD] * 10
+    runs = {}
+    for name, loc in (("truth", None), ("noisy", replace(LOCALIZATION_PRESETS["urban-canyon"], localizer="fused"))):
+        env = DrivingEnv(t_junction(arm_m=80), localization=loc)
+        try:
+            obs, info = env.reset(seed=3, options=route)
+            steps = [(obs, info)] + [env.step(a)[::4] for a in actions]
+        finally:
+            env.close()
+        runs[name] = steps
+    for (o_true, i_true), (o_noisy, i_noisy) in zip(runs["truth"], runs["noisy"]):
+        err = i_noisy.pop("pose_error_m")
+        assert i_noisy == i_true  # position, progress, expert label, events: all on the true pose
+        assert err >= 0 and "pose_error_m" not in i_true
+    differ = [not np.array_equal(a[0], b[0]) for a, b in zip(runs["truth"], runs["noisy"])]
+    assert np.mean(differ) > 0.8  # the image is drawn from the estimate
