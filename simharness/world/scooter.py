@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from edgebc.runtime.atomic import atomic_write_text
+
 G = 9.81
 
 
@@ -106,7 +108,9 @@ def write_urdf(path: str | Path | None = None, spec: ScooterSpec = ScooterSpec()
     path = Path(path)
     text = urdf_text(spec)
     if not path.exists() or path.read_text() != text:
-        path.write_text(text)
+        # Temp file + rename: parallel workers drawing the same randomised plant write the same path, and
+        # one must never load another's half-written file.
+        atomic_write_text(path, text)
     return path
 
 
