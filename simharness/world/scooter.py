@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from edgebc.runtime.atomic import atomic_write_text
+
 G = 9.81
 
 
@@ -106,7 +108,9 @@ def write_urdf(path: str | Path | None = None, spec: ScooterSpec = ScooterSpec()
     path = Path(path)
     text = urdf_text(spec)
     if not path.exists() or path.read_text() != text:
-        path.write_text(text)
+        # Temp file + rename: parallel workers drawing the same randomised plant write the same path, and
+        # one must never load another's half-written file.
+        atomic_write_text(path, text)
     return path
 
 
@@ -160,6 +164,9 @@ class Scooter:
         self._wheels = [self.front_joint, *self.rear_joints]
         self.v_cmd = 0.0
         self._torque = spec.mass * G * spec.wheel_radius  # enough to track the ramp; friction limits the rest
+        # What the motor and the brake deliver of what the controller asks (world.dynamics sets them): 1 = nominal.
+        self.accel_factor = 1.0
+        self.brake_factor = 1.0
 
     def place(self, x: float, y: float, yaw: float) -> None:
         p, c = self.p, self.client
@@ -192,7 +199,7 @@ class Scooter:
         s = self.spec
         target = min(max(speed_target, 0.0), s.top_speed)
         dv = target - self.v_cmd
-        self.v_cmd += min(dv, accel * dt) if dv > 0 else max(dv, -decel * dt)
+        self.v_cmd += min(dv, accel * self.accel_factor * dt) if dv > 0 else max(dv, -decel * self.brake_factor * dt)
         v = self.v_cmd
         k = math.tan(steer) / s.wheelbase  # curvature of the rear axle's path
         half = s.rear_track / 2
