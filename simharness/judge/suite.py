@@ -12,7 +12,9 @@ An episode may instead name ``town_file`` (a layout JSON, written and read relat
 ``town_scale`` and ``controls`` (the generator's ``ControlMix`` shares; absent: the generator's default);
 without ``start``/``goal`` the env's ``route_index`` picks the route (``edge-run --save-suite`` pins it).
 The default suite asks for the ``eval`` control mix, rich enough to cross a controlled stop line at least
-every 0.5 km.
+every 0.5 km. A suite may also carry ``perturbations`` (``noise``/``noise_model``, ``dynamics``/``dynamics_model``,
+``latency_from``), written by ``edge-run --save-suite`` with ``--noise``/``--dynamics``/``--latency-from``,
+so every model is judged under the same ones.
 """
 from __future__ import annotations
 
@@ -71,13 +73,15 @@ class RouteCase:
 class Suite:
     name: str
     cases: list[RouteCase] = field(default_factory=list)
+    perturbations: dict = field(default_factory=dict)  # what edge-run perturbs every episode with; {} = none
 
     def __len__(self) -> int:
         return len(self.cases)
 
     def to_dict(self) -> dict:
-        return {"format": FORMAT, VERSION_KEY: FORMAT_VERSION, "name": self.name,
-                "episodes": [c.to_dict() for c in self.cases]}
+        d = {"format": FORMAT, VERSION_KEY: FORMAT_VERSION, "name": self.name,
+             "episodes": [c.to_dict() for c in self.cases]}
+        return d | ({"perturbations": self.perturbations} if self.perturbations else {})
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the suite to ``path``; layout files are recorded relative to the suite file's folder, the
@@ -88,7 +92,7 @@ class Suite:
             replace(c, town_file=os.path.relpath(Path(c.town_file).resolve(), base)) if c.town_file else c
             for c in self.cases
         ]
-        return atomic_write_json(path, Suite(self.name, cases).to_dict())
+        return atomic_write_json(path, replace(self, cases=cases).to_dict())
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Suite":
@@ -103,7 +107,7 @@ class Suite:
         if not isinstance(d, dict):
             raise SuiteError(f"{where}: not an edgebc route suite (a JSON object with \"format\": \"{FORMAT}\")")
         check_format(d, where, format=FORMAT, versions=FORMAT_VERSION, error=SuiteError, fix=FIX)
-        unknown_top = set(d) - {"format", VERSION_KEY, "name", "episodes"}
+        unknown_top = set(d) - {"format", VERSION_KEY, "name", "episodes", "perturbations"}
         if unknown_top:
             raise SuiteError(f"{where}: unknown key(s) {', '.join(sorted(unknown_top))}")
         eps = d.get("episodes")
@@ -134,7 +138,10 @@ class Suite:
                 raise SuiteError(f"{where}: episode {e.get('id')!r}: {err}") from None
             except (TypeError, ValueError, IndexError) as err:
                 raise SuiteError(f"{where}: episode {e.get('id')!r} is malformed ({err})") from None
-        return cls(name=str(d.get("name", "suite")), cases=cases)
+        perturbations = d.get("perturbations", {})
+        if not isinstance(perturbations, dict):
+            raise SuiteError(f"{where}: 'perturbations' must be an object")
+        return cls(name=str(d.get("name", "suite")), cases=cases, perturbations=perturbations)
 
 
 def episode_seed(town_seed: int, route_index: int) -> int:
@@ -218,4 +225,4 @@ def resolve(suite: Suite, **env_kwargs) -> Suite:
     finally:
         for env in envs.values():
             env.close()
-    return Suite(suite.name, out)
+    return Suite(suite.name, out, suite.perturbations)
