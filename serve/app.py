@@ -38,7 +38,7 @@ from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from edgebc.runtime.actions import ACTIONS
-from edgebc.runtime.cli import ArgumentParser, add_trust_args, run_cli, trust_kwargs
+from edgebc.runtime.cli import ArgumentParser, add_trust_args, float_in, int_in, run_cli, trust_kwargs
 from edgebc.runtime.errors import EdgeBCError
 from edgebc.runtime.providers import add_provider_arguments, config_from_args
 
@@ -382,7 +382,7 @@ def build_parser() -> ArgumentParser:
         default="127.0.0.1",
         help="address to bind; loopback unless you mean to expose it (another address needs a token, or --insecure)",
     )
-    p.add_argument("--port", type=int, default=8000, help="TCP port to listen on")
+    p.add_argument("--port", type=int_in(0, 65535), default=8000, help="TCP port to listen on")
     p.add_argument(
         "--token",
         default=None,
@@ -397,26 +397,26 @@ def build_parser() -> ArgumentParser:
     p.add_argument(
         "--record-dir", type=Path, default=None, help="enable /demonstrations, appending to this dataset folder"
     )
-    p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
+    p.add_argument("--threads", type=int_in(1, 1024), default=1, help="onnxruntime intra-op threads")
     p.add_argument(
         "--workers",
-        type=int,
+        type=int_in(1, 1024),
         default=1,
         help="server processes sharing the port (one per core to use them all; /metrics then counts "
         "the requests of the worker that answers it)",
     )
     p.add_argument(
-        "--max-body-bytes", type=int, default=DEFAULT_MAX_BODY, help="largest request body accepted (413 above)"
+        "--max-body-bytes", type=int_in(1), default=DEFAULT_MAX_BODY, help="largest request body accepted (413 above)"
     )
     p.add_argument(
         "--max-image-pixels",
-        type=int,
+        type=int_in(1),
         default=DEFAULT_MAX_PIXELS,
         help="largest image (height*width) decoded at all, e.g. for ?resize=true (413 above)",
     )
     p.add_argument(
         "--request-timeout",
-        type=float,
+        type=float_in(0, 3600, lo_open=True),
         default=DEFAULT_HEAD_TIMEOUT,
         metavar="SECONDS",
         help="time a client has to send a request's headers, and again its body; a stalled connection is closed",
@@ -452,12 +452,6 @@ def _token(flag: str | None) -> str | None:
 
 def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
-    if not 0 <= args.port <= 65535:
-        raise EdgeBCError(f"--port {args.port} is not a TCP port (0-65535)")
-    if min(args.threads, args.workers, args.max_body_bytes, args.max_image_pixels) < 1:
-        raise EdgeBCError("--threads, --workers, --max-body-bytes and --max-image-pixels must be >= 1")
-    if not 0 < args.request_timeout <= 3600:
-        raise EdgeBCError(f"--request-timeout {args.request_timeout:g} must be in (0, 3600] seconds")
     token = _token(args.token)
     loopback = is_loopback(args.host)
     if token is None and not loopback and not args.insecure:

@@ -31,6 +31,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.websockets import WebSocketDisconnect
 
 from edgebc.runtime.actions import action_id
+from edgebc.runtime.cli import float_in, int_in
 from edgebc.runtime.errors import EdgeBCError
 
 from .teleop_protocol import BadMessage, Estop, Hello, Input, Mode, Ping, Record, Reset, parse_message
@@ -48,19 +49,17 @@ def add_teleop_arguments(p) -> None:
     g = p.add_argument_group("teleoperation page (--teleop)")
     g.add_argument("--teleop", action="store_true",
                    help="serve the live drive page at / and its WebSocket /ws/drive (needs edgebc[sim])")
-    g.add_argument("--max-drives", type=int, default=DEFAULT_MAX_DRIVES,
+    g.add_argument("--max-drives", type=int_in(1, 64), default=DEFAULT_MAX_DRIVES,
                    help="concurrent drives (one per tab; 503 above it; per process with --workers)")
-    g.add_argument("--drive-idle-s", type=float, default=DEFAULT_IDLE_S,
+    g.add_argument("--drive-idle-s", type=float_in(0, None, lo_open=True), default=DEFAULT_IDLE_S,
                    help="end a drive after this many seconds without a message from its tab")
-    g.add_argument("--control-hz", type=float, default=10.0, help="control rate of every drive")
+    g.add_argument("--control-hz", type=float_in(0, 60, lo_open=True), default=10.0, help="control rate of every drive")
 
 
 def teleop_options(args) -> dict | None:
     """The --teleop flags as create_app's ``teleop`` argument (None without --teleop)."""
     if not args.teleop:
         return None
-    if args.max_drives < 1 or args.drive_idle_s <= 0 or not 0 < args.control_hz <= 60:
-        raise EdgeBCError("--max-drives must be >= 1, --drive-idle-s > 0 and --control-hz in (0, 60]")
     return {"max_drives": args.max_drives, "idle_s": args.drive_idle_s, "control_hz": args.control_hz}
 
 
