@@ -29,6 +29,6 @@ def action_id(value: str | int) -> int:
     key = str(value).strip().lower()
     if key in _ALIASES:
         return _ALIASES[key]
-    if key.isdigit():
+    if key.isascii() and key.isdigit():  # "3", never an Arabic-Indic or other Unicode digit
         return action_id(int(key))
     raise ValueError(f"unknown action {value!r} (expected one of {', '.join(ACTIONS)})")

@@ -77,6 +77,15 @@ def test_classes_are_the_shared_action_space(toy_bundle):
     assert load(toy_bundle).manifest["classes"] == list(ACTIONS)
 
 
+def test_action_ids_are_names_or_ascii_digits_only():
+    from edgebc.runtime.actions import action_id
+
+    assert [action_id(v) for v in ("left", "fwd", " STOP ", 2, "3")] == [1, 0, 3, 2, 3]
+    for bad in ("\u0663", "\uff13", "4", -1, True, "jump"):  # Arabic-Indic 3, fullwidth 3, out of range
+        with pytest.raises(ValueError):
+            action_id(bad)
+
+
 def test_thread_count_is_honoured(toy_bundle):
     for threads in (1, 2):
         so = load(toy_bundle, threads=threads).backend.session.get_session_options()
