@@ -58,7 +58,7 @@ lint: venv
 	@rm -rf $(LAYERS) && mkdir -p $(LAYERS)/edgebc
 	@for p in runtime bc export simharness serve profiles testing; do ln -s $(CURDIR)/$$p $(LAYERS)/edgebc/$$p; done
 	@ln -s $(CURDIR)/bench $(LAYERS)/bench
-	cd $(LAYERS) && PYTHONPATH=. $(CURDIR)/$(BIN)/lint-imports --config $(CURDIR)/pyproject.toml --no-cache
+	cd $(LAYERS) && PYTHONPATH=. $(CURDIR)/$(BIN)/lint-imports $(CURDIR)/pyproject.toml --no-cache
 
 bench: venv
 	$(PY) -m bench
