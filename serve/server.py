@@ -40,7 +40,9 @@ class HeadDeadlineProtocol(AutoHTTPProtocol):  # httptools' protocol where insta
         if self.head_deadline is None and (cycle is None or cycle.response_complete):
             self._arm()  # the first bytes of the next request on a kept-alive connection
         super().data_received(data)
-        if self.cycle is not cycle:  # the parser built a new request cycle: a head arrived whole
+        # A head arrived whole: the parser built a new request cycle, or the request was an upgrade
+        # that handed the connection to the WebSocket protocol (which keeps it as long as it likes).
+        if self.cycle is not cycle or self.transport.get_protocol() is not self:
             self._disarm()
 
     def connection_lost(self, exc) -> None:
@@ -57,6 +59,8 @@ class HeadDeadlineProtocol(AutoHTTPProtocol):  # httptools' protocol where insta
 
     def _head_timed_out(self) -> None:
         self.head_deadline = None
+        if self.transport.get_protocol() is not self:  # upgraded: no longer an HTTP connection of ours
+            return
         if not self.transport.is_closing():
             log.info("closing a connection whose request head did not arrive within %g s", self.head_timeout)
             self.transport.close()

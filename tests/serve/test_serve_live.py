@@ -11,6 +11,7 @@ import time
 import cv2
 import httpx
 import numpy as np
+from fastapi import FastAPI, WebSocket
 
 from edgebc.serve.app import create_app
 from edgebc.testing.serveproc import running_app
@@ -135,3 +136,31 @@ def test_disk_full_is_507_and_the_connection_stays_usable(toy_bundle, tmp_path, 
         assert conn.sock is sock  # the same connection answered
         r.read()
         conn.close()
+
+
+def test_an_open_websocket_outlives_the_head_deadline():
+    """The head deadline is for request heads: once a connection is upgraded to a WebSocket (a teleop
+    drive), it must not be closed when the deadline would have fired."""
+    import asyncio
+
+    import websockets
+
+    app = FastAPI()
+
+    @app.websocket("/echo")
+    async def echo(ws: WebSocket):
+        await ws.accept()
+        while True:
+            await ws.send_text(await ws.receive_text())
+
+    async def talk(url: str) -> list[str]:
+        async with websockets.connect(url.replace("http://", "ws://") + "/echo") as ws:
+            got = []
+            for k in range(4):  # 4 x 0.3 s: past the 0.5 s head deadline
+                await ws.send(f"m{k}")
+                got.append(await ws.recv())
+                await asyncio.sleep(0.3)
+            return got
+
+    with running_app(app, head_timeout=0.5) as url:
+        assert asyncio.run(talk(url)) == ["m0", "m1", "m2", "m3"]
