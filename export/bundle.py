@@ -110,11 +110,7 @@ def export_bundle(
         )
     if not 0.0 <= min_agreement <= 1.0:
         raise ExportError(f"min_agreement must be within 0..1, got {min_agreement}")
-    if isinstance(sign_key, (str, os.PathLike)):
-        try:
-            sign_key = signing.load_private_key(sign_key)  # a bad key fails now, not after the export's work
-        except BundleError as e:
-            raise ExportError(f"--sign: {e}") from None
+    sign_key = load_signing_key(sign_key)
     step("load checkpoint")
     ck = load_checkpoint(ckpt)
     if ck.head not in ("mlp", "xgboost"):
@@ -144,28 +140,7 @@ def export_bundle(
             quant = quantize.quantize_int8(
                 raw, tmp / f"{stem}.onnx", calib_set.images, method=calib_method, input_name=onnx_export.INPUT_NAME
             )
-        main_role = "backbone" if hybrid else "policy"
-        artifacts.append(
-            artifact_entry(
-                tmp,
-                f"{stem}.onnx",
-                main_role,
-                "onnx",
-                precision=precision,
-                graph=onnx_export.graph_facts(tmp / f"{stem}.onnx"),
-            )
-        )
-        if int8:
-            artifacts.append(
-                artifact_entry(
-                    tmp,
-                    fp32_name,
-                    "reference",
-                    "onnx",
-                    precision="fp32",
-                    graph=onnx_export.graph_facts(tmp / fp32_name),
-                )
-            )
+        artifacts += graph_artifacts(tmp, stem, fp32_name, int8=int8)
         tree_info = None
         if hybrid:
             step("convert trees")
@@ -263,10 +238,37 @@ def export_bundle(
             )
         if sign_key is not None:
             step("sign")
-            manifest["signer"] = signing.signer_entry(sign_key)
-            atomic_write_json(tmp / MANIFEST, manifest)
-            atomic_write_bytes(tmp / signing.SIGNATURE, signing.sign((tmp / MANIFEST).read_bytes(), sign_key))
+            sign_manifest(tmp, manifest, sign_key)
     return manifest
+
+
+def load_signing_key(sign_key):
+    """A private-key file (or an already loaded key) for ``--sign``; a bad key fails before any export work."""
+    if not isinstance(sign_key, (str, os.PathLike)):
+        return sign_key
+    try:
+        return signing.load_private_key(sign_key)
+    except BundleError as e:
+        raise ExportError(f"--sign: {e}") from None
+
+
+def graph_artifacts(bundle: Path, stem: str, fp32_name: str, *, int8: bool) -> list[dict]:
+    """Artifact entries of the shipped graph ``{stem}.onnx`` (role ``stem``: policy or backbone) and, for
+    an int8 bundle, of the fp32 graph it was quantised from, kept as a reference."""
+    shipped = artifact_entry(bundle, f"{stem}.onnx", stem, "onnx", precision="int8" if int8 else "fp32",
+                             graph=onnx_export.graph_facts(bundle / f"{stem}.onnx"))
+    if not int8:
+        return [shipped]
+    fp32 = artifact_entry(bundle, fp32_name, "reference", "onnx", precision="fp32",
+                          graph=onnx_export.graph_facts(bundle / fp32_name))
+    return [shipped, fp32]
+
+
+def sign_manifest(bundle: Path, manifest: dict, key) -> None:
+    """Name the signer in the manifest, rewrite it, and sign its exact bytes into ``manifest.sig``."""
+    manifest["signer"] = signing.signer_entry(key)
+    atomic_write_json(bundle / MANIFEST, manifest)
+    atomic_write_bytes(bundle / signing.SIGNATURE, signing.sign((bundle / MANIFEST).read_bytes(), key))
 
 
 #: Parity frames shipped in the bundle: enough to catch a GPU provider that decides differently, ~10 kB.

@@ -2,18 +2,16 @@
 
 from __future__ import annotations
 
-import os
 import tempfile
 from pathlib import Path
 
-from edgebc.runtime import signing
 from edgebc.runtime.actions import ACTIONS
-from edgebc.runtime.atomic import atomic_write_bytes, atomic_write_json, staged_dir
-from edgebc.runtime.manifest import FORMAT, FORMAT_VERSION, MANIFEST, artifact_entry
+from edgebc.runtime.atomic import atomic_write_json, staged_dir
+from edgebc.runtime.manifest import FORMAT, FORMAT_VERSION, MANIFEST
 
 from .. import onnx_export, quantize
 from .. import parity as par
-from ..bundle import record_parity_frames, tool_versions
+from ..bundle import graph_artifacts, load_signing_key, record_parity_frames, sign_manifest, tool_versions
 from ..errors import ExportError
 from .spec import INPUT, InputSpec
 
@@ -58,6 +56,7 @@ def write_bundle(
 
     from edgebc.runtime.policy import load
 
+    sign_key = load_signing_key(sign_key) if sign_key is not None else None  # a bad key fails before the work
     stem, out_name = ("backbone", "embedding") if kind == "hybrid" else ("policy", "probs")
     precision = "int8" if int8 else "fp32"
     with tempfile.TemporaryDirectory(prefix="edgebc-byo-") as work, staged_dir(out_dir) as tmp:
@@ -71,27 +70,7 @@ def write_bundle(
             quant = quantize.quantize_int8(
                 work / "wrapped.onnx", tmp / f"{stem}.onnx", calib_set.images, method=calib_method, input_name=INPUT
             )
-        arts = [
-            artifact_entry(
-                tmp,
-                f"{stem}.onnx",
-                stem,
-                "onnx",
-                precision=precision,
-                graph=onnx_export.graph_facts(tmp / f"{stem}.onnx"),
-            )
-        ]
-        if int8:
-            arts.append(
-                artifact_entry(
-                    tmp,
-                    fp32_name,
-                    "reference",
-                    "onnx",
-                    precision="fp32",
-                    graph=onnx_export.graph_facts(tmp / fp32_name),
-                )
-            )
+        arts = graph_artifacts(tmp, stem, fp32_name, int8=int8)
         tree_info = None
         if tree is not None:
             step("convert trees")
@@ -168,8 +147,5 @@ def write_bundle(
         atomic_write_json(tmp / MANIFEST, manifest)
         if sign_key is not None:
             step("sign")
-            key = signing.load_private_key(sign_key) if isinstance(sign_key, (str, os.PathLike)) else sign_key
-            manifest["signer"] = signing.signer_entry(key)
-            atomic_write_json(tmp / MANIFEST, manifest)
-            atomic_write_bytes(tmp / signing.SIGNATURE, signing.sign((tmp / MANIFEST).read_bytes(), key))
+            sign_manifest(tmp, manifest, sign_key)
     return manifest
