@@ -258,9 +258,10 @@ def _run_processes(fn, tasks, backend, init, init_arg, files, ordered, window, e
                 yield done.pop(next_out)
                 next_out += 1
     finally:
-        if pending:  # stopped early (enough results, an error, Ctrl-C): end the work in flight now
-            for proc in list(getattr(pool, "_processes", {}).values()):
-                proc.terminate()
+        # Stopped early (enough results, an error, Ctrl-C, SIGTERM): drop what is queued and let the tasks
+        # already running finish (one episode or route pair each). Terminating a worker instead can
+        # cut it off halfway through writing its result, and the executor's result reader then waits
+        # for the rest of that message forever: edge-collect hung on Ctrl-C about one run in three.
         pool.shutdown(wait=True, cancel_futures=True)
 
 
