@@ -119,9 +119,10 @@ def write_bundle(
             checks["onnx_fp32"] = par.compare(ref, onnx_export.run_onnx(tmp / fp32_name, x), source["kind"])
             if int8:
                 checks["onnx_int8"] = par.compare(ref, onnx_export.run_onnx(tmp / "policy.onnx", x), source["kind"])
-        shipped = load(tmp).predict_proba(x)
+        policy = load(tmp)  # the real runtime path, hashes and all
+        shipped = policy.predict_proba(x)
         checks["bundle"] = par.compare(ref, shipped, source["kind"]) | {
-            "engine": getattr(load(tmp).backend, "engine", "onnxruntime")
+            "engine": getattr(policy.backend, "engine", "onnxruntime")
         }
         failed = [k for k, c in checks.items() if c["agreement"] < min_agreement]
         manifest["parity"] = {
