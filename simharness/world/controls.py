@@ -1,6 +1,8 @@
 """The one mapping from a discrete action to scooter control targets, shared by the expert and every learned policy.
 
-forward: straight, speed up (<= max_accel) to the top speed or the road's limit, whichever is lower.
+forward: straight, speed up (<= max_accel) to the top speed or the limit in force, whichever is lower. The
+limit is applied here, below any driver, as a scooter's firmware applies a geofenced slow zone's limit: a
+policy's "forward" means "as fast as allowed here", so it needs no image cue for the limit.
 left/right: steer by the largest angle that keeps lateral acceleration under the cap at the current
 speed (full lock when slow), and settle to the turning speed.
 stop: straight, brake hard to a standstill.
@@ -13,6 +15,10 @@ from dataclasses import dataclass
 from edgebc.runtime.actions import Action
 
 from .scooter import ScooterSpec
+
+#: Below the top speed, a limit is held 2 % under, as speed governors hold: the wheels track their motors to
+#: about 1e-4 km/h above the command, which a strict over-speed check would otherwise count.
+LIMIT_HOLD = 0.98
 
 
 @dataclass(frozen=True)
@@ -30,8 +36,8 @@ def steer_angle_for(speed: float, spec: ScooterSpec) -> float:
 
 
 def controls_for(action: int, speed: float, speed_limit: float, spec: ScooterSpec = ScooterSpec()) -> ControlTarget:
-    """Control targets for ``action`` at the current ``speed`` on a road limited to ``speed_limit`` (m/s)."""
-    vmax = min(spec.top_speed, speed_limit)
+    """Control targets for ``action`` at the current ``speed`` where ``speed_limit`` (m/s) is in force."""
+    vmax = min(spec.top_speed, speed_limit * LIMIT_HOLD)
     a = Action(int(action))
     if a is Action.FORWARD:
         return ControlTarget(vmax, 0.0, spec.max_accel, spec.coast_decel)

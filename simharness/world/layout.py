@@ -2,12 +2,14 @@
 
 A layout is the whole map: nodes (junctions, corners, dead ends), roads between nodes (centreline
 polylines, width, speed limit; one lane each way, driving on the right), traffic lights and stop
-signs on a road's approach to a junction, static obstacles and buildings (boxes). Everything the
+signs on a road's approach to a junction, static obstacles and buildings (boxes), and slow zones (polygons
+where a lower speed limit holds, whatever the road's: shared pedestrian areas, school streets). Everything the
 closed-loop report needs to draw the town top-down is here; lane geometry is derived in ``roads``.
 
 The file is strict: ``format_version`` (the key every edgebc file format uses; files written with the
 older ``version`` key still load) must be one this code reads, and an unknown top-level key is an
-error, so a misspelt ``stop_sings`` cannot load as a town without stop signs. Traffic lights on
+error, so a misspelt ``stop_sings`` cannot load as a town without stop signs. Version 2 added
+``speed_zones``; a version-1 file reads as a town without them. Traffic lights on
 crossing approaches of one junction must never be green or yellow at the same time.
 """
 from __future__ import annotations
@@ -18,16 +20,22 @@ import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from edgebc.runtime.atomic import atomic_write_json
 from edgebc.runtime.versioned import VERSION_KEY, check_format, parse_object, read_bytes
 
 from ..errors import SimError
 
 FORMAT = "edgebc.town"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: Every version this code reads.
+READ_VERSIONS = (1, 2)
 #: Top-level keys of a layout file (``junctions`` is written for readers and ignored on load).
 KEYS = frozenset({"format", "format_version", "params", "sidewalk_m", "nodes", "roads", "traffic_lights",
-                  "stop_signs", "obstacles", "buildings", "junctions"})
+                  "stop_signs", "obstacles", "buildings", "junctions", "speed_zones"})
+#: Slow-zone kinds: a shared pedestrian area (walking pace) and a school street.
+ZONE_KINDS = ("shared", "school")
 LEGACY_VERSION_KEY = "version"
 FIX = "see edgebc.simharness.world.layout for the format (TownLayout.save writes it)"
 
@@ -103,6 +111,24 @@ class Obstacle:
 
 
 @dataclass(frozen=True)
+class SpeedZone:
+    """A slow zone: inside ``polygon`` ((x, y) corners, either winding) the limit is ``limit_kmh``, below the
+    road's; ``kind`` is "shared" (a shared pedestrian area) or "school" (a school street)."""
+
+    id: int
+    kind: str
+    polygon: tuple[tuple[float, float], ...]
+    limit_kmh: float
+
+    def contains(self, points) -> np.ndarray:
+        """For each (x, y) of ``points`` (N x 2), whether it lies inside the zone."""
+        from matplotlib.path import Path as PolygonPath
+
+        xy = np.asarray(points, dtype=float).reshape(-1, 2)
+        return PolygonPath(np.asarray(self.polygon, dtype=float)).contains_points(xy)
+
+
+@dataclass(frozen=True)
 class Building:
     x: float
     y: float
@@ -122,6 +148,7 @@ class TownLayout:
     buildings: tuple[Building, ...] = ()
     sidewalk_m: float = 2.0
     params: dict = field(default_factory=dict, compare=False, hash=False)  # how it was made (seed, scale, ...)
+    speed_zones: tuple[SpeedZone, ...] = ()
 
     def __post_init__(self) -> None:
         validate(self)
@@ -151,7 +178,7 @@ class TownLayout:
     # ---- file format ---------------------------------------------------------------------
     def to_dict(self) -> dict:
         d = {"format": FORMAT, VERSION_KEY: FORMAT_VERSION, "params": self.params, "sidewalk_m": self.sidewalk_m}
-        for key in ("nodes", "roads", "traffic_lights", "stop_signs", "obstacles", "buildings"):
+        for key in ("nodes", "roads", "traffic_lights", "stop_signs", "obstacles", "buildings", "speed_zones"):
             d[key] = [asdict(o) for o in getattr(self, key)]
         d["junctions"] = [n.id for n in self.junctions]  # informational; derived from road degrees
         return d
@@ -181,6 +208,7 @@ class TownLayout:
                 buildings=tuple(Building(**b) for b in d.get("buildings", [])),
                 sidewalk_m=float(d.get("sidewalk_m", 2.0)),
                 params=dict(d.get("params", {})),
+                speed_zones=tuple(_speed_zone(z) for z in d.get("speed_zones", [])),
             )
         except SimError as e:
             raise SimError(f"{source}: {e}") from None
@@ -209,11 +237,42 @@ def _check_header(d: dict, source: str) -> None:
         raise SimError(f"{source}: give {VERSION_KEY} only ({LEGACY_VERSION_KEY} is its old name)")
     version = d.get(VERSION_KEY, d.get(LEGACY_VERSION_KEY, FORMAT_VERSION))
     header = {"format": d.get("format", FORMAT), VERSION_KEY: version}
-    check_format(header, source, format=FORMAT, versions=FORMAT_VERSION, error=SimError, fix=FIX)
+    check_format(header, source, format=FORMAT, versions=READ_VERSIONS, error=SimError, fix=FIX)
     for key in sorted(set(d) - KEYS - {LEGACY_VERSION_KEY}):
         near = difflib.get_close_matches(key, sorted(KEYS), n=1)
         hint = f" (did you mean {near[0]!r}?)" if near else ""
         raise SimError(f"{source}: unknown key {key!r}{hint}; known keys: {', '.join(sorted(KEYS))}")
+
+
+def _speed_zone(z: dict) -> SpeedZone:
+    if not isinstance(z, dict):
+        raise TypeError(f"a speed zone must be an object, got {type(z).__name__}")
+    unknown = set(z) - set(SpeedZone.__dataclass_fields__)
+    if unknown:
+        raise KeyError(f"unknown speed zone key(s) {', '.join(sorted(unknown))}")
+    poly = z["polygon"]
+    if not isinstance(poly, (list, tuple)) or not all(isinstance(p, (list, tuple)) and len(p) == 2 for p in poly):
+        raise ValueError(f"speed zone {z.get('id')}: polygon must be a list of [x, y] points")
+    return SpeedZone(int(z["id"]), str(z["kind"]), tuple((float(x), float(y)) for x, y in poly),
+                     float(z["limit_kmh"]))
+
+
+def _check_speed_zones(layout: TownLayout) -> None:
+    seen = set()
+    for z in layout.speed_zones:
+        if z.id in seen:
+            raise SimError(f"duplicate speed zone id {z.id}")
+        seen.add(z.id)
+        if z.kind not in ZONE_KINDS:
+            raise SimError(f"speed zone {z.id}: kind {z.kind!r} is not one of {', '.join(ZONE_KINDS)}")
+        if not (math.isfinite(z.limit_kmh) and 1.0 <= z.limit_kmh <= 200.0):
+            raise SimError(f"speed zone {z.id}: limit {z.limit_kmh} km/h is outside 1..200")
+        pts = z.polygon
+        if len(pts) < 3 or not all(math.isfinite(v) for p in pts for v in p):
+            raise SimError(f"speed zone {z.id}: polygon needs at least three finite (x, y) points")
+        area = sum(x0 * y1 - x1 * y0 for (x0, y0), (x1, y1) in zip(pts, pts[1:] + pts[:1])) / 2
+        if abs(area) < 1.0:
+            raise SimError(f"speed zone {z.id}: polygon encloses {abs(area):.2g} m^2 (at least 1 m^2)")
 
 
 def _go_windows_overlap(a: TrafficLight, b: TrafficLight) -> bool:
@@ -298,3 +357,4 @@ def validate(layout: TownLayout) -> None:
     for i, b in enumerate(layout.buildings):
         if min(b.sx, b.sy, b.height) <= 0:
             raise SimError(f"building {i} must have positive size")
+    _check_speed_zones(layout)

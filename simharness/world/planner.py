@@ -1,7 +1,9 @@
 """Global planner (shortest lane path A->B, waypoints every metre) and local planner (the next waypoints ahead).
 
-A ``Route`` also lists where along it the scooter may have to stop: the stop lines of controlled
-junctions it crosses and the obstacles standing on it.
+A ``Route`` also lists where along it the scooter may have to stop (the stop lines of controlled
+junctions it crosses) and the speed limit in force at each waypoint: the road's, or a slow zone's where
+the waypoint lies inside one. A route never passes through an obstacle: lanes swing around parked ones
+(``roads.passing_line``), and a route whose corridor would still touch one is refused with a SimError.
 """
 from __future__ import annotations
 
@@ -16,7 +18,12 @@ from .roads import RoadNetwork
 
 WAYPOINT_SPACING_M = 1.0  # route resolution: 1-2 m keeps turns smooth at 1.5 m look-ahead spacing
 LOOKAHEAD_SPACING_M = 1.5  # spacing of the local planner's waypoints in the path image
-OBSTACLE_CLEARANCE_M = 1.5  # stop this far before an obstacle's near face
+#: The controller slows this gently ahead of a lower limit (below the scooter's coast-down of 2 m/s^2, and
+#: within reach of worn brakes), so it enters a slow zone at the zone's limit.
+LIMIT_DECEL = 1.2  # m/s^2
+#: ... and reaches that limit this far before the zone: one control period at 20 km/h (0.56 m), plus the
+#: motor's lag behind its commanded speed.
+LIMIT_LEAD_M = 3.0
 
 
 @dataclass(frozen=True)
@@ -24,7 +31,7 @@ class RouteStop:
     """A place along the route where the scooter may have to stop: ``s`` is the arc length of the stop point."""
 
     s: float
-    kind: str  # "light" | "stop_sign" | "obstacle"
+    kind: str  # "light" | "stop_sign"
     ref: int
     x: float
     y: float
@@ -34,9 +41,13 @@ class RouteStop:
 class Route:
     waypoints: np.ndarray  # N x 2, every WAYPOINT_SPACING_M
     s: np.ndarray  # arc length of each waypoint
-    speed_limit: np.ndarray  # m/s at each waypoint
+    speed_limit: np.ndarray  # m/s in force at each waypoint: the road's, or a slow zone's inside one
     segments: list[int]
     stops: list[RouteStop] = field(default_factory=list)
+    speed_cap: np.ndarray = field(init=False)  # m/s the controller allows: the limit, lowered ahead of a lower one
+
+    def __post_init__(self) -> None:
+        self.speed_cap = braking_profile(self.s, self.speed_limit)
 
     @property
     def length_m(self) -> float:
@@ -64,39 +75,21 @@ class Route:
 def plan_route(net: RoadNetwork, start_xy, goal_xy, start_heading: float | None = None) -> Route:
     """The shortest route along lanes from the lane nearest ``start_xy`` to the lane nearest ``goal_xy``.
 
-    Lanes blocked by an obstacle are avoided when any other way exists.
+    Lanes an obstacle blocks are never used (the start's and the goal's lanes may be, away from the
+    obstacle); a SimError names the obstacle when no other way exists or the route would still touch it.
     """
     sa, s0, _ = net.nearest_lane(float(start_xy[0]), float(start_xy[1]), start_heading)
     gb, s1, _ = net.nearest_lane(float(goal_xy[0]), float(goal_xy[1]))
+    where = f"route from {_xy(start_xy)} to {_xy(goal_xy)}"
     g = net.graph
     free = net.free_graph(keep=(sa.id, gb.id))
-    path = None
-    for graph in (free, g):
-        try:
-            if sa.id == gb.id and s1 > s0 + 2.0:
-                path = [sa.id]
-            elif sa.id == gb.id:  # goal behind on the same lane: go round the block
-                best = None
-                for c in graph.successors(sa.id):
-                    try:
-                        p = nx.shortest_path(graph, c, gb.id, weight="weight")
-                    except nx.NetworkXNoPath:
-                        continue
-                    cost = sum(net.segments[k].length for k in p)
-                    if best is None or cost < best[0]:
-                        best = (cost, [sa.id, *p])
-                path = best[1] if best else None
-            else:
-                path = nx.shortest_path(graph, sa.id, gb.id, weight="weight")
-        except nx.NetworkXNoPath:
-            path = None
-        if path:
-            break
+    path = _lane_path(net, free, sa.id, gb.id, s1 > s0 + 2.0)
     if not path:
-        raise SimError(
-            f"no route from {tuple(np.round(start_xy, 1))} to {tuple(np.round(goal_xy, 1))}: the lanes are not "
-            "connected"
-        )
+        blockers = sorted({net.conflicts(s.points)[0] for s in net.segments if s.blocked})
+        if blockers and _connected(g, sa.id, gb.id):
+            raise SimError(f"{where}: every way passes obstacle {', '.join(map(str, blockers))}, which leaves no room "
+                           "to pass in its lane; move the route, or the obstacle to the curb")
+        raise SimError(f"no {where}: the lanes are not connected")
     pieces, limits = [], []
     for k, sid in enumerate(path):
         seg = net.segments[sid]
@@ -118,9 +111,60 @@ def plan_route(net: RoadNetwork, start_xy, goal_xy, start_heading: float | None 
     s = np.linspace(0.0, cum[-1], int(math.ceil(cum[-1] / WAYPOINT_SPACING_M)) + 1)
     wps = np.stack([np.interp(s, cum, dense[:, 0]), np.interp(s, cum, dense[:, 1])], axis=1)
     lim = dense_lim[np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(dense_lim) - 1)]
+    for zone in net.layout.speed_zones:
+        lim = np.where(zone.contains(wps), np.minimum(lim, zone.limit_kmh / 3.6), lim)
+    hit = net.conflicts(wps)
+    if hit is not None:
+        o = next(o for o in net.layout.obstacles if o.id == hit[0])
+        raise SimError(f"{where} passes through obstacle {o.id} at ({o.x:g}, {o.y:g}), which leaves no room in its "
+                       "lane; move the start/goal off that lane or the obstacle to the curb")
     route = Route(wps, s, lim, list(path))
     route.stops = _route_stops(net, route, path, s0)
     return route
+
+
+def _lane_path(net: RoadNetwork, graph: nx.DiGraph, a: int, b: int, ahead: bool) -> list[int] | None:
+    """The shortest lane path a -> b in ``graph`` (None if there is none); when b is a and the goal lies
+    behind the start (``ahead`` False), round the block."""
+    try:
+        if a == b and ahead:
+            return [a]
+        if a != b:
+            return nx.shortest_path(graph, a, b, weight="weight")
+    except (nx.NetworkXNoPath, nx.NodeNotFound):
+        return None
+    best = None
+    for c in graph.successors(a):
+        try:
+            p = nx.shortest_path(graph, c, b, weight="weight")
+        except nx.NetworkXNoPath:
+            continue
+        cost = sum(net.segments[k].length for k in p)
+        if best is None or cost < best[0]:
+            best = (cost, [a, *p])
+    return best[1] if best else None
+
+
+def _xy(p) -> str:
+    return f"({float(p[0]):.1f}, {float(p[1]):.1f})"
+
+
+def _connected(g: nx.DiGraph, a: int, b: int) -> bool:
+    return a == b or nx.has_path(g, a, b)
+
+
+def braking_profile(s: np.ndarray, limit: np.ndarray, decel: float = LIMIT_DECEL,
+                    lead: float = LIMIT_LEAD_M) -> np.ndarray:
+    """The most speed (m/s) allowed at each arc length ``s``: ``limit`` there, lowered ahead of a lower limit
+    so that braking at ``decel`` meets it ``lead`` metres early (what a scooter's firmware does before a
+    geofenced slow zone)."""
+    cap = np.array(limit, dtype=float)
+    for i in range(len(s) - 2, -1, -1):  # backwards: v^2 = v_next^2 + 2 a ds
+        cap[i] = min(cap[i], math.sqrt(cap[i + 1] ** 2 + 2 * decel * (s[i + 1] - s[i])))
+    ahead = np.interp(s + lead, s, cap)
+    k = np.searchsorted(s, s + lead, side="right")  # every waypoint within the lead keeps its own limit
+    window = np.array([limit[i:max(j, i + 1)].min() for i, j in enumerate(k)])
+    return np.minimum.reduce([cap, ahead, window])
 
 
 def _cut(points: np.ndarray, cum: np.ndarray, a: float, b: float) -> np.ndarray:
@@ -142,16 +186,6 @@ def _route_stops(net: RoadNetwork, route: Route, path: list[int], s0: float) -> 
             kind, ref = seg.stop_control
             x, y = seg.points[-1]
             stops.append(RouteStop(float(min(s_acc, route.length_m)), kind, ref, float(x), float(y)))
-    # Obstacles: every stretch of the route that passes through one.
-    for o in net.layout.obstacles:
-        d = np.hypot(*(route.waypoints - [o.x, o.y]).T)
-        lw = min(net.segments[path[0]].lane_width, 3.5)
-        inside = d < max(o.length, o.width) / 2 + lw / 2
-        idx = np.flatnonzero(inside & ~np.concatenate([[False], inside[:-1]]))
-        for i in idx:
-            s_stop = max(0.0, route.s[i] - OBSTACLE_CLEARANCE_M)
-            x, y = route.point_at(s_stop)
-            stops.append(RouteStop(float(s_stop), "obstacle", o.id, float(x), float(y)))
     return sorted(stops, key=lambda r: r.s)
 
 
@@ -163,6 +197,7 @@ class LocalPlanner:
         self.n = n_waypoints
         self.spacing = spacing
         self._i = 0
+        self._s = 0.0
 
     def project(self, x: float, y: float) -> tuple[float, float]:
         """(arc length s, signed lateral offset, + = left of the route) of the nearest route point,
@@ -182,12 +217,19 @@ class LocalPlanner:
         k = int(np.argmin(d))
         self._i = lo + k
         s = float(r.s[lo + k] + t[k] * math.sqrt(L2[k]))
+        self._s = s
         cross = ab[k, 0] * (p[1] - a[k, 1]) - ab[k, 1] * (p[0] - a[k, 0])
         return s, float(math.copysign(d[k], cross))
 
     def speed_limit(self) -> float:
-        """The road's speed limit (m/s) where the scooter was last projected."""
-        return float(self.route.speed_limit[min(self._i, len(self.route.s) - 1)])
+        """The speed (m/s) the controller allows where the scooter was last projected: the limit in force
+        there, lowered ahead of a slow zone so that the scooter enters it at the zone's limit."""
+        return float(np.interp(self._s, self.route.s, self.route.speed_cap))
+
+    def limit_in_force(self) -> float:
+        """The legal limit (m/s) where the scooter was last projected: the road's, or a slow zone's."""
+        r = self.route
+        return float(r.speed_limit[min(int(np.searchsorted(r.s, self._s, side="right")) - 1, len(r.s) - 1)])
 
     def waypoints(self, s: float) -> np.ndarray:
         """The route point under the scooter followed by the next ``n`` waypoints, (n+1) x 2."""

@@ -4,6 +4,12 @@ Each road has one lane per direction, offset half a lane to the right of its dir
 and cut back where it enters a node's junction area. Inside a junction, connectors (quadratic
 Bezier curves) join every incoming lane to every outgoing lane of another road; a dead end gets a
 U-turn. Lanes and connectors are the graph's nodes; an edge a->b means b may follow a.
+
+Obstacles are judged by one rule, ``corridor_hits``: a line the scooter follows conflicts with an
+obstacle where the corridor around it (the scooter's half width plus a margin, each side) overlaps the
+obstacle's oriented footprint. A lane with an obstacle in it gets a passing line that swings aside
+within the lane (a parked car at the curb leaves room); the lane is blocked only when even that
+line's corridor still touches a footprint, and a route is refused if its own corridor does.
 """
 from __future__ import annotations
 
@@ -14,7 +20,19 @@ import networkx as nx
 import numpy as np
 
 from ..errors import SimError
-from .layout import TownLayout
+from .layout import Obstacle, TownLayout
+from .scooter import ScooterSpec
+
+#: Added to the scooter's half width (its rear axle, 0.21 m) on each side of the line it follows: the
+#: discrete steering tracks a straight lane within about 0.25 m, and a rider's elbows stand out past the deck.
+CORRIDOR_MARGIN_M = 0.4
+#: A passing line moves sideways over this distance (a cosine ramp), about 1 m in 8 m: at most 11 degrees off
+#: the lane, which the expert follows at full speed.
+PASS_TAPER_M = 8.0
+#: It is fully aside this far before and after the footprint, and this much further out than the corridor needs,
+#: so that the route resampled every metre still clears it.
+PASS_HOLD_M = 1.0
+PASS_SLACK_M = 0.05
 
 
 @dataclass
@@ -30,7 +48,7 @@ class Segment:
     speed_limit: float  # m/s
     lane_width: float
     stop_control: tuple[str, int] | None = None  # ("light"|"stop_sign", id) at a lane's end
-    blocked: bool = False  # an obstacle stands in this lane
+    blocked: bool = False  # an obstacle leaves no room to pass (see corridor_hits)
     cum: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
@@ -96,8 +114,10 @@ def _bezier(p0: np.ndarray, h0: np.ndarray, p1: np.ndarray, h1: np.ndarray, n: i
 class RoadNetwork:
     """Lanes, connectors, stop lines and the lane graph of a layout, plus the geometry queries on them."""
 
-    def __init__(self, layout: TownLayout):
+    def __init__(self, layout: TownLayout, scooter: ScooterSpec = ScooterSpec()):
         self.layout = layout
+        self.corridor_m = corridor_half_width(scooter)
+        self.footprints = [footprint(o) for o in layout.obstacles]
         nodes = {n.id: n for n in layout.nodes}
         deg: dict[int, int] = {n: 0 for n in nodes}
         width_at: dict[int, float] = {n: 0.0 for n in nodes}
@@ -129,7 +149,9 @@ class RoadNetwork:
                 outgoing[a].append(seg.id)
                 incoming[b].append(seg.id)
         self.lanes = list(self.segments)
-        self._mark_blocked()
+        for s in self.lanes:  # before the connectors and stop lines, which start from the lanes' ends
+            s.points = passing_line(s.points, s.lane_width, self.footprints, self.corridor_m)
+            s.cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(s.points, axis=0).T))])
 
         g = nx.DiGraph()
         g.add_nodes_from(s.id for s in self.segments)
@@ -158,6 +180,8 @@ class RoadNetwork:
                     g.add_edge(i, con.id, weight=con.length)
                     g.add_edge(con.id, o, weight=lout.length)
         self.graph = g
+        for s in self.segments:
+            s.blocked = self.conflicts(s.points) is not None
 
         self.stop_lines: list[StopLine] = []
         for s in self.lanes:
@@ -190,23 +214,25 @@ class RoadNetwork:
         self._lseg = np.concatenate([np.full(len(p), s.id) for p, s in zip(lanes_a, self.lanes)])
         self._lcum = np.concatenate([s.cum[:-1] for s in self.lanes])
 
-    def _mark_blocked(self) -> None:
-        for o in self.layout.obstacles:
-            for s in self.lanes:
-                dist, _ = _point_polyline(np.array([o.x, o.y]), s.points)
-                if dist < s.lane_width / 2 + o.width / 2 - 0.2:
-                    s.blocked = True
+    def conflicts(self, line: np.ndarray) -> tuple[int, int] | None:
+        """(obstacle id, index of the first piece of ``line`` it touches) of the first obstacle whose footprint
+        the scooter's corridor along ``line`` overlaps, or None: the test of a lane and of a route alike."""
+        for o, box in zip(self.layout.obstacles, self.footprints):
+            hit = np.flatnonzero(corridor_hits(line, box, self.corridor_m))
+            if len(hit):
+                return o.id, int(hit[0])
+        return None
 
     # ---- queries ---------------------------------------------------------------------------
     def is_strongly_connected(self) -> bool:
         return nx.is_strongly_connected(self.graph)
 
     def free_graph(self, keep: tuple[int, ...] = ()) -> nx.DiGraph:
-        """The lane graph without obstacle-blocked lanes (and the connectors into and out of them),
-        except the segments in ``keep``."""
+        """The lane graph without obstacle-blocked segments (and the connectors into and out of a blocked
+        lane), except the segments in ``keep``."""
         g = self.graph
-        drop = {s.id for s in self.lanes if s.blocked and s.id not in keep}
-        for b in list(drop):
+        drop = {s.id for s in self.segments if s.blocked and s.id not in keep}
+        for b in [d for d in drop if self.segments[d].kind == "lane"]:
             drop.update(c for c in (*g.predecessors(b), *g.successors(b)) if c not in keep)
         return g.subgraph([n for n in g.nodes if n not in drop])
 
@@ -241,13 +267,95 @@ class RoadNetwork:
         return seg, float(self._lcum[i] + t[i] * math.sqrt(L2[i])), float(d[i])
 
 
-def _point_polyline(p: np.ndarray, pts: np.ndarray) -> tuple[float, float]:
-    """(distance, arc length of the nearest point) from ``p`` to polyline ``pts``."""
-    a, b = pts[:-1], pts[1:]
+# ---- obstacles against the scooter's corridor ----------------------------------------------------
+
+
+def corridor_half_width(spec: ScooterSpec = ScooterSpec()) -> float:
+    """Half the width the scooter needs along the line it follows: its widest part plus the margin."""
+    return max(spec.deck_width, spec.rear_track) / 2 + CORRIDOR_MARGIN_M
+
+
+def footprint(o: Obstacle) -> np.ndarray:
+    """The obstacle's ground footprint: its four corners (4 x 2), counter-clockwise."""
+    c, s = math.cos(o.yaw), math.sin(o.yaw)
+    hl, hw = o.length / 2, o.width / 2
+    local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
+    return np.array([o.x, o.y]) + local @ np.array([[c, s], [-s, c]])
+
+
+def _point_segment_dist(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ab = b - a
-    L2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
-    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / L2, 0, 1)
-    d = np.hypot(*(a + t[:, None] * ab - p).T)
-    i = int(np.argmin(d))
-    cum = np.concatenate([[0.0], np.cumsum(np.sqrt(L2))])
-    return float(d[i]), float(cum[i] + t[i] * math.sqrt(L2[i]))
+    t = np.clip(np.sum((p - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
+    return np.hypot(*np.moveaxis(a + t[..., None] * ab - p, -1, 0))
+
+
+def corridor_hits(line: np.ndarray, box: np.ndarray, half_width: float) -> np.ndarray:
+    """For each piece of polyline ``line`` (K x 2, so K-1 pieces), whether the corridor ``half_width`` either
+    side of it overlaps the convex footprint ``box`` (its corners, counter-clockwise): the one rule that
+    decides both whether an obstacle blocks a lane and whether it stands on a route."""
+    a, b = line[:-1, None, :], line[1:, None, :]  # pieces (K-1) x 1 x 2
+    e0, e1 = box[None, :, :], np.roll(box, -1, axis=0)[None, :, :]  # footprint edges 1 x 4 x 2
+    d = np.minimum.reduce([
+        _point_segment_dist(a, e0, e1), _point_segment_dist(b, e0, e1),
+        _point_segment_dist(e0, a, b), _point_segment_dist(e1, a, b),
+    ]).min(axis=1)
+
+    def side(p, q, r):  # sign of the turn p -> q -> r
+        (px, py), (qx, qy), (rx, ry) = np.moveaxis(p, -1, 0), np.moveaxis(q, -1, 0), np.moveaxis(r, -1, 0)
+        return np.sign((qx - px) * (ry - py) - (qy - py) * (rx - px))
+
+    crossing = ((side(a, b, e0) * side(a, b, e1) < 0) & (side(e0, e1, a) * side(e0, e1, b) < 0)).any(axis=1)
+    inside = (side(e0, e1, a) >= 0).all(axis=1)  # a piece's start inside the (convex, ccw) box
+    return (d < half_width) | crossing | inside
+
+
+def _frame(points: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Arc length along ``points`` and signed lateral offset (+ = left of travel) of each point of ``q``."""
+    a, b = points[:-1], points[1:]
+    ab = b - a
+    L = np.hypot(*ab.T)
+    cum = np.concatenate([[0.0], np.cumsum(L)])
+    t = np.clip(np.einsum("qkj,kj->qk", q[:, None, :] - a[None], ab) / np.maximum(L * L, 1e-12), 0, 1)
+    near = a[None] + t[..., None] * ab[None]
+    k = np.argmin(np.hypot(*np.moveaxis(near - q[:, None, :], -1, 0)), axis=1)
+    i = np.arange(len(q))
+    rel = q - near[i, k]
+    cross = ab[k, 0] * rel[:, 1] - ab[k, 1] * rel[:, 0]
+    return cum[k] + t[i, k] * L[k], np.copysign(np.hypot(*rel.T), cross)
+
+
+def passing_line(points: np.ndarray, lane_width: float, boxes: list[np.ndarray], half_width: float) -> np.ndarray:
+    """The line the scooter follows along a lane: its centreline, swung aside (within the lane, on the side
+    that needs the smaller swing) around each footprint its corridor would touch. Returned unchanged where
+    nothing is in the way; where no swing keeps the corridor inside the lane and clear of the footprint, the
+    line stays on the centreline and ``corridor_hits`` finds the lane blocked."""
+    in_way = [box for box in boxes if corridor_hits(points, box, half_width).any()]
+    if not in_way:
+        return points
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(points, axis=0).T))])
+    total = cum[-1]
+    s = np.union1d(cum, np.linspace(0.0, total, max(2, int(total / 0.5) + 1)))
+    offset = np.zeros_like(s)
+    edge = lane_width / 2 - half_width  # the farthest the line may swing and keep the corridor in the lane
+    for box in in_way:
+        # the footprint's outline, densified so that its extent in the lane's frame holds on a curved lane
+        u = np.linspace(0.0, 1.0, 9)[:-1, None]
+        outline = np.concatenate([p + u * (q - p) for p, q in zip(box, np.roll(box, -1, axis=0))])
+        bs, bd = _frame(points, outline)
+        left, right = bd.max() + half_width + PASS_SLACK_M, bd.min() - half_width - PASS_SLACK_M
+        options = [o for o in (left, right) if abs(o) <= edge]
+        if not options:
+            continue
+        o = min(options, key=abs)
+        lo, hi = bs.min() - PASS_HOLD_M, bs.max() + PASS_HOLD_M
+        ramp = np.clip(np.minimum(s - (lo - PASS_TAPER_M), (hi + PASS_TAPER_M) - s) / PASS_TAPER_M, 0.0, 1.0)
+        w = o * (1 - np.cos(np.pi * ramp)) / 2
+        offset = np.where(np.abs(w) > np.abs(offset), w, offset)
+    offset *= np.clip(np.minimum(s, total - s) / 2.0, 0.0, 1.0)  # the lane's ends stay where the junctions meet them
+    x, y = np.interp(s, cum, points[:, 0]), np.interp(s, cum, points[:, 1])
+    seg = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(points) - 2)
+    d = points[seg + 1] - points[seg]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    out = np.stack([x - offset * d[:, 1], y + offset * d[:, 0]], axis=1)
+    keep = np.concatenate([[True], np.hypot(*np.diff(out, axis=0).T) > 1e-6])
+    return out[keep]

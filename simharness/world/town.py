@@ -1,7 +1,9 @@
 """Seeded procedural towns in the style of CARLA Town01: a grid of two-way roads with some interior
 roads left out (so most junctions are T-junctions), traffic lights, two-way or all-way stops at
 junctions in the shares a ``ControlMix`` asks for, buildings filling the blocks and the gaps,
-optional parked obstacles.
+optional parked cars (4-5 m, at the curb: the scooter swings around them within its lane) and slow zones
+(school streets and shared pedestrian areas, drawn from a stream of their own so that they leave the rest
+of a seed's town as it was).
 
 Town seeds 0..999 are meant for data collection (edge-collect's default), 1000 and up for
 closed-loop evaluation, so that a policy is judged in towns it never saw.
@@ -9,13 +11,13 @@ closed-loop evaluation, so that a policy is judged in towns it never saw.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import networkx as nx
 import numpy as np
 
 from ..errors import SimError
-from .layout import Building, Node, Obstacle, Road, StopSign, TownLayout, TrafficLight
+from .layout import Building, Node, Obstacle, Road, SpeedZone, StopSign, TownLayout, TrafficLight
 
 #: name -> (size x, size y in m, grid columns, grid rows, target number of junctions)
 SCALES = {
@@ -26,6 +28,15 @@ ROAD_WIDTH = 7.0
 #: Town seeds from here up are held out for evaluation (edge-run's default suite); edge-collect stays below.
 HELD_OUT_TOWN_SEEDS_FROM = 1000
 SIDEWALK = 2.0
+#: Parked cars: length, width and height ranges (m), and the gap they leave to the curb. Cars in Europe's
+#: best-selling classes run 4.0-4.9 m long and 1.75-1.85 m wide (mirrors folded).
+PARKED_LENGTH_M = (4.0, 5.0)
+PARKED_WIDTH_M = (1.75, 1.9)
+PARKED_HEIGHT_M = (1.4, 1.6)
+CURB_GAP_M = 0.2
+#: Slow-zone limits (km/h): walking pace in a shared pedestrian area, a little above it in a school street,
+#: the range e-scooter operators geofence such zones at.
+ZONE_LIMIT_KMH = {"shared": 6.0, "school": 10.0}
 
 
 @dataclass(frozen=True)
@@ -98,18 +109,22 @@ CONTROL_PRESETS = {
 
 
 def generate_town(seed: int = 0, scale: str = "small", *, obstacles: int = 2, controls: ControlMix | str | None = None,
-                  speed_limit_kmh: float = 30.0) -> TownLayout:
+                  speed_limit_kmh: float = 30.0, speed_zones: int = 2) -> TownLayout:
     """A reproducible town: the same seed and arguments give the same layout.
 
     ``scale`` is "small" (about 200 m x 200 m, fast for tests) or "town01" (about 450 m x 385 m,
     12 junctions). ``controls`` (a ``ControlMix`` or its text form; default ``ControlMix()``) says
-    which share of the junctions gets lights, a two-way stop or an all-way stop.
+    which share of the junctions gets lights, a two-way stop or an all-way stop. ``obstacles`` cars
+    are parked at the curb mid-block; ``speed_zones`` slow zones alternate school streets and shared
+    areas around junctions.
     """
     mix = ControlMix() if controls is None else ControlMix.parse(controls)
     if scale not in SCALES:
         raise SimError(f"unknown town scale {scale!r} (expected one of {', '.join(SCALES)})")
     if obstacles < 0:
         raise SimError("obstacles must be >= 0")
+    if speed_zones < 0:
+        raise SimError("speed_zones must be >= 0")
     sx, sy, nx_, ny_, target = SCALES[scale]
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x70E7]))
     xs = _grid_lines(rng, sx, nx_)
@@ -157,10 +172,14 @@ def generate_town(seed: int = 0, scale: str = "small", *, obstacles: int = 2, co
             "size_m": [sx, sy],
             "obstacles": int(obstacles),
             "controls": mix.to_dict(),
+            "speed_zones": int(speed_zones),
         },
     )
     if obstacles:
         layout = _with_obstacles(rng, layout, obstacles)
+    if speed_zones:
+        zone_rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5A0E]))
+        layout = replace(layout, speed_zones=_speed_zones(zone_rng, layout, speed_zones))
     return layout
 
 
@@ -278,7 +297,8 @@ def _buildings(rng, g, xs, ys) -> tuple[Building, ...]:
 
 
 def _with_obstacles(rng, layout: TownLayout, count: int) -> TownLayout:
-    """Park ``count`` boxes in lanes mid-block, only where the town stays fully routable around them."""
+    """Park ``count`` cars at the curb mid-block, one per road at most, only where the town stays fully
+    routable around them (at the curb they leave room in the lane, so they do)."""
     from .roads import RoadNetwork
 
     placed: list[Obstacle] = []
@@ -289,34 +309,56 @@ def _with_obstacles(rng, layout: TownLayout, count: int) -> TownLayout:
         lane = base.lanes[int(rng.integers(len(base.lanes)))]
         if lane.length < 30 or any(o for o in placed if _lane_of(base, o) == lane.road):
             continue
+        length = float(rng.uniform(*PARKED_LENGTH_M))
+        width = float(rng.uniform(*PARKED_WIDTH_M))
+        height = float(rng.uniform(*PARKED_HEIGHT_M))
         s = float(rng.uniform(0.35, 0.65)) * lane.length
         i = int(np.searchsorted(lane.cum, s)) - 1
         d = lane.points[i + 1] - lane.points[i]
         t = (s - lane.cum[i]) / max(lane.cum[i + 1] - lane.cum[i], 1e-9)
         x, y = lane.points[i] + t * d
-        o = Obstacle(len(placed), round(float(x), 2), round(float(y), 2), round(math.atan2(d[1], d[0]), 4))
-        trial = TownLayout(
-            layout.nodes,
-            layout.roads,
-            layout.traffic_lights,
-            layout.stop_signs,
-            (*placed, o),
-            layout.buildings,
-            layout.sidewalk_m,
-            layout.params,
-        )
-        if RoadNetwork(trial).is_routable():
+        u = d / np.linalg.norm(d)
+        right = lane.lane_width / 2 - CURB_GAP_M - width / 2  # from the lane's centreline toward the curb
+        x, y = x + right * u[1], y - right * u[0]
+        o = Obstacle(len(placed), round(float(x), 2), round(float(y), 2), round(math.atan2(d[1], d[0]), 4),
+                     round(length, 2), round(width, 2), round(height, 2))
+        if RoadNetwork(replace(layout, obstacles=(*placed, o))).is_routable():
             placed.append(o)
-    return TownLayout(
-        layout.nodes,
-        layout.roads,
-        layout.traffic_lights,
-        layout.stop_signs,
-        tuple(placed),
-        layout.buildings,
-        layout.sidewalk_m,
-        layout.params,
-    )
+    return replace(layout, obstacles=tuple(placed))
+
+
+def _speed_zones(rng, layout: TownLayout, count: int) -> tuple[SpeedZone, ...]:
+    """``count`` slow zones, alternating a school street (a mid-block stretch of 40-70 m of one road, sidewalks
+    included) and a shared area (a square over a junction and 10-15 m of each road into it)."""
+    zones: list[SpeedZone] = []
+    half = ROAD_WIDTH / 2 + layout.sidewalk_m
+    roads = [r for r in layout.roads if math.dist(r.points[0], r.points[-1]) > 60.0]
+    junctions = layout.junctions
+    used_roads: set[int] = set()
+    used_nodes: set[int] = set()
+    for k in range(count):
+        kind = ("school", "shared")[k % 2]
+        if kind == "school" and roads:
+            free = [r for r in roads if r.id not in used_roads] or roads
+            r = free[int(rng.integers(len(free)))]
+            used_roads.add(r.id)
+            (x0, y0), (x1, y1) = r.points[0], r.points[-1]
+            total = math.hypot(x1 - x0, y1 - y0)
+            ux, uy = (x1 - x0) / total, (y1 - y0) / total
+            length = min(float(rng.uniform(40.0, 70.0)), total - 20.0)
+            a = float(rng.uniform(10.0, total - 10.0 - length))
+            corners = [(a, -half), (a + length, -half), (a + length, half), (a, half)]
+            poly = tuple((round(x0 + s * ux - d * uy, 2), round(y0 + s * uy + d * ux, 2)) for s, d in corners)
+        elif junctions:
+            free_nodes = [n for n in junctions if n.id not in used_nodes] or junctions
+            n = free_nodes[int(rng.integers(len(free_nodes)))]
+            used_nodes.add(n.id)
+            h = half + float(rng.uniform(10.0, 15.0))
+            poly = tuple((round(n.x + dx, 2), round(n.y + dy, 2)) for dx, dy in ((-h, -h), (h, -h), (h, h), (-h, h)))
+        else:
+            continue
+        zones.append(SpeedZone(len(zones), kind, poly, ZONE_LIMIT_KMH[kind]))
+    return tuple(zones)
 
 
 def _lane_of(net, o: Obstacle) -> int:
@@ -330,6 +372,7 @@ def t_junction(
     light: dict | None = None,
     walls: tuple[tuple[float, float, float, float], ...] = (),
     obstacles: tuple[Obstacle, ...] = (),
+    speed_zones: tuple[SpeedZone, ...] = (),
 ) -> TownLayout:
     """A tiny hand-made town (for tests and as a layout example): a straight road from (-arm, 0) to
     (arm, 0) with a side road north from (0, 0). ``control`` puts a traffic light (``light`` overrides
@@ -357,4 +400,5 @@ def t_junction(
         buildings,
         SIDEWALK,
         params={"generator": "edgebc.simharness.world.town.t_junction", "seed": 0, "control": control},
+        speed_zones=tuple(speed_zones),
     )

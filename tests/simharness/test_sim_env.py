@@ -118,11 +118,9 @@ def test_action_latency_holds_the_previous_action():
     assert applied == [Action.FORWARD, Action.FORWARD, Action.STOP, Action.STOP]
 
 
-def test_obstacle_on_the_route_makes_the_expert_stop():
+def test_a_route_through_an_obstacle_that_fills_its_lane_is_refused():
     from edgebc.simharness.world.layout import Obstacle
 
-    with DrivingEnv(t_junction(obstacles=(Obstacle(0, -20.0, -1.75),))) as env:
-        infos = _run(env, max_steps=150, options={"route": ((-50.0, -1.75), (-10.0, -1.75))})
-    assert infos[-1]["expert_action"] == Action.STOP and infos[-1]["stop"] == "obstacle"
-    assert infos[-1]["speed"] < 0.05 and infos[-1]["x"] < -20.0 - 1.0
-    assert not [e for i in infos for e in i["events"]]
+    with DrivingEnv(t_junction(obstacles=(Obstacle(0, -20.0, -1.75),))) as env:  # mid-lane: no room beside it
+        with pytest.raises(SimError, match=r"passes through obstacle 0 at \(-20, -1.75\)"):
+            env.reset(options={"route": ((-50.0, -1.75), (-10.0, -1.75))})
