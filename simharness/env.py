@@ -387,7 +387,7 @@ class DrivingEnv(gym.Env):
             "expert_action": self.expert.act(st),
             "applied_action": self._applied,
             "stop": None if st.active_stop is None else st.active_stop.kind,
-            "speed_limit_kmh": 3.6 * self.planner.limit_in_force(),  # the road's, or a slow zone's
+            "speed_limit_kmh": round(3.6 * self.planner.limit_in_force(st.x, st.y), 3),  # the road's, or a slow zone's
             "events": events,
             "crossings": list(crossings),  # controlled stop lines crossed this step (light / stop_sign)
             "termination": self.termination,

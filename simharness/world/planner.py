@@ -14,6 +14,7 @@ import networkx as nx
 import numpy as np
 
 from ..errors import SimError
+from .layout import SpeedZone
 from .roads import RoadNetwork
 
 WAYPOINT_SPACING_M = 1.0  # route resolution: 1-2 m keeps turns smooth at 1.5 m look-ahead spacing
@@ -44,9 +45,13 @@ class Route:
     speed_limit: np.ndarray  # m/s in force at each waypoint: the road's, or a slow zone's inside one
     segments: list[int]
     stops: list[RouteStop] = field(default_factory=list)
+    zones: tuple[SpeedZone, ...] = ()  # the slow zones the route passes through
+    road_limit: np.ndarray | None = None  # m/s of the roads alone (None: speed_limit, there being no zones)
     speed_cap: np.ndarray = field(init=False)  # m/s the controller allows: the limit, lowered ahead of a lower one
 
     def __post_init__(self) -> None:
+        if self.road_limit is None:
+            self.road_limit = self.speed_limit
         self.speed_cap = braking_profile(self.s, self.speed_limit)
 
     @property
@@ -110,15 +115,19 @@ def plan_route(net: RoadNetwork, start_xy, goal_xy, start_heading: float | None 
         raise SimError("start and goal are too close for a route (< 2 m apart)")
     s = np.linspace(0.0, cum[-1], int(math.ceil(cum[-1] / WAYPOINT_SPACING_M)) + 1)
     wps = np.stack([np.interp(s, cum, dense[:, 0]), np.interp(s, cum, dense[:, 1])], axis=1)
-    lim = dense_lim[np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(dense_lim) - 1)]
+    road = dense_lim[np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(dense_lim) - 1)]
+    lim, zones = road, []
     for zone in net.layout.speed_zones:
-        lim = np.where(zone.contains(wps), np.minimum(lim, zone.limit_kmh / 3.6), lim)
+        inside = zone.contains(wps)
+        if inside.any():
+            lim = np.where(inside, np.minimum(lim, zone.limit_kmh / 3.6), lim)
+            zones.append(zone)
     hit = net.conflicts(wps)
     if hit is not None:
         o = next(o for o in net.layout.obstacles if o.id == hit[0])
         raise SimError(f"{where} passes through obstacle {o.id} at ({o.x:g}, {o.y:g}), which leaves no room in its "
                        "lane; move the start/goal off that lane or the obstacle to the curb")
-    route = Route(wps, s, lim, list(path))
+    route = Route(wps, s, lim, list(path), zones=tuple(zones), road_limit=road)
     route.stops = _route_stops(net, route, path, s0)
     return route
 
@@ -226,10 +235,15 @@ class LocalPlanner:
         there, lowered ahead of a slow zone so that the scooter enters it at the zone's limit."""
         return float(np.interp(self._s, self.route.s, self.route.speed_cap))
 
-    def limit_in_force(self) -> float:
-        """The legal limit (m/s) where the scooter was last projected: the road's, or a slow zone's."""
+    def limit_in_force(self, x: float, y: float) -> float:
+        """The legal limit (m/s) at (x, y): the road's where the scooter was last projected, or the lowest limit
+        of the slow zones that hold the point."""
         r = self.route
-        return float(r.speed_limit[min(int(np.searchsorted(r.s, self._s, side="right")) - 1, len(r.s) - 1)])
+        limit = float(r.road_limit[min(int(np.searchsorted(r.s, self._s, side="right")) - 1, len(r.s) - 1)])
+        for zone in r.zones:
+            if zone.limit_kmh / 3.6 < limit and zone.contains([[x, y]])[0]:
+                limit = zone.limit_kmh / 3.6
+        return limit
 
     def waypoints(self, s: float) -> np.ndarray:
         """The route point under the scooter followed by the next ``n`` waypoints, (n+1) x 2."""
