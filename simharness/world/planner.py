@@ -155,7 +155,7 @@ def _lane_path(net: RoadNetwork, graph: nx.DiGraph, a: int, b: int, ahead: bool)
 
 
 def _xy(p) -> str:
-    return f"({float(p[0]):.1f}, {float(p[1]):.1f})"
+    return f"({round(float(p[0]), 2):g}, {round(float(p[1]), 2):g})"
 
 
 def _connected(g: nx.DiGraph, a: int, b: int) -> bool:

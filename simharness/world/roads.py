@@ -286,27 +286,35 @@ def footprint(o: Obstacle) -> np.ndarray:
 def _point_segment_dist(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ab = b - a
     t = np.clip(np.sum((p - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
-    return np.hypot(*np.moveaxis(a + t[..., None] * ab - p, -1, 0))
+    q = a + t[..., None] * ab - p
+    return np.hypot(q[..., 0], q[..., 1])
+
+
+def _turn(p: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Sign of the turn p -> q -> r (+1 left, -1 right, 0 straight)."""
+    (px, py), (qx, qy), (rx, ry) = (p[..., 0], p[..., 1]), (q[..., 0], q[..., 1]), (r[..., 0], r[..., 1])
+    return np.sign((qx - px) * (ry - py) - (qy - py) * (rx - px))
 
 
 def corridor_hits(line: np.ndarray, box: np.ndarray, half_width: float) -> np.ndarray:
     """For each piece of polyline ``line`` (K x 2, so K-1 pieces), whether the corridor ``half_width`` either
     side of it overlaps the convex footprint ``box`` (its corners, counter-clockwise): the one rule that
     decides both whether an obstacle blocks a lane and whether it stands on a route."""
-    a, b = line[:-1, None, :], line[1:, None, :]  # pieces (K-1) x 1 x 2
+    hits = np.zeros(len(line) - 1, bool)
+    lo, hi = box.min(axis=0) - half_width, box.max(axis=0) + half_width
+    near = ((np.minimum(line[:-1], line[1:]) <= hi) & (np.maximum(line[:-1], line[1:]) >= lo)).all(axis=1)
+    if not near.any():  # most pieces of most lines are nowhere near the box
+        return hits
+    a, b = line[:-1][near][:, None, :], line[1:][near][:, None, :]  # pieces n x 1 x 2
     e0, e1 = box[None, :, :], np.roll(box, -1, axis=0)[None, :, :]  # footprint edges 1 x 4 x 2
     d = np.minimum.reduce([
         _point_segment_dist(a, e0, e1), _point_segment_dist(b, e0, e1),
         _point_segment_dist(e0, a, b), _point_segment_dist(e1, a, b),
     ]).min(axis=1)
-
-    def side(p, q, r):  # sign of the turn p -> q -> r
-        (px, py), (qx, qy), (rx, ry) = np.moveaxis(p, -1, 0), np.moveaxis(q, -1, 0), np.moveaxis(r, -1, 0)
-        return np.sign((qx - px) * (ry - py) - (qy - py) * (rx - px))
-
-    crossing = ((side(a, b, e0) * side(a, b, e1) < 0) & (side(e0, e1, a) * side(e0, e1, b) < 0)).any(axis=1)
-    inside = (side(e0, e1, a) >= 0).all(axis=1)  # a piece's start inside the (convex, ccw) box
-    return (d < half_width) | crossing | inside
+    crossing = ((_turn(a, b, e0) * _turn(a, b, e1) < 0) & (_turn(e0, e1, a) * _turn(e0, e1, b) < 0)).any(axis=1)
+    inside = (_turn(e0, e1, a) >= 0).all(axis=1)  # a piece's start inside the (convex, ccw) box
+    hits[near] = (d < half_width) | crossing | inside
+    return hits
 
 
 def _frame(points: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

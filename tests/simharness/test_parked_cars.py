@@ -2,6 +2,7 @@
 parked at the curb, a route through a car that fills its lane is refused, generated towns park real cars."""
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -102,3 +103,18 @@ def test_generated_towns_park_real_cars_at_the_curb_and_stay_routable(seed):
         lane, _, d = net.nearest_lane(o.x, o.y, o.yaw)
         assert not lane.blocked  # parked at the curb, it leaves room to pass
     assert not [s for s in net.segments if s.blocked]
+
+
+def test_edge_run_refuses_a_suite_route_through_a_blocking_car_in_one_line(capsys, tmp_path):
+    from edgebc.simharness.judge.evaluate import main
+
+    t_junction(obstacles=(Obstacle(0, -20.0, -1.75, 0.0, 4.5, 1.8, 1.5),)).save(tmp_path / "town.json")
+    suite = {"format": "edgebc.suite", "format_version": 1, "name": "blocked",
+             "episodes": [{"id": "a", "town_file": "town.json", "start": [-50, -1.75], "goal": [-10, -1.75]}]}
+    (tmp_path / "suite.json").write_text(json.dumps(suite))
+    rc = main(["--expert", "--suite", str(tmp_path / "suite.json"), "--out", str(tmp_path / "out"), "--no-plots"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "\n" not in err and "Traceback" not in err
+    assert err == ("edge-run: error: route from (-50, -1.75) to (-10, -1.75) passes through obstacle 0 at "
+                   "(-20, -1.75), which leaves no room in its lane; move the start/goal off that lane or the obstacle "
+                   "to the curb")
