@@ -18,6 +18,7 @@ import difflib
 import math
 import os
 from dataclasses import asdict, dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -122,10 +123,20 @@ class SpeedZone:
 
     def contains(self, points) -> np.ndarray:
         """For each (x, y) of ``points`` (N x 2), whether it lies inside the zone."""
+        xy = np.asarray(points, dtype=float).reshape(-1, 2)
+        lo, hi, path = self._shape
+        inside = np.zeros(len(xy), bool)
+        near = ((xy >= lo) & (xy <= hi)).all(axis=1)  # the env asks every step, mostly far from any zone
+        if near.any():
+            inside[near] = path.contains_points(xy[near])
+        return inside
+
+    @cached_property
+    def _shape(self):
         from matplotlib.path import Path as PolygonPath
 
-        xy = np.asarray(points, dtype=float).reshape(-1, 2)
-        return PolygonPath(np.asarray(self.polygon, dtype=float)).contains_points(xy)
+        pts = np.asarray(self.polygon, dtype=float)
+        return pts.min(axis=0), pts.max(axis=0), PolygonPath(pts)
 
 
 @dataclass(frozen=True)
