@@ -44,12 +44,10 @@ ACTOR_COLUMNS = 9
 
 def actor_rows(actors: Sequence[Mapping]) -> np.ndarray:
     """One step's ``info["actors"]`` as an (n, 9) float array (id, kind code, x, y, yaw, vx, vy, length, width)."""
-    out = np.empty((len(actors), ACTOR_COLUMNS))
-    for i, a in enumerate(actors):
-        kind = str(a.get("kind", "pedestrian"))
-        out[i] = (a["id"], ACTOR_KINDS.index(kind) if kind in ACTOR_KINDS else 0, a["x"], a["y"],
-                  a.get("yaw", 0.0), a.get("vx", 0.0), a.get("vy", 0.0), a.get("length", 0.7), a.get("width", 0.7))
-    return out
+    code = {k: float(i) for i, k in enumerate(ACTOR_KINDS)}
+    rows = [(a["id"], code.get(a.get("kind"), 0.0), a["x"], a["y"], a.get("yaw", 0.0), a.get("vx", 0.0),
+             a.get("vy", 0.0), a.get("length", 0.7), a.get("width", 0.7)) for a in actors]
+    return np.array(rows, float).reshape(-1, ACTOR_COLUMNS)
 
 
 @dataclass
@@ -94,11 +92,6 @@ class ActorTracks:
                 for a, i in enumerate(self.ids)}
 
 
-def _axes(yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.stack([c, s], -1), np.stack([-s, c], -1)
-
-
 def time_to_collision(t_ego: np.ndarray, xy: np.ndarray, yaw: np.ndarray, speed: np.ndarray,
                       footprint: tuple[float, float], actors: ActorTracks, step_s: float = TTC_STEP_S,
                       horizon_s: float = TTC_HORIZON_S) -> np.ndarray:
@@ -107,35 +100,36 @@ def time_to_collision(t_ego: np.ndarray, xy: np.ndarray, yaw: np.ndarray, speed:
     if A == 0 or T == 0:
         return np.full((T, A), np.inf)
     n_grid = len(np.arange(step_s, horizon_s, step_s))  # nuPlan's grid: step, 2 step, ... below the horizon
-    u_e, n_e = _axes(yaw)  # (T, 2)
-    v_e = speed[:, None] * u_e
-    u_a, n_a = _axes(actors.yaw)  # (T, A, 2)
-    d = actors.xy - xy[:, None, :]  # actor relative to the scooter
-    s = actors.v - v_e[:, None, :]
-    hl_e, hw_e = footprint[0] / 2, footprint[1] / 2
-    hl_a, hw_a = actors.length / 2, actors.width / 2
+    ce, se = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    ca, sa = np.cos(actors.yaw), np.sin(actors.yaw)
+    dx, dy = actors.xy[..., 0] - xy[:, None, 0], actors.xy[..., 1] - xy[:, None, 1]  # actor relative to scooter
+    sx, sy = actors.v[..., 0] - speed[:, None] * ce, actors.v[..., 1] - speed[:, None] * se
+    hl, hw = footprint[0] / 2, footprint[1] / 2
+    hla, hwa = actors.length / 2, actors.width / 2
+    cos_d = np.abs(ce * ca + se * sa)  # |cos| and |sin| of the heading difference
+    sin_d = np.abs(se * ca - ce * sa)
     lo = np.zeros((T, A))
     hi = np.full((T, A), np.inf)
-    ue, ne = u_e[:, None, :], n_e[:, None, :]
-    for axis in (ue, ne, u_a, n_a):  # the four separating axes of two rectangles
-        ax = np.broadcast_to(axis, d.shape)
-        radius = (hl_e * np.abs(np.sum(ue * ax, -1)) + hw_e * np.abs(np.sum(ne * ax, -1))
-                  + hl_a * np.abs(np.sum(u_a * ax, -1)) + hw_a * np.abs(np.sum(n_a * ax, -1)))
-        c = np.sum(d * ax, -1)
-        r = np.sum(s * ax, -1)
+    # the four separating axes of two rectangles (the scooter's two, the actor's two) and both boxes' half
+    # extents along each: overlap at time t iff |(d + s t) . axis| <= radius on all four
+    for (ax, ay), radius in (((ce, se), hl + hla * cos_d + hwa * sin_d),
+                             ((-se, ce), hw + hla * sin_d + hwa * cos_d),
+                             ((ca, sa), hl * cos_d + hw * sin_d + hla),
+                             ((-sa, ca), hl * sin_d + hw * cos_d + hwa)):
+        c = dx * ax + dy * ay
+        r = sx * ax + sy * ay
+        inside = np.abs(c) <= radius
         moving = np.abs(r) > 1e-12
         with np.errstate(divide="ignore", invalid="ignore"):
             t1, t2 = (-radius - c) / r, (radius - c) / r
-        a_lo = np.where(moving, np.minimum(t1, t2), np.where(np.abs(c) <= radius, -np.inf, np.inf))
-        a_hi = np.where(moving, np.maximum(t1, t2), np.where(np.abs(c) <= radius, np.inf, -np.inf))
-        lo, hi = np.maximum(lo, a_lo), np.minimum(hi, a_hi)
+        lo = np.maximum(lo, np.where(moving, np.minimum(t1, t2), np.where(inside, -np.inf, np.inf)))
+        hi = np.minimum(hi, np.where(moving, np.maximum(t1, t2), np.where(inside, np.inf, -np.inf)))
     k = np.maximum(np.ceil(lo / step_s - 1e-9), 1.0)  # first grid point inside the overlap interval
     hit = (k <= n_grid) & (k * step_s <= hi + 1e-9)
     ttc = np.where(hit, k * step_s, np.inf)
     # which actors count: present, not behind the scooter, while the scooter moves
-    dist = np.linalg.norm(d, axis=-1)
-    cos_off = np.sum(d * ue, -1) / np.maximum(dist, 1e-9)
-    behind = (cos_off < math.cos(math.radians(BEHIND_DEG))) & (dist > 1e-9)
+    dist = np.hypot(dx, dy)
+    behind = ((dx * ce + dy * se) < math.cos(math.radians(BEHIND_DEG)) * dist) & (dist > 1e-9)
     counted = actors.present & ~behind & (speed[:, None] > STOPPED_SPEED_MPS)
     return np.where(counted, ttc, np.inf)
 
@@ -160,10 +154,10 @@ def pedestrian_clearance(xy: np.ndarray, yaw: np.ndarray, footprint: tuple[float
                          actors: ActorTracks) -> np.ndarray:
     """(T, A) gap in metres between the scooter's deck and each pedestrian's body (a disc of half its width);
     inf for vehicles and absent actors."""
-    u, n = _axes(yaw)
-    d = actors.xy - xy[:, None, :]
-    qx = np.abs(np.sum(d * u[:, None, :], -1)) - footprint[0] / 2
-    qy = np.abs(np.sum(d * n[:, None, :], -1)) - footprint[1] / 2
+    c, sn = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    dx, dy = actors.xy[..., 0] - xy[:, None, 0], actors.xy[..., 1] - xy[:, None, 1]
+    qx = np.abs(dx * c + dy * sn) - footprint[0] / 2
+    qy = np.abs(dy * c - dx * sn) - footprint[1] / 2
     gap = np.hypot(np.maximum(qx, 0), np.maximum(qy, 0)) - actors.width / 2
     ped = actors.present & (actors.kinds == ACTOR_KINDS.index("pedestrian"))[None, :]
     return np.where(ped, np.maximum(gap, 0.0), np.inf)
