@@ -203,7 +203,7 @@ def run_episode(case: RouteCase, cfg: RunConfig, driver, out_dir: Path | None = 
         route_xy = _route_xy(env)
         if cfg.video and out_dir is not None:
             video = report.EpisodeVideo(out_dir / "videos" / f"{case.id}.mp4", env.town, route_xy, fps=cfg.control_hz)
-            video.add(obs, trace.x[-1], trace.y[-1])
+            video.add(obs, trace.x[-1], trace.y[-1], actors=info.get("actors"))
         while True:
             t0 = time.perf_counter()
             action, lat_ms = driver.decide(obs, env)
@@ -223,7 +223,8 @@ def run_episode(case: RouteCase, cfg: RunConfig, driver, out_dir: Path | None = 
                 parts_ms[part] = parts_ms.get(part, 0.0) + ms
             trace.record(info, action)
             if video is not None:
-                video.add(obs, trace.x[-1], trace.y[-1], f"{info.get('t', 0.0):5.1f}s {ACTIONS[action]}")
+                video.add(obs, trace.x[-1], trace.y[-1], f"{info.get('t', 0.0):5.1f}s {ACTIONS[action]}",
+                          actors=info.get("actors"))
             if terminated or truncated:
                 if truncated and not trace.termination:
                     trace.termination = "timeout"
@@ -241,6 +242,7 @@ def run_episode(case: RouteCase, cfg: RunConfig, driver, out_dir: Path | None = 
                 route_xy,
                 trace.path,
                 _marked_events(result, trace),
+                actor_tracks=trace.actor_tracks(),
                 title=f"{case.id} ({driver.name}): {status}, completion {result.completion_pct:.0f}%, "
                 f"DS {result.driving_score:.1f}",
             )
@@ -300,8 +302,9 @@ def _route_xy(env) -> list[tuple[float, float]]:
 
 
 def _marked_events(result, trace: Trace) -> list[dict]:
-    """Events to mark on the map: the counted (deduplicated) collisions and every rule violation."""
-    return list(result.collisions) + [e for e in trace.events if e.get("kind") in ("red_light", "stop_sign")]
+    """Events to mark on the map: the counted (deduplicated) collisions, near misses and every rule violation."""
+    return (list(result.collisions) + list(result.safety.get("near_misses", []))
+            + [e for e in trace.events if e.get("kind") in ("red_light", "stop_sign")])
 
 
 class EnvCache:

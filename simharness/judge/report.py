@@ -1,5 +1,6 @@
-"""What edge-run shows people: a summary table (terminal and Markdown), a top-down PNG map per episode,
-and optionally an MP4 of the path-image stream beside the map (OpenCV, mp4v)."""
+"""What edge-run shows people: a summary table (terminal and Markdown) with the safety figures and the
+perturbations in force, a top-down PNG map per episode (actor tracks, the conflict point of every collision and
+near miss), and optionally an MP4 of the path-image stream beside the map with the actors on it (OpenCV, mp4v)."""
 from __future__ import annotations
 
 import math
@@ -11,7 +12,11 @@ import numpy as np
 from edgebc.runtime import tables
 
 #: Marker style per event kind on the maps (matplotlib marker, colour).
-EVENT_STYLE = {"collision": ("X", "red"), "red_light": ("s", "orange"), "stop_sign": ("D", "purple")}
+EVENT_STYLE = {"collision": ("X", "red"), "near_miss": ("^", "gold"), "red_light": ("s", "orange"),
+               "stop_sign": ("D", "purple")}
+#: Track colour per actor kind on the maps (matplotlib) and footprint colour in the videos (OpenCV BGR).
+ACTOR_COLOURS = {"pedestrian": "tab:green", "vehicle": "tab:purple"}
+ACTOR_BGR = {"pedestrian": (60, 160, 40), "vehicle": (160, 60, 150)}
 
 
 # ---- tables -----------------------------------------------------------------------------------
@@ -32,8 +37,19 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence]) -> str:
     return tables.markdown_table(header, rows, fmt=_fmt)
 
 
+def _safety(key: str):
+    """Read a figure from an episode's or the aggregate's ``safety`` dict (absent in older results)."""
+    return lambda d: (d.get("safety") or {}).get(key)
+
+
+def _at_fault(d: Mapping):
+    """An episode's at-fault collision count; older results have no fault flags, so all collisions are."""
+    return d.get("collisions_at_fault_n", d.get("collisions_n"))
+
+
 EPISODE_COLUMNS = (("episode", "id"), ("ok", "success"), ("end", "termination"), ("compl %", "completion_pct"),
-                   ("DS", "driving_score"), ("coll", "collisions_n"), ("red", "red_lights"),
+                   ("DS", "driving_score"), ("coll", "collisions_n"), ("at fault", _at_fault),
+                   ("near", _safety("near_misses_n")), ("TTC min s", _safety("ttc_min_s")), ("red", "red_lights"),
                    ("lights", "light_approaches"), ("stop", "stop_signs"), ("signs", "stop_sign_approaches"),
                    ("offroad %", "offroad_pct"), ("lat max m", "lateral_dev_max_m"), ("time s", "time_s"))
 def _per_approach(violations: str, approaches: str, pct: str):
@@ -53,6 +69,18 @@ AGGREGATE_ROWS = (("episodes", "episodes"), ("success rate %", "success_rate_pct
                   ("driving score (mean)", "driving_score_mean"), ("route completion % (mean)", "completion_mean_pct"),
                   ("collisions", "collisions"), ("collisions by object", "collisions_by_with"),
                   ("collisions / km", "collisions_per_km"),
+                  ("at-fault collisions by class", "collisions_at_fault_by_class"),
+                  ("not-at-fault collisions by class", "collisions_not_at_fault_by_class"),
+                  ("at-fault collisions / km", "collisions_at_fault_per_km"),
+                  ("near misses (TTC < 1 s) / km", _safety("near_misses_per_km")),
+                  ("near misses by class", _safety("near_misses_by_class")),
+                  ("min TTC s", _safety("ttc_min_s")),
+                  ("min clearance to a pedestrian m", _safety("pedestrian_clearance_min_m")),
+                  ("hard brakes / km", _safety("hard_brakes_per_km")),
+                  ("comfortable episodes %", _safety("comfortable_pct")),
+                  ("max |jerk| m/s^3, |lat accel| m/s^2",
+                   lambda a: _pair(_safety("lon_jerk_max_abs_mps3")(a), _safety("lat_accel_max_abs_mps2")(a))),
+                  ("over speed limit % of time (mean)", _safety("overspeed_mean_pct")),
                   ("red lights run / approaches",
                    _per_approach("red_lights", "light_approaches", "red_light_violation_pct")),
                   ("stop signs run / approaches",
@@ -63,8 +91,21 @@ AGGREGATE_ROWS = (("episodes", "episodes"), ("success rate %", "success_rate_pct
                   ("episode endings", "terminations"))
 
 
+def _pair(a, b) -> str | None:
+    return None if a is None and b is None else f"{_fmt(a)}, {_fmt(b)}"
+
+
+def _cell(row: Mapping, key):
+    return key(row) if callable(key) else row.get(key)
+
+
 def _aggregate_rows(agg: Mapping) -> list[tuple[str, object]]:
     return [(name, key(agg) if callable(key) else agg.get(key)) for name, key in AGGREGATE_ROWS]
+
+
+def _perturbation_line(results: Mapping) -> list[str]:
+    shown = perturbations_in_force(results)
+    return [f"perturbations in force: {'; '.join(shown)}", ""] if shown else []
 
 
 def _controls_line(results: Mapping) -> list[str]:
@@ -74,18 +115,46 @@ def _controls_line(results: Mapping) -> list[str]:
     return [f"junction controls (share of junctions): {'; '.join(mixes)}", ""] if mixes else []
 
 
+def perturbations_in_force(results: Mapping) -> list[str]:
+    """'localization noise urban', 'traffic 20', ...: each perturbation the run set (its config first, then the
+    suite's record: scenarios and traffic density live in the suite), nothing for those left at their defaults."""
+    cfg, suite = results.get("config", {}), results.get("suite", {})
+    pert = suite.get("perturbations") or {}
+
+    def first(*vals):
+        return next((v for v in vals if v not in (None, "", [], {}, "none", "nominal")), None)
+
+    out = []
+    noise = first(cfg.get("noise"), pert.get("noise"))
+    if noise:
+        out.append(f"localization noise {noise}")
+    dyn = first(cfg.get("dynamics"), pert.get("dynamics"))
+    if dyn:
+        out.append(f"dynamics {dyn}")
+    replay = first(cfg.get("latency_from"), pert.get("latency_from"))
+    if replay:
+        out.append(f"latency replay {Path(str(replay)).name}")
+    scen = first(cfg.get("scenarios"), cfg.get("scenario"), suite.get("scenarios"), suite.get("scenario"))
+    if scen:
+        out.append(f"scenario {', '.join(scen) if isinstance(scen, (list, tuple)) else scen}")
+    traffic = first(cfg.get("traffic"), cfg.get("traffic_density"), suite.get("traffic"), suite.get("traffic_density"))
+    if traffic:
+        out.append(f"traffic {_fmt(traffic)}")
+    return out
+
+
 def summary_markdown(results: Mapping) -> str:
     """The human summary of a results.json dict: config line, aggregate table, one row per episode."""
     cfg, agg = results.get("config", {}), results.get("aggregate", {})
     who = "expert" if cfg.get("expert") else cfg.get("bundle", "?")
     lines = [f"# edge-run: {who} on suite {cfg.get('suite', '?')}", "",
              f"latency in the loop: {_fmt(cfg.get('latency_ms'))} ms ({cfg.get('latency_source', '?')}), "
-             f"control {_fmt(cfg.get('control_hz'))} Hz", "", *_controls_line(results),
+             f"control {_fmt(cfg.get('control_hz'))} Hz", "", *_perturbation_line(results), *_controls_line(results),
              markdown_table(("metric", "value"), _aggregate_rows(agg)), ""]
     eps = results.get("episodes", [])
     if eps:
         lines += [
-            markdown_table([c for c, _ in EPISODE_COLUMNS], [[e.get(k) for _, k in EPISODE_COLUMNS] for e in eps]),
+            markdown_table([c for c, _ in EPISODE_COLUMNS], [[_cell(e, k) for _, k in EPISODE_COLUMNS] for e in eps]),
             "",
         ]
     timing = results.get("timing", {})
@@ -102,9 +171,12 @@ def summary_markdown(results: Mapping) -> str:
 
 
 def summary_terminal(results: Mapping) -> str:
-    """A short table for the terminal: the aggregate rows only."""
+    """A short table for the terminal: the perturbations in force, then the aggregate rows."""
     agg = results.get("aggregate", {})
     rows = [(name, _fmt(v)) for name, v in _aggregate_rows(agg)]
+    shown = perturbations_in_force(results)
+    if shown:
+        rows.insert(0, ("perturbations", "; ".join(shown)))
     w = max(len(r[0]) for r in rows)
     return "\n".join(f"  {name:<{w}}  {val}" for name, val in rows)
 
@@ -144,10 +216,12 @@ def _town_geometry(town) -> dict:
 
 
 def plot_episode(
-    path: str | Path, town, route_xy: Sequence, driven_xy: Sequence, events: Sequence[Mapping] = (), title: str = ""
+    path: str | Path, town, route_xy: Sequence, driven_xy: Sequence, events: Sequence[Mapping] = (), title: str = "",
+    actor_tracks: Mapping[int, tuple[str, np.ndarray]] | None = None,
 ) -> Path:
     """A top-down PNG: roads, buildings, obstacles, lights and stop signs, the route (dashed), the driven path,
-    start/goal, and each counted infraction marked where it happened."""
+    start/goal, each actor's track (a colour per kind, a dot where it was last), and each counted infraction and
+    near miss marked at its conflict point (``conflict`` [x, y] where the event has one, else its x, y)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -186,19 +260,25 @@ def plot_episode(
             ax.plot(*r[-1], "*", color="tab:blue", ms=12, zorder=7, label="goal")
         if len(d):
             ax.plot(d[:, 0], d[:, 1], "-", color="black", lw=1.4, zorder=6, label="driven")
+        labelled: set[str] = set()
+        for _aid, (kind, xy) in sorted((actor_tracks or {}).items()):
+            xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+            if not len(xy):
+                continue
+            colour = ACTOR_COLOURS.get(kind, "tab:gray")
+            label = None if kind in labelled else kind
+            labelled.add(kind)
+            ax.plot(xy[:, 0], xy[:, 1], "-", color=colour, lw=0.8, alpha=0.7, zorder=5.5, label=label)
+            ax.plot(*xy[-1], "o", color=colour, ms=2.5, zorder=5.5)
         for kind, (marker, colour) in EVENT_STYLE.items():
             ev = [e for e in events if e.get("kind") == kind]
-            if ev:
-                ax.scatter(
-                    [e.get("x", 0.0) for e in ev],
-                    [e.get("y", 0.0) for e in ev],
-                    s=80,
-                    marker=marker,
-                    c=colour,
-                    edgecolors="k",
-                    zorder=8,
-                    label=kind.replace("_", " "),
-                )
+            # a collision the scooter did not cause (it was at rest) is drawn hollow
+            for group, hollow in (([e for e in ev if e.get("at_fault", True)], False),
+                                  ([e for e in ev if not e.get("at_fault", True)], True)):
+                if group:
+                    ax.scatter([_where(e)[0] for e in group], [_where(e)[1] for e in group], s=80, marker=marker,
+                               c="none" if hollow else colour, edgecolors=colour if hollow else "k", zorder=8,
+                               label=kind.replace("_", " ") + (" (not at fault)" if hollow else ""))
         # Frame the route and the drive (with 25 m of town around them), not the whole town: short routes stay legible.
         everything = [tuple(p) for p in r] + [tuple(p) for p in d] or [p for pts, _ in g["roads"] for p in pts]
         if everything:
@@ -219,6 +299,13 @@ def plot_episode(
     finally:
         plt.close(fig)
     return atomic_write_bytes(path, buf.getvalue())
+
+
+def _where(event: Mapping) -> tuple[float, float]:
+    """Where to mark an event: its conflict point when it has one, else where the scooter was."""
+    if event.get("conflict"):
+        return float(event["conflict"][0]), float(event["conflict"][1])
+    return float(event.get("x", 0.0)), float(event.get("y", 0.0))
 
 
 def _scale_road_widths(fig, ax) -> None:
@@ -268,7 +355,8 @@ class EpisodeVideo:
         a = (np.asarray(pts, dtype=float).reshape(-1, 2) - self.lo) * self.scale
         return np.stack([a[:, 0], self.size - 1 - a[:, 1]], 1).round().astype(np.int32)
 
-    def add(self, obs: np.ndarray, x: float, y: float, label: str = "") -> None:
+    def add(self, obs: np.ndarray, x: float, y: float, label: str = "", actors: Sequence[Mapping] = ()) -> None:
+        """One frame; ``actors`` (``info["actors"]``) are drawn as their footprints on the map."""
         import cv2
 
         self.driven.append((x, y))
@@ -279,6 +367,14 @@ class EpisodeVideo:
         m = self.bg.copy()
         if len(self.driven) > 1:
             cv2.polylines(m, [self._px(self.driven)], False, (0, 0, 0), 2)
+        for a in actors or ():
+            c, s = math.cos(a.get("yaw", 0.0)), math.sin(a.get("yaw", 0.0))
+            hl, hw = a.get("length", 0.7) / 2, a.get("width", 0.7) / 2
+            corners = [(a["x"] + dx * c - dy * s, a["y"] + dx * s + dy * c)
+                       for dx, dy in ((-hl, -hw), (hl, -hw), (hl, hw), (-hl, hw))]
+            colour = ACTOR_BGR.get(a.get("kind"), (90, 90, 90))
+            cv2.fillPoly(m, [self._px(corners)], colour)
+            cv2.circle(m, tuple(int(v) for v in self._px([(a["x"], a["y"])])[0]), 2, colour, -1)  # at any scale
         cv2.circle(m, tuple(int(v) for v in self._px([(x, y)])[0]), 4, (0, 0, 255), -1)
         frame[:, self.size :] = m
         if label:

@@ -220,6 +220,20 @@ class EpisodeResult:
         return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
 
 
+def _with_conflict_point(collision: dict, trace: Trace) -> dict:
+    """Add ``conflict`` [x, y]: midway between the scooter and the actor it touched, at the recorded step of
+    contact (the scooter's own position for static bodies, or when the actor is not in the trace)."""
+    x, y = float(collision.get("x", 0.0)), float(collision.get("y", 0.0))
+    actor = collision.get("actor")
+    if actor is not None and trace.t and len(trace.actors) == len(trace.t):
+        k = min(int(np.searchsorted(trace.t, float(collision.get("t", 0.0)) - 1e-9)), len(trace.t) - 1)
+        rows = trace.actors[k]
+        match = rows[rows[:, safety_metrics.ID] == actor]
+        if len(match):
+            x, y = (x + float(match[0, safety_metrics.X])) / 2, (y + float(match[0, safety_metrics.Y])) / 2
+    return collision | {"conflict": [round(x, 3), round(y, 3)]}
+
+
 def _offroad_fraction(trace: Trace) -> float:
     """Share of the driven distance covered while off the road (by time if the scooter never moved)."""
     if len(trace.x) < 2:
@@ -239,7 +253,7 @@ def score_episode(trace: Trace, episode_id: str = "", goal_completion: float = 0
     """Score one finished episode. Success: the route was completed (env says 'goal', or completion >=
     ``goal_completion``) without any at-fault collision; red-light and stop-sign infractions and collisions the
     scooter did not cause lower the score only (the latter not at all)."""
-    collisions = dedup_collisions(trace.events)
+    collisions = [_with_conflict_point(c, trace) for c in dedup_collisions(trace.events)]
     red = sum(1 for e in trace.events if e.get("kind") == "red_light")
     stop = sum(1 for e in trace.events if e.get("kind") == "stop_sign")
     off = _offroad_fraction(trace)
