@@ -10,3 +10,7 @@ The pipeline inside it, one sub-package per stage (each imports only the ones be
 
 Town seeds 0..999 are for data collection, 1000 and up for closed-loop evaluation.
 """
+
+from .gym_registration import register as _register_gym_env
+
+_register_gym_env()
