@@ -84,3 +84,13 @@ def test_video_map_draws_the_actors(tmp_path):
     assert pixels_near(frames[1][..., ::-1], report.ACTOR_BGR["vehicle"][::-1], 5) > \
         pixels_near(frames[0][..., ::-1], report.ACTOR_BGR["vehicle"][::-1], 5) + 20
     assert len(tr.actor_tracks()[7][1]) == 20
+
+
+def test_old_results_render_with_their_collisions_counted_at_fault():
+    old_ep = {"id": "e0", "success": False, "termination": "goal", "collisions_n": 2, "driving_score": 42.25}
+    md = report.summary_markdown({"config": {}, "aggregate": {"episodes": 1, "collisions": 2}, "episodes": [old_ep]})
+    row = next(line for line in md.splitlines() if line.startswith("| e0 "))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    header = [c.strip() for c in md.splitlines()[md.splitlines().index(row) - 2].strip("|").split("|")]
+    assert cells[header.index("at fault")] == "2" and cells[header.index("TTC min s")] == "-"
+    assert "| min TTC s | - |" in md
