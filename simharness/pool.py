@@ -196,6 +196,36 @@ def _close_state(state) -> None:
         close()
 
 
+def _windowed(tasks, submit, finished, ordered: bool, window: int) -> Iterator[Outcome]:
+    """The loop both pools share: keep up to ``window`` tasks submitted or waiting to be yielded, and yield
+    outcomes in task order (``ordered``) or as they finish. ``submit(index, task)`` returns a handle;
+    ``finished(handles)`` blocks until at least one is done and yields ``(handle, outcome)`` for each."""
+    pending: set = set()
+    done: dict[int, Outcome] = {}
+    next_out = 0
+    source = enumerate(tasks)
+    exhausted = False
+    while True:
+        while not exhausted and len(pending) + len(done) < window:
+            item = next(source, None)
+            if item is None:
+                exhausted = True
+                break
+            pending.add(submit(*item))
+        if not pending and not done:
+            return
+        if pending and (not ordered or next_out not in done):
+            for handle, out in finished(pending):
+                pending.discard(handle)
+                if not ordered:
+                    yield out
+                else:
+                    done[out.index] = out
+        while ordered and next_out in done:
+            yield done.pop(next_out)
+            next_out += 1
+
+
 # ---- process backend -------------------------------------------------------------------------
 
 _PROC_WORKER: Worker | None = None
@@ -224,39 +254,21 @@ def _run_processes(fn, tasks, backend, init, init_arg, files, ordered, window, e
     from concurrent.futures.process import BrokenProcessPool
 
     n = int(backend.workers)
-    window = window or 2 * n
     pool = ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=_proc_init,
                                initargs=(init, init_arg, files))
-    pending: dict = {}  # future -> index
-    done: dict[int, Outcome] = {}
-    next_out = 0
-    source = enumerate(tasks)
-    exhausted = False
+
+    def submit(index, task):
+        return pool.submit(_proc_call, fn, index, task, errors)
+
+    def finished(futures):
+        for f in wait(futures, return_when=FIRST_COMPLETED)[0]:
+            try:
+                yield f, f.result()
+            except BrokenProcessPool:
+                raise PoolError("a worker process died (out of memory, or killed): run stopped") from None
+
     try:
-        while True:
-            while not exhausted and len(pending) + len(done) < window:
-                item = next(source, None)
-                if item is None:
-                    exhausted = True
-                    break
-                pending[pool.submit(_proc_call, fn, item[0], item[1], errors)] = item[0]
-            if not pending and not done:
-                return
-            if pending and (not ordered or next_out not in done):
-                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for f in finished:
-                    pending.pop(f)
-                    try:
-                        out = f.result()
-                    except BrokenProcessPool:
-                        raise PoolError("a worker process died (out of memory, or killed): run stopped") from None
-                    if not ordered:
-                        yield out
-                    else:
-                        done[out.index] = out
-            while ordered and next_out in done:
-                yield done.pop(next_out)
-                next_out += 1
+        yield from _windowed(tasks, submit, finished, ordered, window or 2 * n)
     finally:
         # Stopped early (enough results, an error, Ctrl-C, SIGTERM): drop what is queued and let the tasks
         # already running finish (one episode or route pair each). Terminating a worker instead can
@@ -396,34 +408,20 @@ def _run_ray(fn, tasks, backend, init, init_arg, files, ordered, window, errors)
         # every task) and a worker fetches the bytes only when it builds its state.
         payload = [ray.put(shipped)]
         remote = ray.remote(num_cpus=1, max_retries=backend.max_retries, retry_exceptions=False)(_ray_call)
-        pending: dict = {}  # ref -> index
-        done: dict[int, Outcome] = {}
-        next_out = 0
-        source = enumerate(tasks)
-        exhausted = False
+        pending: dict = {}  # ref -> (index, task), for the results of failed tasks
+
+        def submit(index, task):
+            ref = remote.remote(fn, key, init, init_arg, payload, index, task, errors)
+            pending[ref] = (index, task)
+            return ref
+
+        def finished(refs):
+            for ref in ray.wait(list(refs), num_returns=1)[0]:
+                index, task = pending.pop(ref)
+                yield ref, _ray_result(ray, ref, index, task, errors, backend.max_retries)
+
         try:
-            while True:
-                while not exhausted and len(pending) + len(done) < window:
-                    item = next(source, None)
-                    if item is None:
-                        exhausted = True
-                        break
-                    ref = remote.remote(fn, key, init, init_arg, payload, item[0], item[1], errors)
-                    pending[ref] = item
-                if not pending and not done:
-                    return
-                if pending and (not ordered or next_out not in done):
-                    ready, _ = ray.wait(list(pending), num_returns=1)
-                    for ref in ready:
-                        index, task = pending.pop(ref)
-                        out = _ray_result(ray, ref, index, task, errors, backend.max_retries)
-                        if not ordered:
-                            yield out
-                        else:
-                            done[out.index] = out
-                while ordered and next_out in done:
-                    yield done.pop(next_out)
-                    next_out += 1
+            yield from _windowed(tasks, submit, finished, ordered, window)
         finally:
             for ref in pending:
                 ray.cancel(ref, force=False)
