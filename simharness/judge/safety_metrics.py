@@ -134,20 +134,16 @@ def time_to_collision(t_ego: np.ndarray, xy: np.ndarray, yaw: np.ndarray, speed:
     return np.where(counted, ttc, np.inf)
 
 
-def _collision_steps(t: np.ndarray, actors: ActorTracks, collisions: Sequence[Mapping]) -> tuple[dict, dict]:
-    """(actor column -> first step of an at-fault collision), (actor column -> times of any collision)."""
+def _contacts(t: np.ndarray, actors: ActorTracks, collisions: Sequence[Mapping]) -> dict[int, list[tuple[int, bool]]]:
+    """actor column -> [(step, at fault)] of each counted collision with that actor."""
     col_of = {int(i): a for a, i in enumerate(actors.ids)}
-    at_fault: dict[int, int] = {}
-    times: dict[int, list[float]] = {}
+    out: dict[int, list[tuple[int, bool]]] = {}
     for c in collisions:
         a = col_of.get(c.get("actor")) if c.get("actor") is not None else None
-        if a is None:
-            continue
-        times.setdefault(a, []).append(float(c.get("t", 0.0)))
-        if c.get("at_fault", True):
+        if a is not None:
             k = int(min(np.searchsorted(t, float(c.get("t", 0.0)) - 1e-9), len(t) - 1))
-            at_fault[a] = min(at_fault.get(a, k), k)
-    return at_fault, times
+            out.setdefault(a, []).append((k, bool(c.get("at_fault", True))))
+    return out
 
 
 def pedestrian_clearance(xy: np.ndarray, yaw: np.ndarray, footprint: tuple[float, float],
@@ -205,10 +201,13 @@ def episode_safety(trace, collisions: Sequence[Mapping] = ()) -> dict:
     # ---- actors: TTC, near misses, pedestrian clearance
     actors = ActorTracks.from_steps(trace.actors if len(trace.actors) == T else [np.empty((0, 9))] * T)
     ttc = time_to_collision(t, xy, yaw, speed, foot, actors)
-    at_fault, hit_times = _collision_steps(t, actors, collisions)
-    for a, k in at_fault.items():  # nuPlan: TTC 0 in an at-fault collision, the actor dropped afterwards
-        ttc[k, a] = 0.0
-        ttc[k + 1:, a] = np.inf
+    contacts = _contacts(t, actors, collisions)
+    for a, hits in contacts.items():
+        # nuPlan: an actor touched is dropped from that step on; an at-fault contact's own step has TTC 0
+        ttc[min(k for k, _ in hits):, a] = np.inf
+        for k, fault in hits:
+            if fault:
+                ttc[k, a] = 0.0
     near: list[dict] = []
     min_by_actor: dict[str, float] = {}
     for a in np.flatnonzero(np.isfinite(ttc).any(0)):
@@ -218,7 +217,7 @@ def episode_safety(trace, collisions: Sequence[Mapping] = ()) -> dict:
             continue
         for group in np.split(idx, np.flatnonzero(np.diff(t[idx]) > ENCOUNTER_GAP_S) + 1):
             t0, t1 = t[group[0]], t[group[-1]]
-            if any(t0 - TTC_STEP_S <= h <= t1 + NEAR_MISS_TTC_S for h in hit_times.get(a, ())):
+            if any(t0 - TTC_STEP_S <= t[k] <= t1 + NEAR_MISS_TTC_S for k, _ in contacts.get(a, ())):
                 continue  # the encounter ended in contact: a collision, not a near miss
             k = int(group[np.argmin(ttc[group, a])])
             tau = float(ttc[k, a])

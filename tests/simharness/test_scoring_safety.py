@@ -141,3 +141,14 @@ def test_gentle_drive_is_comfortable_and_lateral_accel_is_speed_times_yaw_rate()
     assert s["comfortable"] and s["hard_brakes_n"] == 0 and s["overspeed_pct"] is None
     assert s["lat_accel_max_abs_mps2"] == pytest.approx(1.0, abs=1e-6)
     assert s["ttc_min_s"] is None and s["near_misses_n"] == 0 and s["actors_seen"] == 0
+
+
+def test_an_actor_touched_is_dropped_from_ttc_afterwards():
+    # a walker bumps the scooter at rest (not at fault), then stays 3 m ahead as the scooter moves off
+    bump = {2: [{"kind": "collision", "with": "pedestrian", "actor": 3, "t": 0.2, "x": 0.0, "y": 0.0, "speed": 0.0,
+                 "at_fault": False}]}
+    steps = [(0.0, 0.0, [walker(0.8, 0.0)])] * 3 + [(0.0, 3.0, [walker(3.0, 0.0)])] * 3
+    r = score_episode(trace_of(steps, events_at=bump))
+    assert r.success and r.safety["ttc_min_s"] is None and r.safety["near_misses_n"] == 0
+    # without the contact, the same approach is a TTC of ceil((3 - 0.5 - 0.35) / 3 / 0.1) x 0.1 = 0.8 s
+    assert score_episode(trace_of(steps)).safety["ttc_min_s"] == pytest.approx(0.8)
