@@ -37,6 +37,8 @@ OVERSPEED_TOLERANCE_KMH = 1.0
 SAVGOL_WINDOW = 5
 #: Actor kinds in the recorded arrays (column KIND).
 ACTOR_KINDS = ("pedestrian", "vehicle")
+#: The scooter's deck (length, width) when a trace has no footprint (ScooterSpec's defaults).
+DEFAULT_FOOTPRINT = (1.0, 0.24)
 #: Columns of one recorded actor row.
 ID, KIND, X, Y, YAW, VX, VY, LENGTH, WIDTH = range(9)
 ACTOR_COLUMNS = 9
@@ -196,10 +198,14 @@ def episode_safety(trace, collisions: Sequence[Mapping] = ()) -> dict:
     yaw = np.asarray(trace.yaw, float) if len(trace.yaw) == T else np.zeros(T)
     xy = np.stack([np.asarray(trace.x, float), np.asarray(trace.y, float)], -1).reshape(T, 2)
     foot = tuple(trace.footprint) if trace.footprint else DEFAULT_FOOTPRINT
-    out: dict = {}
+    actors = ActorTracks.from_steps(trace.actors if len(trace.actors) == T else [np.empty((0, ACTOR_COLUMNS))] * T)
+    limits = np.asarray([math.nan if v is None else v for v in trace.speed_limit_kmh], float)
+    return (_actor_figures(t, xy, yaw, speed, foot, actors, collisions) | _motion_figures(t, speed, yaw)
+            | _overspeed(t, speed, limits if len(limits) == T else np.full(T, math.nan)))
 
-    # ---- actors: TTC, near misses, pedestrian clearance
-    actors = ActorTracks.from_steps(trace.actors if len(trace.actors) == T else [np.empty((0, 9))] * T)
+
+def _actor_figures(t, xy, yaw, speed, foot, actors: ActorTracks, collisions: Sequence[Mapping]) -> dict:
+    """TTC (worst overall and per actor), near misses with their conflict points, pedestrian clearance."""
     ttc = time_to_collision(t, xy, yaw, speed, foot, actors)
     contacts = _contacts(t, actors, collisions)
     for a, hits in contacts.items():
@@ -209,13 +215,11 @@ def episode_safety(trace, collisions: Sequence[Mapping] = ()) -> dict:
             if fault:
                 ttc[k, a] = 0.0
     near: list[dict] = []
-    min_by_actor: dict[str, float] = {}
+    min_by_actor: dict[str, float | None] = {}
     for a in np.flatnonzero(np.isfinite(ttc).any(0)):
         min_by_actor[str(int(actors.ids[a]))] = _r(float(ttc[:, a].min()))
         idx = np.flatnonzero(ttc[:, a] < NEAR_MISS_TTC_S)
-        if not len(idx):
-            continue
-        for group in np.split(idx, np.flatnonzero(np.diff(t[idx]) > ENCOUNTER_GAP_S) + 1):
+        for group in np.split(idx, np.flatnonzero(np.diff(t[idx]) > ENCOUNTER_GAP_S) + 1) if len(idx) else ():
             t0, t1 = t[group[0]], t[group[-1]]
             if any(t0 - TTC_STEP_S <= t[k] <= t1 + NEAR_MISS_TTC_S for k, _ in contacts.get(a, ())):
                 continue  # the encounter ended in contact: a collision, not a near miss
@@ -223,53 +227,53 @@ def episode_safety(trace, collisions: Sequence[Mapping] = ()) -> dict:
             tau = float(ttc[k, a])
             ego = xy[k] + tau * speed[k] * np.array([math.cos(yaw[k]), math.sin(yaw[k])])
             other = actors.xy[k, a] + tau * actors.v[k, a]
-            cx, cy = (ego + other) / 2  # where the two boxes would meet
+            cx, cy = (ego + other) / 2  # the conflict point: midway between the two projected centres
             near.append({"kind": "near_miss", "actor": int(actors.ids[a]), "with": ACTOR_KINDS[actors.kinds[a]],
                          "t": _r(t[k]), "ttc_s": _r(tau), "x": _r(cx), "y": _r(cy)})
     near.sort(key=lambda e: (e["t"], e["actor"]))
-    by_kind = {k: int(sum(e["with"] == k for e in near)) for k in ACTOR_KINDS}
-    ttc_min = float(ttc.min()) if ttc.size else math.inf
     gap = pedestrian_clearance(xy, yaw, foot, actors)
-    out |= {
+    return {
         "actors_seen": int(len(actors.ids)),
-        "ttc_min_s": _r(ttc_min),
+        "ttc_min_s": _r(float(ttc.min())) if ttc.size else None,
         "ttc_min_by_actor": min_by_actor,
         "near_misses": near,
         "near_misses_n": len(near),
-        "near_misses_by_class": by_kind,
+        "near_misses_by_class": {k: sum(e["with"] == k for e in near) for k in ACTOR_KINDS},
         "pedestrian_clearance_min_m": _r(float(gap.min())) if gap.size else None,
     }
 
-    # ---- the scooter's own motion: hard brakes, comfort, over-speed
+
+def _motion_figures(t, speed, yaw) -> dict:
+    """Hard brakes, extreme accelerations and jerk, and nuPlan's comfort verdict with the share of steps outside."""
+    if not len(t):
+        return {"hard_brakes_n": 0, "comfortable": True, "uncomfortable_pct": 0.0}
     kin = kinematics(t, speed, yaw)
     lon, jerk, lat = kin["lon_accel"], kin["lon_jerk"], kin["lat_accel"]
     lim = COMFORT_LIMITS
     outside = ((lon < lim["lon_accel_min"]) | (lon > lim["lon_accel_max"]) | (np.abs(lat) > lim["lat_accel_abs"])
                | (np.abs(jerk) > lim["lon_jerk_abs"]))
-    out |= {
+    return {
         "hard_brakes_n": len(_runs(lon < -HARD_BRAKE_MPS2)),
-        "lon_accel_min_mps2": _r(float(lon.min())) if T else None,
-        "lon_accel_max_mps2": _r(float(lon.max())) if T else None,
-        "lon_jerk_max_abs_mps3": _r(float(np.abs(jerk).max())) if T else None,
-        "lat_accel_max_abs_mps2": _r(float(np.abs(lat).max())) if T else None,
+        "lon_accel_min_mps2": _r(float(lon.min())),
+        "lon_accel_max_mps2": _r(float(lon.max())),
+        "lon_jerk_max_abs_mps3": _r(float(np.abs(jerk).max())),
+        "lat_accel_max_abs_mps2": _r(float(np.abs(lat).max())),
         "comfortable": bool(not outside.any()),
-        "uncomfortable_pct": _r(100.0 * float(outside.mean())) if T else 0.0,
+        "uncomfortable_pct": _r(100.0 * float(outside.mean())),
     }
-    limit = np.asarray([math.nan if v is None else v for v in trace.speed_limit_kmh], float)
-    if len(limit) == T and np.isfinite(limit).any():
-        dt = np.diff(t, prepend=t[0]) if T else t
-        known = np.isfinite(limit)
-        over = known & (speed * 3.6 > limit + OVERSPEED_TOLERANCE_KMH)
-        total = float(dt[known].sum())
-        out["overspeed_pct"] = _r(100.0 * float(dt[over].sum()) / total) if total > 0 else 0.0
-        out["overspeed_max_kmh"] = _r(max(0.0, float(np.max(np.where(known, speed * 3.6 - limit, -np.inf)))))
-    else:
-        out["overspeed_pct"] = None
-    return out
 
 
-#: The scooter's deck (length, width) when a trace has no footprint (ScooterSpec's defaults).
-DEFAULT_FOOTPRINT = (1.0, 0.24)
+def _overspeed(t, speed, limits_kmh) -> dict:
+    """Share of the time (where a limit was known) spent above it by more than the tolerance, and the worst excess."""
+    known = np.isfinite(limits_kmh)
+    if not known.any():
+        return {"overspeed_pct": None}
+    dt = np.diff(t, prepend=t[0])
+    kmh = speed * 3.6
+    total = float(dt[known].sum())
+    over = known & (kmh > limits_kmh + OVERSPEED_TOLERANCE_KMH)
+    return {"overspeed_pct": _r(100.0 * float(dt[over].sum()) / total) if total > 0 else 0.0,
+            "overspeed_max_kmh": _r(max(0.0, float(np.max(kmh[known] - limits_kmh[known]))))}
 
 
 def aggregate_safety(episodes: Sequence[Mapping], km: float) -> dict:
