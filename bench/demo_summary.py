@@ -10,6 +10,17 @@ import sys
 from pathlib import Path
 
 
+def _safety_line(agg: dict) -> str:
+    """At-fault collisions by class, near misses per km and the worst TTC ('-' in results without them)."""
+    by_class = agg.get("collisions_at_fault_by_class") or {}
+    s = agg.get("safety") or {}
+    fault = ", ".join(f"{k} {n}" for k, n in by_class.items()) or "-"
+    near = s.get("near_misses_per_km")
+    ttc = s.get("ttc_min_s")
+    return (f"at fault: {fault}; near misses {'-' if near is None else f'{near:.2f}'} / km; "
+            f"min TTC {'-' if ttc is None else f'{ttc:.1f} s'}")
+
+
 def summary(demo: Path) -> str:
     m = json.loads((demo / "run" / "metrics.json").read_text())
     p = json.loads((demo / "profile" / "profile.json").read_text())
@@ -45,6 +56,7 @@ def summary(demo: Path) -> str:
             "closed loop: collisions / infractions",
             f"{r['collisions']} / {r['infractions']} (red light {r['red_lights']}, stop sign {r['stop_signs']})",
         ),
+        ("closed loop: safety", _safety_line(r)),
     ]
     w = max(len(k) for k, _ in rows)
     lines = [f"edgebc demo — outputs in {demo}/", ""]
