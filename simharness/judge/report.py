@@ -15,8 +15,9 @@ from edgebc.runtime import tables
 EVENT_STYLE = {"collision": ("X", "red"), "near_miss": ("^", "gold"), "red_light": ("s", "orange"),
                "stop_sign": ("D", "purple")}
 #: Track colour per actor kind on the maps (matplotlib) and footprint colour in the videos (OpenCV BGR).
-ACTOR_COLOURS = {"pedestrian": "tab:green", "vehicle": "tab:purple"}
-ACTOR_BGR = {"pedestrian": (60, 160, 40), "vehicle": (160, 60, 150)}
+#: (Distinct from the lights' green, the stop signs' purple, the route's blue and the obstacles' orange.)
+ACTOR_COLOURS = {"pedestrian": "tab:cyan", "vehicle": "magenta"}
+ACTOR_BGR = {"pedestrian": (207, 190, 23), "vehicle": (255, 0, 255)}
 
 
 # ---- tables -----------------------------------------------------------------------------------
