@@ -116,6 +116,7 @@ def _main(argv: Sequence[str] | None) -> int:
         inputs = [ckpt, xgb_head, args.calib, args.parity, args.sign]
     check_output_dir(args.out, BUNDLE_OUTPUT, inputs=inputs, force=args.force)
     from .bundle import export_bundle
+    from .options import shared_options
 
     with progress(desc="edge-export", unit="step") as bar:
         started = []
@@ -132,17 +133,9 @@ def _main(argv: Sequence[str] | None) -> int:
             m = export_bundle(
                 args.ckpt,
                 args.out,
-                int8=args.int8,
-                calib=args.calib,
-                calib_method=args.calib_method,
-                calib_size=args.calib_size,
-                parity=args.parity,
-                parity_size=args.parity_size,
-                min_agreement=args.min_agreement,
                 compile_trees=not args.no_compile,
                 opset=args.opset,
-                name=args.name,
-                sign_key=args.sign,
+                **shared_options(args),
                 on_step=on_step,
             )
     if args.json:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from ..errors import ExportError
+from ..options import shared_options
 from .exports import export_onnx_model, export_torch_model, export_xgboost_hybrid
 
 
@@ -50,19 +51,7 @@ def export_from_args(args, on_step) -> dict:
         raise ExportError("give one of CKPT, --onnx, --torch or --xgboost (--xgboost may take --torch as its backbone)")
     if not args.input_spec:
         raise ExportError("--input-spec is required with --onnx/--torch/--xgboost (e.g. 224x224,scale=imagenet)")
-    common = dict(
-        input_spec=args.input_spec,
-        int8=args.int8,
-        calib=args.calib,
-        calib_method=args.calib_method,
-        calib_size=args.calib_size,
-        parity=args.parity,
-        parity_size=args.parity_size,
-        min_agreement=args.min_agreement,
-        name=args.name,
-        sign_key=args.sign,
-        on_step=on_step,
-    )
+    common = dict(input_spec=args.input_spec, on_step=on_step, **shared_options(args))
     if args.xgboost:
         return export_xgboost_hybrid(
             args.xgboost,
