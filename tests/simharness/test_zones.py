@@ -100,3 +100,15 @@ def test_generated_towns_get_a_school_street_and_a_shared_area_from_their_own_st
     plain = generate_town(1000, speed_zones=0)
     assert plain.speed_zones == () and plain.obstacles == town.obstacles and plain.roads == town.roads
     assert generate_town(1000) == town  # reproducible
+
+
+def test_the_scored_episode_through_a_zone_shows_no_over_speed():
+    from edgebc.simharness.judge.scoring import Trace, score_episode
+
+    town = t_junction(speed_zones=(SpeedZone(0, "shared", SCHOOL.polygon, 6.0),))
+    trace = Trace()
+    for info in _drive(town, lambda env: env.expert_action()):
+        trace.record(info, info["applied_action"])
+    result = score_episode(trace, "zone")
+    assert result.success and 6.0 in trace.speed_limit_kmh
+    assert result.safety["overspeed_pct"] == 0.0 and result.safety["overspeed_max_kmh"] == 0.0
