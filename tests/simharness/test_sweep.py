@@ -1,6 +1,7 @@
 """edge-sweep on the process backend: a tiny sweep writes its table, plots and records; --resume keeps finished
 episodes and runs only the rest; an episode that raises is recorded and the sweep goes on; a bad sweep file or
-output folder is one line, exit 2; new axes plug in by registration. Episodes are short (a 3 s time limit)."""
+output folder is one line, exit 2; new axes plug in by registration. Episodes are short (a 3 s time limit), in a
+town whose routes start outside its slow zones (at a zone's walking pace, latency changes nothing in 3 s)."""
 from __future__ import annotations
 
 import csv
@@ -21,7 +22,7 @@ name = "tiny"
 policies = ["expert"]
 seeds = 2
 [suite]
-town_seeds = [1000]
+town_seeds = [1001]
 routes_per_town = 1
 [axes]
 latency_ms = [0, 300]
