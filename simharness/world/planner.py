@@ -232,8 +232,12 @@ class LocalPlanner:
 
     def speed_limit(self) -> float:
         """The speed (m/s) the controller allows where the scooter was last projected: the limit in force
-        there, lowered ahead of a slow zone so that the scooter enters it at the zone's limit."""
-        return float(np.interp(self._s, self.route.s, self.route.speed_cap))
+        there, lowered ahead of a slow zone so that the scooter enters it at the zone's limit. The lower of the
+        waypoints either side, not a blend: leaving a zone, the cap stays at its limit until the first waypoint
+        outside it (a blend rose to 14 km/h while the scooter was still in a 6 km/h zone)."""
+        r = self.route
+        i = min(max(int(np.searchsorted(r.s, self._s, side="right")) - 1, 0), len(r.s) - 1)
+        return float(min(r.speed_cap[i], r.speed_cap[min(i + 1, len(r.s) - 1)]))
 
     def limit_in_force(self, x: float, y: float) -> float:
         """The legal limit (m/s) at (x, y): the road's where the scooter was last projected, or the lowest limit
