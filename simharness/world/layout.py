@@ -126,10 +126,15 @@ class SpeedZone:
         xy = np.asarray(points, dtype=float).reshape(-1, 2)
         lo, hi, path = self._shape
         inside = np.zeros(len(xy), bool)
-        near = ((xy >= lo) & (xy <= hi)).all(axis=1)  # the env asks every step, mostly far from any zone
+        near = ((xy >= lo) & (xy <= hi)).all(axis=1)
         if near.any():
             inside[near] = path.contains_points(xy[near])
         return inside
+
+    def contains_point(self, x: float, y: float) -> bool:
+        """Whether (x, y) lies inside the zone (the env asks every step: a bounding-box test first)."""
+        lo, hi, path = self._shape
+        return bool(lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] and path.contains_point((x, y)))
 
     @cached_property
     def _shape(self):

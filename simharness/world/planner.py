@@ -245,7 +245,7 @@ class LocalPlanner:
         r = self.route
         limit = float(r.road_limit[min(int(np.searchsorted(r.s, self._s, side="right")) - 1, len(r.s) - 1)])
         for zone in r.zones:
-            if zone.limit_kmh / 3.6 < limit and zone.contains([[x, y]])[0]:
+            if zone.limit_kmh / 3.6 < limit and zone.contains_point(x, y):
                 limit = zone.limit_kmh / 3.6
         return limit
 
