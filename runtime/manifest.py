@@ -22,6 +22,7 @@ from . import versioned
 from .actions import ACTIONS
 from .errors import BundleError
 from .imagespec import ImageSpecSchema
+from .safety import SafetyFilterConfig
 
 FORMAT = "edgebc.bundle"
 FORMAT_VERSION = 1
@@ -106,6 +107,8 @@ class Manifest(Struct, forbid_unknown_fields=True):
     tools: dict[str, Any] = {}
     source: dict[str, Any] = {}
     signer: Signer | None = None
+    #: How a device should run the bundle behind runtime.safety.SafetyFilter (optional; absent in older bundles).
+    safety_filter: SafetyFilterConfig | None = None
 
     def artifact(self, role: str) -> Artifact | None:
         return next((a for a in self.artifacts if a.role == role), None)

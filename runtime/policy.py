@@ -34,6 +34,8 @@ class Decision:
     action_id: int
     probs: np.ndarray  # shape (4,), float32, in ACTIONS order
     latency_ms: float
+    #: True when a SafetyFilter overrode the policy's action (``probs`` stay what the policy said).
+    intervened: bool = False
 
     def to_dict(self) -> dict:
         return {"action": self.action, "action_id": self.action_id,

@@ -38,6 +38,7 @@ from .world.planner import LocalPlanner, Route, RouteStop, plan_route
 from .world.render import CameraSpec, PathRenderer
 from .world.roads import RoadNetwork
 from .world.scooter import ScooterSpec
+from .world.sensors import RangeSensors, RangeSensorSpec
 from .world.town import generate_town
 
 GOAL_TOLERANCE_M = 2.0
@@ -78,7 +79,8 @@ class DrivingEnv(gym.Env):
                  image_spec: ImageSpec = ImageSpec(), control_hz: float = 10.0, action_latency_s: float = 0.0,
                  max_time_s: float | None = None, physics_hz: float = PHYSICS_HZ,
                  scooter: ScooterSpec = ScooterSpec(), camera: CameraSpec = CameraSpec(),
-                 localization: LocalizationSpec | None = None, dynamics: DynamicsSpec | None = None):
+                 localization: LocalizationSpec | None = None, dynamics: DynamicsSpec | None = None,
+                 range_sensors: RangeSensorSpec | None = None):
         if town is None:
             town = generate_town(town_seed or 0)
         elif not isinstance(town, TownLayout):
@@ -100,6 +102,8 @@ class DrivingEnv(gym.Env):
         self.dynamics = None if dynamics is None or dynamics.is_nominal else dynamics
         self.plant: DynamicsSpec | None = None  # this episode's dynamics (a draw of ``dynamics``)
         self.est_pose: tuple[float, float, float] | None = None
+        self.range_sensors = None if range_sensors is None else RangeSensors(range_sensors, scooter)
+        self.ranges: list[float] | None = None  # this step's readings (info["ranges"]) when sensors are on
         self.net = RoadNetwork(town)
         self.world = World(town, physics_hz=physics_hz, scooter=scooter)
         self.renderer = PathRenderer(image_spec, camera)
@@ -132,7 +136,7 @@ class DrivingEnv(gym.Env):
             self.route = self.sample_route(self.np_random)
         # Perturbations draw from the episode seed (never from worker order or an earlier episode).
         base = None
-        if self.dynamics is not None or self.localization is not None:
+        if self.dynamics is not None or self.localization is not None or self.range_sensors is not None:
             base = seed if seed is not None else int(self.np_random.integers(2**63))
         if self.dynamics is not None:
             self.plant = self.dynamics.sample(np.random.default_rng(np.random.SeedSequence([base, 0xD1A])))
@@ -168,6 +172,9 @@ class DrivingEnv(gym.Env):
             self._prev_yaw = st.yaw
             rng = np.random.default_rng(np.random.SeedSequence([base, 0x10C]))
             self.est_pose = self._localizer.reset(rng, self.t, st.x, st.y, st.yaw)
+        if self.range_sensors is not None:
+            self.range_sensors.reset(np.random.default_rng(np.random.SeedSequence([base, 0x5E5])))
+            self.ranges = self.range_sensors.read(self.world, self.state.x, self.state.y, self.state.yaw)
         obs = self._render()
         return obs, self._info([])
 
@@ -204,6 +211,8 @@ class DrivingEnv(gym.Env):
         line_events, crossings = self._stop_line_events(x, y, yaw, speed)
         events += line_events
         self.state = self._observe(x, y, yaw, speed)
+        if self.range_sensors is not None:  # the true pose: the beams are on the real scooter
+            self.ranges = self.range_sensors.read(self.world, x, y, yaw)
         if self.localization is not None:
             yaw_rate = math.remainder(yaw - self._prev_yaw, 2 * math.pi) / (self.t - t0)  # what the IMU's gyro sees
             self._prev_yaw = yaw
@@ -392,6 +401,7 @@ class DrivingEnv(gym.Env):
             "termination": self.termination,
             "time_limit_s": self._limit,
             **({"pose_error_m": self.pose_error_m()} if self.localization is not None else {}),
+            **({"ranges": list(self.ranges)} if self.range_sensors is not None else {}),
         }
 
     def pose_error_m(self) -> float:

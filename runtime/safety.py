@@ -1,0 +1,215 @@
+"""An active safety filter: range readings and speed in, ``stop`` out when an obstacle is inside braking distance.
+
+``SafetyFilter(policy, config)`` wraps any ``Policy``. Each call it takes the range beams (metres, ``inf`` for no
+echo, in the order of ``config.beam_angles_deg``, 0 = straight ahead, + = left) and the scooter's speed, keeps the
+echoes whose point lies in the scooter's corridor (``|r sin a| <= corridor_half_width_m``), and engages when the
+nearest one, measured along the heading, is closer than the stopping distance
+
+    v^2 / (2 decel) + v * latency + margin
+
+(``latency`` covers what passes before the brake bites: one control period of stale reading plus inference).
+While engaged it answers ``stop`` whatever the policy said; it releases only after the corridor has been clear
+beyond that distance plus ``release_margin_m`` for ``release_frames`` frames in a row, so a noisy echo near the
+threshold does not make it chatter. ``Decision.intervened`` is True when the filter changed the policy's action.
+
+No numpy in the check: a handful of beams in plain floats costs about a microsecond, an array op alone more.
+The config is a section of the bundle manifest (``safety_filter``) or a TOML/JSON file (``load_config``).
+"""
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Sequence
+
+from msgspec import Meta, Struct
+
+from . import versioned
+from .actions import ACTIONS, Action
+from .errors import EdgeBCError
+
+if TYPE_CHECKING:
+    from .policy import Decision, Policy
+
+FORMAT = "edgebc.safety_filter"
+FORMAT_VERSION = 1
+FIX = "see SafetyFilterConfig in edgebc.runtime.safety for the fields and their ranges"
+STOP = int(Action.STOP)
+
+
+class SafetyFilterError(EdgeBCError):
+    """A safety-filter configuration (a file or a manifest section) is malformed or out of range."""
+
+
+class SafetyFilterConfig(Struct, forbid_unknown_fields=True, frozen=True):
+    """How the filter decides (SI units, angles in degrees). Also the manifest's ``safety_filter`` section.
+
+    ``decel_mps2`` is the deceleration the filter counts on, below the scooter's 6 m/s^2 hard brake so a wet
+    road or worn brakes still stop in time; ``latency_s`` one 10 Hz control period plus 50 ms of inference.
+    """
+
+    decel_mps2: Annotated[float, Meta(gt=0, le=20)] = 5.0
+    latency_s: Annotated[float, Meta(ge=0, le=2)] = 0.15
+    margin_m: Annotated[float, Meta(ge=0, le=10)] = 0.4
+    release_margin_m: Annotated[float, Meta(ge=0, le=10)] = 0.5
+    release_frames: Annotated[int, Meta(ge=1, le=1000)] = 5
+    corridor_half_width_m: Annotated[float, Meta(gt=0, le=5)] = 0.5
+    beam_angles_deg: Annotated[tuple[Annotated[float, Meta(ge=-180, le=180)], ...], Meta(min_length=1, max_length=64)] = (
+        -60.0, -25.0, 0.0, 25.0, 60.0)
+
+    def __post_init__(self):
+        # Raised during msgspec.convert, this becomes a ValidationError naming the field, like any other.
+        if len(set(self.beam_angles_deg)) != len(self.beam_angles_deg):
+            raise ValueError("beam_angles_deg lists a beam twice")
+
+    def stopping_distance_m(self, speed: float) -> float:
+        """Distance (from the sensors) the scooter needs to stop from ``speed``, margin included."""
+        v = max(float(speed), 0.0)
+        return v * v / (2.0 * self.decel_mps2) + v * self.latency_s + self.margin_m
+
+    def to_dict(self) -> dict:
+        return {f: getattr(self, f) for f in self.__struct_fields__}
+
+
+def config_from_dict(obj: object, where: str) -> SafetyFilterConfig:
+    """``obj`` (a manifest section or a file's content without its format keys) as a config; one line if bad."""
+    return versioned.validate(obj, SafetyFilterConfig, where, error=SafetyFilterError, fix=FIX)
+
+
+def load_config(path: str | os.PathLike) -> SafetyFilterConfig:
+    """A config file: TOML or JSON with ``format = "edgebc.safety_filter"``, ``format_version = 1`` and any of
+    the fields (the rest keep their defaults). Every problem is one SafetyFilterError line naming the file."""
+    path = Path(path)
+    fix = f'a TOML/JSON file with format = "{FORMAT}", format_version = {FORMAT_VERSION} and the fields to change'
+    data = versioned.read_bytes(path, error=SafetyFilterError, fix=fix, limit=1 << 20)
+    if path.suffix.lower() == ".toml":
+        try:
+            obj = tomllib.loads(data.decode("utf-8"))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+            raise SafetyFilterError(f"{path} is not valid TOML ({e}); {fix}") from None
+    else:
+        obj = versioned.parse_object(data, path, error=SafetyFilterError, fix=fix)
+    versioned.check_format(obj, path, format=FORMAT, versions=FORMAT_VERSION, error=SafetyFilterError, fix=fix)
+    return config_from_dict({k: v for k, v in obj.items() if k not in ("format", "format_version")}, str(path))
+
+
+def config_file_text(cfg: SafetyFilterConfig) -> str:
+    """``cfg`` as a TOML file ``load_config`` reads back."""
+    lines = [f'format = "{FORMAT}"', f"format_version = {FORMAT_VERSION}"]
+    for k, v in cfg.to_dict().items():
+        lines.append(f"{k} = {list(v)!r}" if isinstance(v, tuple) else f"{k} = {v!r}")
+    return "\n".join(lines) + "\n"
+
+
+class SafetyGate:
+    """The filter's state machine without a policy: ``check(ranges, speed)`` says whether to stop now.
+
+    Counters for reports: ``engagements`` (times it engaged), and, kept by ``SafetyFilter``, ``interventions``
+    (engagements during which it overrode at least one action) and ``override_frames``.
+    """
+
+    def __init__(self, config: SafetyFilterConfig = SafetyFilterConfig()):
+        self.config = c = config
+        # Per-beam cos/sin once: the check is then a few multiplications per beam.
+        self._beams = tuple((math.cos(math.radians(a)), abs(math.sin(math.radians(a)))) for a in c.beam_angles_deg)
+        self._half = c.corridor_half_width_m
+        self._k2 = 1.0 / (2.0 * c.decel_mps2)
+        self._lat, self._margin, self._release = c.latency_s, c.margin_m, c.release_margin_m
+        self._frames = c.release_frames
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a new drive: released, counters at zero."""
+        self.engaged = False
+        self._clear = 0
+        self.engagements = 0
+        self.nearest_m = math.inf
+
+    def nearest_in_corridor(self, ranges: Sequence[float]) -> float:
+        """Distance ahead (along the heading) of the nearest echo inside the corridor; inf when none."""
+        if len(ranges) != len(self._beams):
+            raise SafetyFilterError(
+                f"got {len(ranges)} range readings, the safety filter is configured for {len(self._beams)} beams "
+                f"(beam_angles_deg {self.config.beam_angles_deg})")
+        best = math.inf
+        half = self._half
+        for r, (c, s) in zip(ranges, self._beams):
+            if r < best and c > 0.0 and r * s <= half:  # NaN and inf fail r < best; c <= 0: beside or behind
+                ahead = r * c
+                if ahead < best:
+                    best = ahead
+        return best
+
+    def check(self, ranges: Sequence[float], speed: float) -> bool:
+        """Update with one frame; True while the scooter must stop."""
+        d = self.nearest_in_corridor(ranges)
+        self.nearest_m = d
+        v = speed if speed > 0.0 else 0.0
+        need = v * v * self._k2 + v * self._lat + self._margin
+        if d < need:
+            if not self.engaged:
+                self.engaged = True
+                self.engagements += 1
+            self._clear = 0
+        elif self.engaged:
+            if d >= need + self._release:
+                self._clear += 1
+                if self._clear >= self._frames:
+                    self.engaged = False
+                    self._clear = 0
+            else:
+                self._clear = 0
+        return self.engaged
+
+
+class SafetyFilter:
+    """Any ``Policy`` behind a ``SafetyGate``: ``act(image, ranges=..., speed=...)`` returns the policy's
+    Decision, or the same Decision turned into ``stop`` with ``intervened=True`` while the gate is engaged."""
+
+    def __init__(self, policy: "Policy | None", config: SafetyFilterConfig | None = None):
+        # Imported here: policy.py imports the manifest, whose schema imports this module's config.
+        from .policy import Decision
+
+        self._decision = Decision
+        self.policy = policy
+        self.gate = SafetyGate(config or SafetyFilterConfig())
+        self.config = self.gate.config
+        self.name = getattr(policy, "name", "policy")
+        self.reset()
+
+    @classmethod
+    def for_policy(cls, policy: "Policy", config: SafetyFilterConfig | None = None) -> "SafetyFilter":
+        """Wrap ``policy`` with ``config``, else its bundle manifest's ``safety_filter`` section, else defaults."""
+        if config is None:
+            config = getattr(getattr(getattr(policy, "bundle", None), "manifest", None), "safety_filter", None)
+        return cls(policy, config)
+
+    def reset(self) -> None:
+        """Start a new drive: the gate released and the counters at zero."""
+        self.gate.reset()
+        self.interventions = 0
+        self.override_frames = 0
+        self._counted = False
+
+    def act(self, image, *, ranges: Sequence[float], speed: float, **kw) -> "Decision":
+        """The wrapped policy's decision for ``image``, overridden with ``stop`` while an obstacle is too close."""
+        return self.filter(self.policy.act(image, **kw), ranges, speed)
+
+    def filter(self, decision: "Decision", ranges: Sequence[float], speed: float) -> "Decision":
+        """Pass ``decision`` (from any source) through the gate."""
+        if not self.gate.check(ranges, speed):
+            self._counted = False
+            return decision
+        if decision.action_id == STOP:
+            return decision
+        self.override_frames += 1
+        if not self._counted:  # one intervention per engagement, however many frames it overrides
+            self._counted = True
+            self.interventions += 1
+        return self._decision(ACTIONS[STOP], STOP, decision.probs, decision.latency_ms, True)
+
+    def stats(self) -> dict:
+        """This drive's counters, as results record them."""
+        return {"interventions": self.interventions, "override_frames": self.override_frames,
+                "engagements": self.gate.engagements}
