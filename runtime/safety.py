@@ -36,6 +36,7 @@ FORMAT = "edgebc.safety_filter"
 FORMAT_VERSION = 1
 FIX = "see SafetyFilterConfig in edgebc.runtime.safety for the fields and their ranges"
 STOP = int(Action.STOP)
+Angle = Annotated[float, Meta(ge=-180, le=180)]
 
 
 class SafetyFilterError(EdgeBCError):
@@ -55,8 +56,7 @@ class SafetyFilterConfig(Struct, forbid_unknown_fields=True, frozen=True):
     release_margin_m: Annotated[float, Meta(ge=0, le=10)] = 0.5
     release_frames: Annotated[int, Meta(ge=1, le=1000)] = 5
     corridor_half_width_m: Annotated[float, Meta(gt=0, le=5)] = 0.5
-    beam_angles_deg: Annotated[tuple[Annotated[float, Meta(ge=-180, le=180)], ...], Meta(min_length=1, max_length=64)] = (
-        -60.0, -25.0, 0.0, 25.0, 60.0)
+    beam_angles_deg: Annotated[tuple[Angle, ...], Meta(min_length=1, max_length=64)] = (-60.0, -25.0, 0.0, 25.0, 60.0)
 
     def __post_init__(self):
         # Raised during msgspec.convert, this becomes a ValidationError naming the field, like any other.

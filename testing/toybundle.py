@@ -27,13 +27,17 @@ def toy_weights(h: int = 64, w: int = 64) -> tuple[np.ndarray, np.ndarray]:
     return wmat, bias
 
 
-def write_toy_bundle(out: str | Path, h: int = 64, w: int = 64) -> Path:
+def write_toy_bundle(out: str | Path, h: int = 64, w: int = 64, *, constant: str | None = None) -> Path:
+    """The toy bundle; with ``constant`` (an action name) one that gives that action whatever it sees: a policy
+    that drives into walls, for the safety filter's tests and measurements."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     wmat, bias = toy_weights(h, w)
+    if constant is not None:
+        wmat, bias = np.zeros_like(wmat), np.eye(len(ACTIONS), dtype=np.float32)[ACTIONS.index(constant)] * 10.0
     graph = helper.make_graph(
         [helper.make_node("Flatten", ["image"], ["flat"], axis=1),
          helper.make_node("MatMul", ["flat", "W"], ["mm"]),
@@ -49,7 +53,8 @@ def write_toy_bundle(out: str | Path, h: int = 64, w: int = 64) -> Path:
     onnx.checker.check_model(model)
     onnx.save(model, out / "model.onnx")
     manifest = {
-        "format": FORMAT, "format_version": FORMAT_VERSION, "name": "toy", "kind": "onnx", "precision": "fp32",
+        "format": FORMAT, "format_version": FORMAT_VERSION, "name": f"always-{constant}" if constant else "toy",
+        "kind": "onnx", "precision": "fp32",
         "classes": list(ACTIONS), "image_spec": ImageSpec(h, w).to_dict(),
         "input": {"name": "image", "shape": [None, 1, h, w], "dtype": "float32", "layout": "NCHW",
                   "encoding": "raw grayscale pixel values 0..255"},

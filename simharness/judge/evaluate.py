@@ -42,6 +42,7 @@ from edgebc.runtime.providers import add_provider_arguments, config_from_args
 from ..perturb import from_suite_record, load_dynamics, load_latency_replay, load_noise, suite_record
 from ..pool import Backend, add_backend_args, backend_from_args, run_tasks
 from ..world.physics import PHYSICS_HZ
+from ..world.sensors import RANGE_SENSOR_PRESETS
 from . import report
 from .scoring import EpisodeResult, Trace, aggregate, score_episode
 from .suite import (
@@ -98,6 +99,9 @@ class RunConfig:
     dynamics_model: dict = field(default_factory=dict)  # its DynamicsSpec fields; {} = nominal
     latency_from: str | None = None  # an edge-profile report whose raw samples are replayed per frame
     latency_replay: dict = field(default_factory=dict)  # what that replay holds (n, scale, p50, p99, max)
+    safety_filter: dict = field(default_factory=dict)  # SafetyFilterConfig fields; {} = no filter, no range sensors
+    safety_filter_source: str = ""  # the file, "bundle manifest" or "defaults for this loop"
+    range_sensors: dict = field(default_factory=dict)  # the RangeSensorSpec the filter reads
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -127,7 +131,37 @@ class PolicyDriver:
         return d.action_id, d.latency_ms
 
 
+class SafetyFilteredDriver:
+    """Any driver behind ``edgebc.runtime.safety.SafetyFilter``, fed the env's range readings and true speed."""
+
+    def __init__(self, inner, config: dict):
+        from edgebc.runtime.policy import Decision
+        from edgebc.runtime.safety import SafetyFilter, SafetyFilterConfig
+
+        self.inner, self.name = inner, inner.name
+        self.filter = SafetyFilter(getattr(inner, "policy", None), SafetyFilterConfig(**config))
+        self._decision, self._probs = Decision, np.zeros(len(ACTIONS), np.float32)
+
+    def reset(self) -> None:
+        self.filter.reset()
+
+    def decide(self, obs: np.ndarray, env) -> tuple[int, float]:
+        action, lat = self.inner.decide(obs, env)
+        d = self.filter.filter(self._decision(ACTIONS[action], action, self._probs, lat), env.ranges, env.state.speed)
+        return d.action_id, lat
+
+    def extra(self) -> dict:
+        """This episode's counts for ``EpisodeResult.extra`` (summed and reported per km by ``aggregate``)."""
+        st = self.filter.stats()
+        return {"safety_interventions_n": st["interventions"], "safety_override_steps_n": st["override_frames"]}
+
+
 def make_driver(cfg: RunConfig):
+    driver = _make_driver(cfg)
+    return SafetyFilteredDriver(driver, cfg.safety_filter) if cfg.safety_filter else driver
+
+
+def _make_driver(cfg: RunConfig):
     if cfg.expert:
         return ExpertDriver()
     from edgebc.runtime import load
@@ -176,6 +210,10 @@ def env_kwargs(cfg: RunConfig) -> dict:
         kw["localization"] = msgspec.convert(cfg.noise_model, LocalizationSpec)
     if cfg.dynamics_model:
         kw["dynamics"] = msgspec.convert(cfg.dynamics_model, DynamicsSpec)
+    if cfg.range_sensors:
+        from ..world.sensors import RangeSensorSpec
+
+        kw["range_sensors"] = RangeSensorSpec(**cfg.range_sensors)
     spec = image_spec_for(cfg)
     if spec is not None:
         kw["image_spec"] = spec
@@ -196,6 +234,8 @@ def run_episode(case: RouteCase, cfg: RunConfig, driver, out_dir: Path | None = 
     video = None
     act_s = env_s = 0.0
     parts_ms: dict[str, float] = {}
+    if hasattr(driver, "reset"):
+        driver.reset()
     try:
         t_start = time.perf_counter()
         obs, info = env.reset(seed=case.seed, options=case.reset_options())
@@ -230,6 +270,8 @@ def run_episode(case: RouteCase, cfg: RunConfig, driver, out_dir: Path | None = 
                 break
         loop_s = time.perf_counter() - t_start
         result = score_episode(trace, case.id)
+        if hasattr(driver, "extra"):
+            result.extra.update(driver.extra())
         if video is not None:
             video.close(keep=True)
             video = None
@@ -559,6 +601,23 @@ def build_parser() -> ArgumentParser:
         metavar="PRESET|FILE",
         help="vehicle dynamics: nominal, heavy-rider, wet, worn-brakes, random, or a TOML/JSON file (default: nominal)",
     )
+    g = p.add_argument_group("active safety filter")
+    g.add_argument(
+        "--safety-filter",
+        nargs="?",
+        const="",
+        metavar="FILE",
+        help="put range sensors on the scooter and run the policy behind edgebc.runtime.safety.SafetyFilter "
+        "(stop when an obstacle is inside braking distance); FILE: a TOML/JSON config (format = "
+        "\"edgebc.safety_filter\"); without FILE the bundle manifest's safety_filter section, else defaults "
+        "with the latency of this loop",
+    )
+    g.add_argument(
+        "--range-sensors",
+        choices=sorted(RANGE_SENSOR_PRESETS),
+        default=None,
+        help="the simulated sensors the filter reads (default ultrasonic: 0.2-4 m, noise, 2 %% dropouts)",
+    )
     g = p.add_argument_group("execution and outputs")
     g.add_argument(
         "--workers", type=int_in(1, 1024), default=min(4, os.cpu_count() or 1), help="parallel worker processes"
@@ -576,6 +635,23 @@ def build_parser() -> ArgumentParser:
     add_trust_args(p)
     add_provider_arguments(p)
     return p
+
+
+def _safety_filter(a, file_cfg, policy, control_hz: float, latency_ms: float) -> tuple[dict, str, dict]:
+    """(filter config, where it came from, range sensor spec) for ``--safety-filter``; ({}, "", {}) without it."""
+    if a.safety_filter is None:
+        return {}, "", {}
+    from edgebc.runtime.safety import SafetyFilterConfig
+
+    if file_cfg is not None:
+        cfg, source = file_cfg, str(Path(a.safety_filter).resolve())
+    elif policy is not None and policy.bundle.manifest.safety_filter is not None:
+        cfg, source = policy.bundle.manifest.safety_filter, "bundle manifest"
+    else:  # the brake starts one control period plus the inference latency after a reading
+        cfg = SafetyFilterConfig(latency_s=round(1.0 / control_hz + latency_ms / 1000.0, 4))
+        source = "defaults for this loop"
+    sensors = dataclasses.replace(RANGE_SENSOR_PRESETS[a.range_sensors or "ultrasonic"], angles_deg=cfg.beam_angles_deg)
+    return cfg.to_dict() | {"beam_angles_deg": list(cfg.beam_angles_deg)}, source, sensors.to_dict()
 
 
 def _build_suite(a) -> Suite:
@@ -600,6 +676,14 @@ def _main(argv: Sequence[str] | None) -> int:
     noise, noise_name = load_noise(a.noise, a.localizer)  # bad names and files fail here, before any work
     dynamics, dynamics_name = load_dynamics(a.dynamics)
     replay = load_latency_replay(a.latency_from) if a.latency_from else None
+    if a.range_sensors is not None and a.safety_filter is None:
+        raise EvalError("--range-sensors needs --safety-filter (the sensors feed the filter)")
+    if a.safety_filter:
+        from edgebc.runtime.safety import load_config
+
+        safety_file = load_config(a.safety_filter)
+    else:
+        safety_file = None
 
     profile = None
     if a.profile:
@@ -622,6 +706,7 @@ def _main(argv: Sequence[str] | None) -> int:
     if policy is not None or a.expert:
         inputs = [a.bundle, a.suite, a.town, a.profile, a.latency_from, *(a.trusted_keys or [])]
         inputs += [f for f in (a.noise, a.dynamics) if f and Path(f).suffix.lower() in (".toml", ".json")]
+        inputs += [a.safety_filter] if a.safety_filter else []
         check_output_dir(out, RESULTS_OUTPUT, inputs=inputs, force=a.force)
         if a.save_suite and Path(a.save_suite).resolve().is_relative_to(out.resolve()):
             raise EvalError(f"--save-suite {a.save_suite} lies inside --out {out}, which the results replace")
@@ -657,6 +742,7 @@ def _main(argv: Sequence[str] | None) -> int:
     else:
         latency, source = 0.0, "none (expert)"
 
+    safety, safety_source, sensors = _safety_filter(a, safety_file, policy, control_hz, float(latency))
     cfg = RunConfig(
         bundle=str(Path(a.bundle).resolve()) if a.bundle else None,
         expert=a.expert,
@@ -679,13 +765,17 @@ def _main(argv: Sequence[str] | None) -> int:
         dynamics_model=dynamics.to_dict() if dynamics is not None else {},
         latency_from=replay.source if replay is not None else None,
         latency_replay=replay.summary() if replay is not None else {},
+        safety_filter=safety,
+        safety_filter_source=safety_source,
+        range_sensors=sensors,
     )
     results = evaluate(suite, cfg, out, workers=a.workers, backend=backend_from_args(a, a.workers))
     lat = "measured per frame" if a.measured_latency else f"{latency:g} ms ({source})"
     used = cfg.bundle_provenance.get("providers")
     on = f", on {', '.join(used)}" if used else ""
     print(f"edge-run {name}: {len(suite)} episodes, latency {lat}, control {control_hz:g} Hz{on}, "
-          f"noise {noise_name}{f' ({noise.localizer})' if noise is not None else ''}, dynamics {dynamics_name}")
+          f"noise {noise_name}{f' ({noise.localizer})' if noise is not None else ''}, dynamics {dynamics_name}"
+          + (f", safety filter ({safety_source})" if safety else ""))
     print(report.summary_terminal(results))
     tm = results["timing"]
     print(

@@ -137,13 +137,16 @@ class EpisodeResult:
     steps: int
     light_approaches: int = 0  # traffic-light stop lines crossed
     stop_sign_approaches: int = 0  # stop-sign stop lines crossed
+    #: other per-episode figures (a safety filter's interventions, ...): merged into ``to_dict()``; numeric keys
+    #: ending in ``_n`` are summed by ``aggregate`` (and reported per km)
+    extra: dict = field(default_factory=dict)
 
     @property
     def infractions(self) -> int:
         return len(self.collisions) + self.red_lights + self.stop_signs
 
     def to_dict(self) -> dict:
-        return asdict(self) | {"collisions_n": len(self.collisions), "infractions": self.infractions}
+        return self.extra | asdict(self) | {"collisions_n": len(self.collisions), "infractions": self.infractions}
 
 
 def _offroad_fraction(trace: Trace) -> float:
@@ -246,4 +249,17 @@ def aggregate(results: Sequence[EpisodeResult]) -> dict:
         "mean_speed_mps": round(sum(r.mean_speed_mps for r in results) / n, 4),
         "time_s": round(sum(r.time_s for r in results), 3),
         "terminations": dict(sorted(terminations.items())),
+        **_extra_totals(results, km),
     }
+
+
+def _extra_totals(results: Sequence[EpisodeResult], km: float) -> dict:
+    """Sums of the numeric ``extra`` counts (keys ending in ``_n``) and each as ``<name>_per_km``."""
+    keys = sorted({k for r in results for k, v in r.extra.items()
+                   if k.endswith("_n") and isinstance(v, (int, float)) and not isinstance(v, bool)})
+    out: dict = {}
+    for k in keys:
+        total = sum(r.extra.get(k, 0) for r in results)
+        out[k] = total
+        out[f"{k[:-2]}_per_km"] = round(total / km, 4) if km > 0 else None
+    return out
