@@ -2,12 +2,15 @@
 
 ``SafetyFilter(policy, config)`` wraps any ``Policy``. Each call it takes the range beams (metres, ``inf`` for no
 echo, in the order of ``config.beam_angles_deg``, 0 = straight ahead, + = left) and the scooter's speed, keeps the
-echoes whose point lies in the scooter's corridor (``|r sin a| <= corridor_half_width_m``), and engages when the
-nearest one, measured along the heading, is closer than the stopping distance
+echoes that may lie in the scooter's corridor (``|r sin a| <= corridor_half_width_m`` for an angle ``a`` in the
+beam's cone), and engages when the nearest one, measured along the heading, is closer than the stopping distance
 
     v^2 / (2 decel) + v * latency + margin
 
 (``latency`` covers what passes before the brake bites: one control period of stale reading plus inference).
+When the policy says left or right the corridor is the arc that turn drives (radius ``v^2 / a_lat``, at least
+``min_turn_radius_m``) and distance is measured along it, so a scooter that drifted towards a wall may steer away
+from it instead of being held in front of it for good.
 While engaged it answers ``stop`` whatever the policy said; it releases only after the corridor has been clear
 beyond that distance plus ``release_margin_m`` for ``release_frames`` frames in a row, so a noisy echo near the
 threshold does not make it chatter. ``Decision.intervened`` is True when the filter changed the policy's action.
@@ -36,6 +39,8 @@ FORMAT = "edgebc.safety_filter"
 FORMAT_VERSION = 1
 FIX = "see SafetyFilterConfig in edgebc.runtime.safety for the fields and their ranges"
 STOP = int(Action.STOP)
+#: The way each action turns: left +1, right -1, forward and stop straight on.
+_TURN = {int(Action.FORWARD): 0, int(Action.LEFT): 1, int(Action.RIGHT): -1, int(Action.STOP): 0}
 Angle = Annotated[float, Meta(ge=-180, le=180)]
 
 
@@ -55,7 +60,12 @@ class SafetyFilterConfig(Struct, forbid_unknown_fields=True, frozen=True):
     margin_m: Annotated[float, Meta(ge=0, le=10)] = 0.4
     release_margin_m: Annotated[float, Meta(ge=0, le=10)] = 0.5
     release_frames: Annotated[int, Meta(ge=1, le=1000)] = 5
-    corridor_half_width_m: Annotated[float, Meta(gt=0, le=5)] = 0.5
+    corridor_half_width_m: Annotated[float, Meta(gt=0, le=5)] = 0.4
+    #: The echo may come from anywhere in a beam's cone: both edges and the axis are checked.
+    beam_cone_deg: Annotated[float, Meta(ge=0, le=90)] = 15.0
+    #: A left/right is checked along its arc: radius v^2 / turn_lateral_accel, at least min_turn_radius_m.
+    turn_lateral_accel_mps2: Annotated[float, Meta(gt=0, le=20)] = 2.5
+    min_turn_radius_m: Annotated[float, Meta(gt=0, le=100)] = 1.6
     beam_angles_deg: Annotated[tuple[Angle, ...], Meta(min_length=1, max_length=64)] = (-60.0, -25.0, 0.0, 25.0, 60.0)
 
     def __post_init__(self):
@@ -111,9 +121,13 @@ class SafetyGate:
 
     def __init__(self, config: SafetyFilterConfig = SafetyFilterConfig()):
         self.config = c = config
-        # Per-beam cos/sin once: the check is then a few multiplications per beam.
-        self._beams = tuple((math.cos(math.radians(a)), abs(math.sin(math.radians(a)))) for a in c.beam_angles_deg)
+        # Per beam, the cos/sin of its axis and cone edges, once: the check is then arithmetic on floats.
+        cone = c.beam_cone_deg / 2
+        offsets = (-cone, 0.0, cone) if cone > 0 else (0.0,)
+        self._beams = tuple(tuple((math.cos(math.radians(a + o)), math.sin(math.radians(a + o))) for o in offsets)
+                            for a in c.beam_angles_deg)
         self._half = c.corridor_half_width_m
+        self._alat, self._rmin = c.turn_lateral_accel_mps2, c.min_turn_radius_m
         self._k2 = 1.0 / (2.0 * c.decel_mps2)
         self._lat, self._margin, self._release = c.latency_s, c.margin_m, c.release_margin_m
         self._frames = c.release_frames
@@ -126,24 +140,39 @@ class SafetyGate:
         self.engagements = 0
         self.nearest_m = math.inf
 
-    def nearest_in_corridor(self, ranges: Sequence[float]) -> float:
-        """Distance ahead (along the heading) of the nearest echo inside the corridor; inf when none."""
+    def nearest_in_corridor(self, ranges: Sequence[float], turn: int = 0, radius_m: float = math.inf) -> float:
+        """Distance along the path to the nearest echo inside the corridor; inf when none. ``turn`` 0 is straight
+        ahead, +1 a left and -1 a right turn of ``radius_m``."""
         if len(ranges) != len(self._beams):
             raise SafetyFilterError(
                 f"got {len(ranges)} range readings, the safety filter is configured for {len(self._beams)} beams "
                 f"(beam_angles_deg {self.config.beam_angles_deg})")
         best = math.inf
         half = self._half
-        for r, (c, s) in zip(ranges, self._beams):
-            if r < best and c > 0.0 and r * s <= half:  # NaN and inf fail r < best; c <= 0: beside or behind
-                ahead = r * c
-                if ahead < best:
-                    best = ahead
+        for r, samples in zip(ranges, self._beams):
+            if not r < best:  # no echo (inf, NaN), or not nearer than one already found: it cannot matter
+                continue
+            for c, s in samples:
+                f, lat = r * c, r * s
+                if turn == 0:
+                    if f > 0.0 and -half <= lat <= half and f < best:
+                        best = f
+                    continue
+                # The arc's centre is radius_m to the turn's side; the corridor is the ring around that circle.
+                side = radius_m - lat * turn
+                rho = math.hypot(f, side)
+                if -half <= rho - radius_m <= half:
+                    arc = radius_m * math.atan2(f, side)
+                    if 0.0 < arc < best:
+                        best = arc
         return best
 
-    def check(self, ranges: Sequence[float], speed: float) -> bool:
-        """Update with one frame; True while the scooter must stop."""
-        d = self.nearest_in_corridor(ranges)
+    def check(self, ranges: Sequence[float], speed: float, turn: int = 0) -> bool:
+        """Update with one frame (``turn``: 0 straight, +1 left, -1 right); True while the scooter must stop."""
+        radius = math.inf
+        if turn:
+            radius = max(self._rmin, speed * speed / self._alat)
+        d = self.nearest_in_corridor(ranges, turn, radius)
         self.nearest_m = d
         v = speed if speed > 0.0 else 0.0
         need = v * v * self._k2 + v * self._lat + self._margin
@@ -198,7 +227,7 @@ class SafetyFilter:
 
     def filter(self, decision: "Decision", ranges: Sequence[float], speed: float) -> "Decision":
         """Pass ``decision`` (from any source) through the gate."""
-        if not self.gate.check(ranges, speed):
+        if not self.gate.check(ranges, speed, _TURN[decision.action_id]):
             self._counted = False
             return decision
         if decision.action_id == STOP:

@@ -22,6 +22,7 @@ from edgebc.runtime.safety import (
 INF = math.inf
 CLEAR = [INF] * 5
 CFG = SafetyFilterConfig()  # beams at -60, -25, 0, 25, 60 degrees
+NARROW = SafetyFilterConfig(beam_cone_deg=0.0)  # each echo taken on its beam's axis
 
 
 def ahead(d: float) -> list[float]:
@@ -62,11 +63,32 @@ def test_only_echoes_in_the_corridor_count():
     assert not SafetyGate(CFG).check([side, INF, INF, INF, INF], 3.0)
     # The same beam's echo of a box at the front corner (0.3 m across) is in the way.
     corner = 0.3 / math.sin(math.radians(60))
-    g = SafetyGate(CFG)
+    g = SafetyGate(NARROW)
     assert g.check([corner, INF, INF, INF, INF], 3.0)
     assert g.nearest_m == pytest.approx(corner * math.cos(math.radians(60)))
     behind = SafetyGate(SafetyFilterConfig(beam_angles_deg=(0.0, 180.0)))
     assert not behind.check([INF, 0.3], 3.0)  # a beam pointing back never stops forward motion
+
+
+def test_an_echo_anywhere_in_the_cone_counts():
+    # 1.2 m along the 25 degree beam is 0.51 m to the left on its axis (outside the 0.4 m corridor), but the
+    # cone's inner edge (17.5 degrees) puts it 0.36 m across: it may be in the way.
+    assert not SafetyGate(NARROW).check([INF, INF, INF, 1.2, INF], 4.0)
+    assert SafetyGate(CFG).check([INF, INF, INF, 1.2, INF], 4.0)
+
+
+def test_a_turn_is_checked_along_its_arc(forward_policy):
+    """A box 0.8 m out on the -25 degree beam at 2 m/s (stopping distance 1.1 m): going straight or turning
+    right into it stops, turning left away from it does not."""
+    from edgebc.runtime.policy import Decision
+
+    ranges = [INF, 0.8, INF, INF, INF]
+    probs = np.full(4, 0.25, np.float32)
+    for action, stops in (("forward", True), ("right", True), ("left", False)):
+        f = SafetyFilter(forward_policy, NARROW)
+        out = f.filter(Decision(action, ["forward", "left", "right", "stop"].index(action), probs, 0.1), ranges, 2.0)
+        assert (out.action == "stop") is stops, action
+        assert out.intervened is stops
 
 
 def test_nan_and_inf_readings_are_no_echo():
