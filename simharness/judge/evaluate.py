@@ -136,10 +136,10 @@ class SafetyFilteredDriver:
 
     def __init__(self, inner, config: dict):
         from edgebc.runtime.policy import Decision
-        from edgebc.runtime.safety import SafetyFilter, SafetyFilterConfig
+        from edgebc.runtime.safety import SafetyFilter, config_from_dict
 
         self.inner, self.name = inner, inner.name
-        self.filter = SafetyFilter(getattr(inner, "policy", None), SafetyFilterConfig(**config))
+        self.filter = SafetyFilter(getattr(inner, "policy", None), config_from_dict(config, "config.safety_filter"))
         self._decision, self._probs = Decision, np.zeros(len(ACTIONS), np.float32)
 
     def reset(self) -> None:
@@ -676,6 +676,8 @@ def _main(argv: Sequence[str] | None) -> int:
     noise, noise_name = load_noise(a.noise, a.localizer)  # bad names and files fail here, before any work
     dynamics, dynamics_name = load_dynamics(a.dynamics)
     replay = load_latency_replay(a.latency_from) if a.latency_from else None
+    if a.safety_filter and a.bundle is None and not a.expert and Path(a.safety_filter, "manifest.json").is_file():
+        a.bundle, a.safety_filter = a.safety_filter, ""  # `--safety-filter BUNDLE`: the flag took the bundle
     if a.range_sensors is not None and a.safety_filter is None:
         raise EvalError("--range-sensors needs --safety-filter (the sensors feed the filter)")
     if a.safety_filter:
