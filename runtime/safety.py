@@ -15,7 +15,8 @@ While engaged it answers ``stop`` whatever the policy said; it releases only aft
 beyond that distance plus ``release_margin_m`` for ``release_frames`` frames in a row, so a noisy echo near the
 threshold does not make it chatter. ``Decision.intervened`` is True when the filter changed the policy's action.
 
-No numpy in the check: a handful of beams in plain floats costs about a microsecond, an array op alone more.
+No numpy in the check: five beams in plain floats cost 1-2.5 us per call (bench/bench_safety_filter.py), about
+what a single small numpy operation costs on its own.
 The config is a section of the bundle manifest (``safety_filter``) or a TOML/JSON file (``load_config``).
 """
 from __future__ import annotations
@@ -53,6 +54,9 @@ class SafetyFilterConfig(Struct, forbid_unknown_fields=True, frozen=True):
 
     ``decel_mps2`` is the deceleration the filter counts on, below the scooter's 6 m/s^2 hard brake so a wet
     road or worn brakes still stop in time; ``latency_s`` one 10 Hz control period plus 50 ms of inference.
+    At 20 km/h these ask for 4.3 m, a little more than 4 m ultrasonic sensors see: at top speed the filter
+    engages at its first echo and relies on the real brake being stronger than it assumes. The corridor's
+    0.4 m half-width is the rear wheels' outer edge (0.31 m) plus 9 cm.
     """
 
     decel_mps2: Annotated[float, Meta(gt=0, le=20)] = 5.0
