@@ -13,7 +13,9 @@ When the policy says left or right the corridor is the arc that turn drives (rad
 from it instead of being held in front of it for good.
 While engaged it answers ``stop`` whatever the policy said; it releases only after the corridor has been clear
 beyond that distance plus ``release_margin_m`` for ``release_frames`` frames in a row, so a noisy echo near the
-threshold does not make it chatter. ``Decision.intervened`` is True when the filter changed the policy's action.
+threshold does not make it chatter. Faster than it could stop within ``sensor_range_m`` it also brakes, frame by
+frame (a speed cap: what lies beyond the sensors' range is unknown). ``Decision.intervened`` is True when the
+filter changed the policy's action.
 
 No numpy in the check: five beams in plain floats cost 1-2.5 us per call (bench/bench_safety_filter.py), about
 what a single small numpy operation costs on its own.
@@ -71,6 +73,9 @@ class SafetyFilterConfig(Struct, forbid_unknown_fields=True, frozen=True):
     turn_lateral_accel_mps2: Annotated[float, Meta(gt=0, le=20)] = 2.5
     min_turn_radius_m: Annotated[float, Meta(gt=0, le=100)] = 1.6
     beam_angles_deg: Annotated[tuple[Angle, ...], Meta(min_length=1, max_length=64)] = (-60.0, -25.0, 0.0, 25.0, 60.0)
+    #: How far the sensors see. Faster than it can stop within that, the scooter may meet what it could not see:
+    #: the filter then brakes that frame (a speed cap, not an intervention). None: no cap.
+    sensor_range_m: Annotated[float, Meta(gt=0, le=100)] | None = 4.0
 
     def __post_init__(self):
         # Raised during msgspec.convert, this becomes a ValidationError naming the field, like any other.
@@ -135,6 +140,7 @@ class SafetyGate:
         self._k2 = 1.0 / (2.0 * c.decel_mps2)
         self._lat, self._margin, self._release = c.latency_s, c.margin_m, c.release_margin_m
         self._frames = c.release_frames
+        self._range = math.inf if c.sensor_range_m is None else c.sensor_range_m
         self.reset()
 
     def reset(self) -> None:
@@ -142,6 +148,8 @@ class SafetyGate:
         self.engaged = False
         self._clear = 0
         self.engagements = 0
+        self.capped = False  # this frame: too fast to stop within the sensors' range
+        self.capped_frames = 0
         self.nearest_m = math.inf
 
     def nearest_in_corridor(self, ranges: Sequence[float], turn: int = 0, radius_m: float = math.inf) -> float:
@@ -193,7 +201,11 @@ class SafetyGate:
                     self._clear = 0
             else:
                 self._clear = 0
-        return self.engaged
+        # Stateless, unlike an echo: the cap lets go the frame the speed fits the range again.
+        self.capped = need > self._range
+        if self.capped:
+            self.capped_frames += 1
+        return self.engaged or self.capped
 
 
 class SafetyFilter:
@@ -236,6 +248,8 @@ class SafetyFilter:
             return decision
         if decision.action_id == STOP:
             return decision
+        if not self.gate.engaged:  # the speed cap alone
+            return self._decision(ACTIONS[STOP], STOP, decision.probs, decision.latency_ms, True)
         self.override_frames += 1
         if not self._counted:  # one intervention per engagement, however many frames it overrides
             self._counted = True
@@ -245,4 +259,4 @@ class SafetyFilter:
     def stats(self) -> dict:
         """This drive's counters, as results record them."""
         return {"interventions": self.interventions, "override_frames": self.override_frames,
-                "engagements": self.gate.engagements}
+                "engagements": self.gate.engagements, "speed_cap_frames": self.gate.capped_frames}

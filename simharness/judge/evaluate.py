@@ -153,7 +153,8 @@ class SafetyFilteredDriver:
     def extra(self) -> dict:
         """This episode's counts for ``EpisodeResult.extra`` (summed and reported per km by ``aggregate``)."""
         st = self.filter.stats()
-        return {"safety_interventions_n": st["interventions"], "safety_override_steps_n": st["override_frames"]}
+        return {"safety_interventions_n": st["interventions"], "safety_override_steps_n": st["override_frames"],
+                "safety_speed_cap_steps_n": st["speed_cap_frames"]}
 
 
 def make_driver(cfg: RunConfig):
@@ -651,7 +652,8 @@ def _safety_filter(a, file_cfg, policy, control_hz: float, latency_ms: float) ->
     elif policy is not None and policy.bundle.manifest.safety_filter is not None:
         cfg, source = policy.bundle.manifest.safety_filter, "bundle manifest"
     else:  # the brake starts one control period plus the inference latency after a reading
-        cfg = SafetyFilterConfig(latency_s=round(1.0 / control_hz + latency_ms / 1000.0, 4))
+        cfg = SafetyFilterConfig(latency_s=round(1.0 / control_hz + latency_ms / 1000.0, 4),
+                                 sensor_range_m=RANGE_SENSOR_PRESETS[a.range_sensors or "ultrasonic"].max_m)
         source = "defaults for this loop"
     sensors = dataclasses.replace(RANGE_SENSOR_PRESETS[a.range_sensors or "ultrasonic"], angles_deg=cfg.beam_angles_deg)
     return cfg.to_dict() | {"beam_angles_deg": list(cfg.beam_angles_deg)}, source, sensors.to_dict()

@@ -119,9 +119,22 @@ def test_filter_overrides_a_forward_policy_and_says_so(forward_policy):
     assert np.array_equal(stopped.probs, free.probs)  # what the policy thought stays visible
     for _ in range(4):
         f.act(img, ranges=ahead(1.0), speed=0.5)
-    assert f.stats() == {"interventions": 1, "override_frames": 5, "engagements": 1}
+    assert f.stats() == {"interventions": 1, "override_frames": 5, "engagements": 1, "speed_cap_frames": 0}
     f.reset()
-    assert f.stats() == {"interventions": 0, "override_frames": 0, "engagements": 0}
+    assert f.stats() == {"interventions": 0, "override_frames": 0, "engagements": 0, "speed_cap_frames": 0}
+
+
+def test_speed_is_capped_where_the_sensors_cannot_see_far_enough_to_stop(forward_policy):
+    img = np.zeros(forward_policy.spec.shape, np.uint8)
+    f = SafetyFilter(forward_policy, SafetyFilterConfig(decel_mps2=3.5, sensor_range_m=4.0))
+    v_cap = 4.5  # v^2 / 7 + 0.15 v + 0.4 = 4.0 at 4.52 m/s
+    assert f.act(img, ranges=CLEAR, speed=v_cap - 0.1).action == "forward"
+    capped = f.act(img, ranges=CLEAR, speed=v_cap + 0.1)
+    assert capped.action == "stop" and capped.intervened
+    assert f.act(img, ranges=CLEAR, speed=v_cap - 0.1).action == "forward"  # no hysteresis: a cap, not an echo
+    assert f.stats() == {"interventions": 0, "override_frames": 0, "engagements": 0, "speed_cap_frames": 1}
+    free = SafetyFilter(forward_policy, SafetyFilterConfig(decel_mps2=3.5, sensor_range_m=None))
+    assert free.act(img, ranges=CLEAR, speed=6.0).action == "forward"
 
 
 def test_a_policy_that_stops_by_itself_is_not_an_intervention(forward_policy):
