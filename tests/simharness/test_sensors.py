@@ -138,7 +138,7 @@ def test_filter_stops_an_always_forward_scooter_at_a_wall_and_releases_when_it_i
         assert hits == []
         gap = -21.0 - (info["x"] + 0.5)
         assert 0.0 < gap < 1.5 and abs(info["speed"]) < 0.05  # stopped just short of the wall
-        assert safety.interventions == 1 and overridden > 50
+        assert safety.interventions >= 1 and overridden > 50
 
         for body, kind in list(env.world.kind_of.items()):  # the wall goes: the filter lets the policy drive on
             if kind == "building":
@@ -161,7 +161,9 @@ def test_edge_run_safety_filter_records_interventions_and_prevents_the_crash(tmp
     on = json.loads((tmp_path / "on" / "results.json").read_text())
     assert off["aggregate"]["collisions"] == 1 and "safety_interventions_n" not in off["aggregate"]
     assert on["aggregate"]["collisions"] == 0
-    assert on["episodes"][0]["safety_interventions_n"] == 1 and on["episodes"][0]["safety_override_steps_n"] > 50
+    ep = on["episodes"][0]
+    assert ep["safety_interventions_n"] >= 1 and ep["safety_override_steps_n"] > 50
+    assert ep["safety_speed_cap_steps_n"] > 0  # 20 km/h needs more than the 4 m the beams see: capped
     assert on["aggregate"]["safety_interventions_per_km"] > 0
     assert on["config"]["safety_filter"]["margin_m"] == 0.5 and on["config"]["range_sensors"]["max_m"] == 4.0
     assert "safety filter" in capsys.readouterr().out
