@@ -56,9 +56,9 @@ class SafetyFilterConfig(Struct, forbid_unknown_fields=True, frozen=True):
 
     ``decel_mps2`` is the deceleration the filter counts on, below the scooter's 6 m/s^2 hard brake so a wet
     road or worn brakes still stop in time; ``latency_s`` one 10 Hz control period plus 50 ms of inference.
-    At 20 km/h these ask for 4.3 m, a little more than 4 m ultrasonic sensors see: at top speed the filter
-    engages at its first echo and relies on the real brake being stronger than it assumes. The corridor's
-    0.4 m half-width is the rear wheels' outer edge (0.31 m) plus 9 cm.
+    At 20 km/h these ask for 4.3 m, more than 4 m ultrasonic sensors see, so ``sensor_range_m`` caps the speed
+    at 19.4 km/h; a wet road (about 4 m/s^2 measured) needs ``decel_mps2 = 3.5``, a cap of 16.3 km/h. The
+    corridor's 0.4 m half-width is the rear wheels' outer edge (0.31 m) plus 9 cm.
     """
 
     decel_mps2: Annotated[float, Meta(gt=0, le=20)] = 5.0
