@@ -54,14 +54,15 @@ class SafetyFilterError(EdgeBCError):
 class SafetyFilterConfig(Struct, forbid_unknown_fields=True, frozen=True):
     """How the filter decides (SI units, angles in degrees). Also the manifest's ``safety_filter`` section.
 
-    ``decel_mps2`` is the deceleration the filter counts on, below the scooter's 6 m/s^2 hard brake so a wet
-    road or worn brakes still stop in time; ``latency_s`` one 10 Hz control period plus 50 ms of inference.
-    At 20 km/h these ask for 4.3 m, more than 4 m ultrasonic sensors see, so ``sensor_range_m`` caps the speed
-    at 19.4 km/h; a wet road (about 4 m/s^2 measured) needs ``decel_mps2 = 3.5``, a cap of 16.3 km/h. The
+    ``decel_mps2`` is the deceleration the filter counts on: 3.5 m/s^2, below the scooter's 6 m/s^2 hard brake
+    and below the about 4.1 m/s^2 measured on a wet road, so every dynamics preset stops in time (5 m/s^2 left
+    3 wall collisions in 20 wet routes). ``latency_s`` is one 10 Hz control period plus 50 ms of inference.
+    At 20 km/h these ask for more than the 4 m that ultrasonic sensors see, so ``sensor_range_m`` caps the
+    speed at 16.3 km/h (19.4 km/h with ``decel_mps2 = 5``, for dry roads only). The
     corridor's 0.4 m half-width is the rear wheels' outer edge (0.31 m) plus 9 cm.
     """
 
-    decel_mps2: Annotated[float, Meta(gt=0, le=20)] = 5.0
+    decel_mps2: Annotated[float, Meta(gt=0, le=20)] = 3.5
     latency_s: Annotated[float, Meta(ge=0, le=2)] = 0.15
     margin_m: Annotated[float, Meta(ge=0, le=10)] = 0.4
     release_margin_m: Annotated[float, Meta(ge=0, le=10)] = 0.5

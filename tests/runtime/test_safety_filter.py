@@ -54,7 +54,7 @@ def test_gate_engages_inside_the_stopping_distance_only():
     assert not SafetyGate(CFG).check(ahead(need + 0.05), 4.0)
     assert SafetyGate(CFG).check(ahead(need - 0.05), 4.0)
     assert not SafetyGate(CFG).check(ahead(need - 0.05), 2.0)  # slower: the same echo is far enough
-    assert not SafetyGate(CFG).check(CLEAR, 5.0)
+    assert not SafetyGate(CFG).check(CLEAR, 4.0)  # below the speed cap (16.3 km/h)
 
 
 def test_only_echoes_in_the_corridor_count():
@@ -92,7 +92,7 @@ def test_a_turn_is_checked_along_its_arc(forward_policy):
 
 
 def test_nan_and_inf_readings_are_no_echo():
-    assert not SafetyGate(CFG).check([math.nan, INF, math.nan, INF, INF], 5.0)
+    assert not SafetyGate(CFG).check([math.nan, INF, math.nan, INF, INF], 4.0)
 
 
 def test_release_needs_clear_frames_beyond_the_release_distance():
@@ -112,9 +112,9 @@ def test_release_needs_clear_frames_beyond_the_release_distance():
 def test_filter_overrides_a_forward_policy_and_says_so(forward_policy):
     f = SafetyFilter(forward_policy)
     img = np.zeros(forward_policy.spec.shape, np.uint8)
-    free = f.act(img, ranges=CLEAR, speed=5.0)
+    free = f.act(img, ranges=CLEAR, speed=4.0)
     assert free.action == "forward" and free.intervened is False
-    stopped = f.act(img, ranges=ahead(1.0), speed=5.0)
+    stopped = f.act(img, ranges=ahead(1.0), speed=4.0)
     assert stopped.action == "stop" and stopped.action_id == 3 and stopped.intervened is True
     assert np.array_equal(stopped.probs, free.probs)  # what the policy thought stays visible
     for _ in range(4):
