@@ -6,7 +6,8 @@ signs on a road's approach to a junction, static obstacles and buildings (boxes)
 closed-loop report needs to draw the town top-down is here; lane geometry is derived in ``roads``.
 
 The file is strict: ``format_version`` (the key every edgebc file format uses; files written with the
-older ``version`` key still load) must be one this code reads, and an unknown top-level key is an
+older ``version`` key still load) must be one this code reads (version 2 added ``crosswalks``; version-1
+files still load, without them), and an unknown top-level key is an
 error, so a misspelt ``stop_sings`` cannot load as a town without stop signs. Traffic lights on
 crossing approaches of one junction must never be green or yellow at the same time.
 """
@@ -24,10 +25,12 @@ from edgebc.runtime.versioned import VERSION_KEY, check_format, parse_object, re
 from ..errors import SimError
 
 FORMAT = "edgebc.town"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: Every version this code reads.
+READ_VERSIONS = (1, 2)
 #: Top-level keys of a layout file (``junctions`` is written for readers and ignored on load).
 KEYS = frozenset({"format", "format_version", "params", "sidewalk_m", "nodes", "roads", "traffic_lights",
-                  "stop_signs", "obstacles", "buildings", "junctions"})
+                  "stop_signs", "obstacles", "buildings", "crosswalks", "junctions"})
 LEGACY_VERSION_KEY = "version"
 FIX = "see edgebc.simharness.world.layout for the format (TownLayout.save writes it)"
 
@@ -103,6 +106,21 @@ class Obstacle:
 
 
 @dataclass(frozen=True)
+class Crosswalk:
+    """A zebra across ``road`` near ``junction``: centre (x, y), ``yaw`` the direction of walking,
+    ``length`` across the road (its width), ``width`` along it."""
+
+    id: int
+    road: int
+    junction: int
+    x: float
+    y: float
+    yaw: float
+    length: float = 7.0
+    width: float = 3.0
+
+
+@dataclass(frozen=True)
 class Building:
     x: float
     y: float
@@ -122,6 +140,7 @@ class TownLayout:
     buildings: tuple[Building, ...] = ()
     sidewalk_m: float = 2.0
     params: dict = field(default_factory=dict, compare=False, hash=False)  # how it was made (seed, scale, ...)
+    crosswalks: tuple[Crosswalk, ...] = ()
 
     def __post_init__(self) -> None:
         validate(self)
@@ -151,7 +170,7 @@ class TownLayout:
     # ---- file format ---------------------------------------------------------------------
     def to_dict(self) -> dict:
         d = {"format": FORMAT, VERSION_KEY: FORMAT_VERSION, "params": self.params, "sidewalk_m": self.sidewalk_m}
-        for key in ("nodes", "roads", "traffic_lights", "stop_signs", "obstacles", "buildings"):
+        for key in ("nodes", "roads", "traffic_lights", "stop_signs", "obstacles", "buildings", "crosswalks"):
             d[key] = [asdict(o) for o in getattr(self, key)]
         d["junctions"] = [n.id for n in self.junctions]  # informational; derived from road degrees
         return d
@@ -180,6 +199,7 @@ class TownLayout:
                 obstacles=tuple(Obstacle(**o) for o in d.get("obstacles", [])),
                 buildings=tuple(Building(**b) for b in d.get("buildings", [])),
                 sidewalk_m=float(d.get("sidewalk_m", 2.0)),
+                crosswalks=tuple(Crosswalk(**c) for c in d.get("crosswalks", [])),
                 params=dict(d.get("params", {})),
             )
         except SimError as e:
@@ -209,7 +229,7 @@ def _check_header(d: dict, source: str) -> None:
         raise SimError(f"{source}: give {VERSION_KEY} only ({LEGACY_VERSION_KEY} is its old name)")
     version = d.get(VERSION_KEY, d.get(LEGACY_VERSION_KEY, FORMAT_VERSION))
     header = {"format": d.get("format", FORMAT), VERSION_KEY: version}
-    check_format(header, source, format=FORMAT, versions=FORMAT_VERSION, error=SimError, fix=FIX)
+    check_format(header, source, format=FORMAT, versions=READ_VERSIONS, error=SimError, fix=FIX)
     for key in sorted(set(d) - KEYS - {LEGACY_VERSION_KEY}):
         near = difflib.get_close_matches(key, sorted(KEYS), n=1)
         hint = f" (did you mean {near[0]!r}?)" if near else ""
@@ -295,6 +315,13 @@ def validate(layout: TownLayout) -> None:
     for o in layout.obstacles:
         if min(o.length, o.width, o.height) <= 0:
             raise SimError(f"obstacle {o.id} must have positive size")
+    for c in layout.crosswalks:
+        if c.road not in roads:
+            raise SimError(f"crosswalk {c.id} references unknown road {c.road}")
+        if c.junction not in (roads[c.road].start, roads[c.road].end):
+            raise SimError(f"crosswalk {c.id}: road {c.road} does not reach junction {c.junction}")
+        if min(c.length, c.width) <= 0:
+            raise SimError(f"crosswalk {c.id} must have positive size")
     for i, b in enumerate(layout.buildings):
         if min(b.sx, b.sy, b.height) <= 0:
             raise SimError(f"building {i} must have positive size")

@@ -9,13 +9,13 @@ closed-loop evaluation, so that a policy is judged in towns it never saw.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import networkx as nx
 import numpy as np
 
 from ..errors import SimError
-from .layout import Building, Node, Obstacle, Road, StopSign, TownLayout, TrafficLight
+from .layout import Building, Crosswalk, Node, Obstacle, Road, StopSign, TownLayout, TrafficLight
 
 #: name -> (size x, size y in m, grid columns, grid rows, target number of junctions)
 SCALES = {
@@ -26,6 +26,10 @@ ROAD_WIDTH = 7.0
 #: Town seeds from here up are held out for evaluation (edge-run's default suite); edge-collect stays below.
 HELD_OUT_TOWN_SEEDS_FROM = 1000
 SIDEWALK = 2.0
+#: A crosswalk's centre lies this far outside a junction's area (where the lanes and their stop lines end):
+#: a 3 m zebra then spans 2.5-5.5 m before the stop line, clear of a scooter waiting at the line.
+CROSSWALK_SETBACK_M = 4.0
+CROSSWALK_WIDTH_M = 3.0
 
 
 @dataclass(frozen=True)
@@ -161,7 +165,33 @@ def generate_town(seed: int = 0, scale: str = "small", *, obstacles: int = 2, co
     )
     if obstacles:
         layout = _with_obstacles(rng, layout, obstacles)
-    return layout
+    return replace(layout, crosswalks=crosswalks_at_junctions(layout))
+
+
+def crosswalks_at_junctions(layout: TownLayout) -> tuple[Crosswalk, ...]:
+    """A zebra across every approach of every junction (three or more roads), ``CROSSWALK_SETBACK_M``
+    outside the junction's area. Pure geometry, no random draws, so adding them changes nothing else."""
+    out = []
+    width_at: dict[int, float] = {}
+    for r in layout.roads:
+        for e in (r.start, r.end):
+            width_at[e] = max(width_at.get(e, 0.0), r.width)
+    for n in layout.junctions:
+        radius = width_at[n.id] / 2 + 1.5  # RoadNetwork.node_radius of a junction
+        for r in layout.roads:
+            if n.id not in (r.start, r.end):
+                continue
+            pts = np.asarray(r.points if r.start == n.id else r.points[::-1], float)
+            cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+            d = radius + CROSSWALK_SETBACK_M
+            if d > cum[-1] / 2:
+                continue  # too short a road for a zebra outside both its junctions
+            x, y = np.interp(d, cum, pts[:, 0]), np.interp(d, cum, pts[:, 1])
+            i = min(int(np.searchsorted(cum, d)), len(pts) - 1)
+            dx, dy = pts[i] - pts[max(i - 1, 0)]
+            out.append(Crosswalk(len(out), r.id, n.id, round(float(x), 3), round(float(y), 3),
+                                 round(math.atan2(dy, dx) + math.pi / 2, 4), r.width, CROSSWALK_WIDTH_M))
+    return tuple(out)
 
 
 def _grid_lines(rng: np.random.Generator, size: float, n: int) -> np.ndarray:
@@ -348,7 +378,7 @@ def t_junction(
     elif control is not None:
         raise SimError(f"unknown control {control!r} (expected 'light', 'stop_sign' or None)")
     buildings = tuple(Building(x, y, sx, sy, 5.0) for x, y, sx, sy in walls)
-    return TownLayout(
+    layout = TownLayout(
         nodes,
         roads,
         lights,
@@ -358,3 +388,4 @@ def t_junction(
         SIDEWALK,
         params={"generator": "edgebc.simharness.world.town.t_junction", "seed": 0, "control": control},
     )
+    return replace(layout, crosswalks=crosswalks_at_junctions(layout))

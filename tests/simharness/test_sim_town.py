@@ -142,7 +142,7 @@ def test_a_bad_control_mix_is_one_line():
 
 def test_layout_files_are_strict_about_keys_and_version(tmp_path):
     d = generate_town(0).to_dict()
-    assert d["format_version"] == 1 and "version" not in d
+    assert d["format_version"] == 2 and "version" not in d
     typo = dict(d, stop_sings=d.pop("stop_signs"))
     with pytest.raises(SimError, match="unknown key 'stop_sings' \\(did you mean 'stop_signs'\\?\\)"):
         TownLayout.from_dict(typo)
