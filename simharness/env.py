@@ -28,7 +28,9 @@ from edgebc.runtime.actions import NUM_ACTIONS
 from edgebc.runtime.imagespec import ImageSpec
 
 from .drivers.expert import HEADING_THRESHOLD_DEG, Expert
+from .drivers.yielding import actor_conflict
 from .errors import SimError
+from .world.actors import Traffic, TrafficDensity, route_junctions, scooter_claims
 from .world.controls import ControlTarget, controls_for
 from .world.dynamics import DRY_FRICTION, DynamicsSpec
 from .world.layout import TownLayout
@@ -50,7 +52,11 @@ STOP_SPEED = 0.1
 #: the hard brake (6 m/s^2) stops from 20 km/h within 2.6 m, and a stop is seen up to one control
 #: period (0.56 m at 20 km/h) late, so the scooter halts 0.6-1.2 m before the line.
 STOP_WINDOW_M = {"stop_sign": 3.9, "light": 6.0, "obstacle": 6.0}
+#: Below this speed (m/s) at contact a collision is not the scooter's fault.
+AT_REST_SPEED = 0.1
 MIN_ROUTE_M = 40.0
+#: With a scenario, routes tried (from the asked-for index on) for one on which it has a place.
+SCENARIO_ROUTE_TRIES = 20
 
 
 @dataclass
@@ -78,7 +84,8 @@ class DrivingEnv(gym.Env):
                  image_spec: ImageSpec = ImageSpec(), control_hz: float = 10.0, action_latency_s: float = 0.0,
                  max_time_s: float | None = None, physics_hz: float = PHYSICS_HZ,
                  scooter: ScooterSpec = ScooterSpec(), camera: CameraSpec = CameraSpec(),
-                 localization: LocalizationSpec | None = None, dynamics: DynamicsSpec | None = None):
+                 localization: LocalizationSpec | None = None, dynamics: DynamicsSpec | None = None,
+                 traffic: TrafficDensity | str | float | None = None, scenario: str | None = None):
         if town is None:
             town = generate_town(town_seed or 0)
         elif not isinstance(town, TownLayout):
@@ -100,6 +107,14 @@ class DrivingEnv(gym.Env):
         self.dynamics = None if dynamics is None or dynamics.is_nominal else dynamics
         self.plant: DynamicsSpec | None = None  # this episode's dynamics (a draw of ``dynamics``)
         self.est_pose: tuple[float, float, float] | None = None
+        self.traffic_density = TrafficDensity.parse(traffic)
+        self.scenario_name = None
+        if scenario is not None:
+            from .world.scenarios import get_scenario
+
+            self.scenario_name = get_scenario(scenario).name
+        self.traffic: Traffic | None = None  # this episode's actors (None: no traffic, no scenario)
+        self.scenario = None  # this episode's scenario instance
         self.net = RoadNetwork(town)
         self.world = World(town, physics_hz=physics_hz, scooter=scooter)
         self.renderer = PathRenderer(image_spec, camera)
@@ -127,12 +142,12 @@ class DrivingEnv(gym.Env):
             a, b = options["route"]
             self.route = plan_route(self.net, a, b)
         elif "route_index" in options:
-            self.route = self.route_for_index(int(options["route_index"]))
+            self.route = self._scenario_route(int(options["route_index"]))
         else:
             self.route = self.sample_route(self.np_random)
         # Perturbations draw from the episode seed (never from worker order or an earlier episode).
         base = None
-        if self.dynamics is not None or self.localization is not None:
+        if self.dynamics is not None or self.localization is not None or self._has_actors:
             base = seed if seed is not None else int(self.np_random.integers(2**63))
         if self.dynamics is not None:
             self.plant = self.dynamics.sample(np.random.default_rng(np.random.SeedSequence([base, 0xD1A])))
@@ -147,6 +162,7 @@ class DrivingEnv(gym.Env):
         yaw0 = r.heading_at(0.0)
         self.world.scooter.place(float(x0), float(y0), yaw0)
         self.planner = LocalPlanner(r, self.image_spec.n_waypoints)
+        self._start_actors(base, (float(x0), float(y0)))
         self.t = 0.0
         self._applied = 0
         self._target: ControlTarget | None = None
@@ -184,6 +200,9 @@ class DrivingEnv(gym.Env):
         limit = self.planner.speed_limit()
         clock = time.perf_counter
         c0 = clock()
+        tr = self.traffic
+        if tr is not None:
+            self._begin_actor_step(t0)
         for k in range(self.substeps):
             tk = t0 + k * self.dt
             while self._pending and self._pending[0][0] <= tk + 1e-9:
@@ -195,11 +214,15 @@ class DrivingEnv(gym.Env):
             if k % 2 == 0:  # motor loop at half the physics rate: same dynamics, half the calls
                 tg = self._target
                 sc.drive(tg.speed, tg.accel, tg.decel, 2 * self.dt, tg.steer)
+            if tr is not None:
+                tr.substep(k)
             self.world.step_physics()
+            if tr is not None:
+                tr.after_substep()
         self.t = t0 + self.substeps * self.dt
         c1 = clock()
         prev_progress = self.progress
-        events = self._collisions()
+        events = self._collisions(speed_now)
         x, y, yaw, speed = sc.state()
         line_events, crossings = self._stop_line_events(x, y, yaw, speed)
         events += line_events
@@ -257,7 +280,13 @@ class DrivingEnv(gym.Env):
         s, lat = self.planner.project(x, y)
         self.progress = max(self.progress, s)
         wps = self.planner.waypoints(s)
-        return DrivingState(self.t, x, y, yaw, speed, s, lat, wps, self._active_stop(s, speed))
+        self._pose_now = (x, y, yaw)
+        stop = self._active_stop(s, speed)
+        if self.traffic is not None:
+            yield_stop = self._actor_stop(s, speed)
+            if yield_stop is not None and (stop is None or yield_stop.s < stop.s):
+                stop = yield_stop
+        return DrivingState(self.t, x, y, yaw, speed, s, lat, wps, stop)
 
     def _active_stop(self, s: float, speed: float) -> RouteStop | None:
         front = s + self.scooter_spec.deck_length / 2
@@ -329,16 +358,81 @@ class DrivingEnv(gym.Env):
             crossings.append({"control": line.kind, "ref": line.ref, "violated": violated, "t": self.t})
         return events, crossings
 
-    def _collisions(self) -> list[dict]:
+    def _collisions(self, speed_before: float) -> list[dict]:
+        """New contacts of this step, by class, each with the scooter's speed at contact (for an actor: just
+        before its first touching substep; for a static body: at the start of the step) and whether the
+        scooter was moving then (at fault)."""
         now = self.world.touching()
+        tr = self.traffic
+        if tr is not None:
+            now = now | {b: self.world.kind_of[b] for b in tr.touched}
         x, y, _, _ = self.world.scooter.state()
-        events = [
-            {"kind": "collision", "with": kind, "t": self.t, "x": x, "y": y}
-            for body, kind in now.items()
-            if body not in self._touching
-        ]
+        events = []
+        for body, kind in now.items():
+            if body in self._touching:
+                continue
+            actor = tr.actor_of_body.get(body) if tr is not None else None
+            speed = tr.contact_speed.get(body, speed_before) if tr is not None else speed_before
+            events.append({"kind": "collision", "with": kind, "t": self.t, "x": x, "y": y, "speed": round(abs(speed), 3),
+                           "at_fault": bool(abs(speed) >= AT_REST_SPEED), "actor": actor})
         self._touching = now
         return events
+
+    # ---- actors and scenarios ---------------------------------------------------------------
+    @property
+    def _has_actors(self) -> bool:
+        return not self.traffic_density.empty or self.scenario_name is not None
+
+    def _scenario_route(self, k: int) -> Route:
+        """Route ``k``, or with a scenario the first of routes k, k + 2 * 10007, ... (same direction parity) on
+        which the scenario has a place: a function of ``k`` alone, so every worker drives the same routes."""
+        route = self.route_for_index(k)
+        if self.scenario_name is None:
+            return route
+        from .world.scenarios import get_scenario
+
+        sc = get_scenario(self.scenario_name)
+        for j in range(SCENARIO_ROUTE_TRIES):
+            cand = route if j == 0 else self.route_for_index(k + 2 * 10007 * j)
+            if sc.applies(self, cand):
+                return cand
+        return route
+
+    def _start_actors(self, base: int | None, start_xy: tuple[float, float]) -> None:
+        self.traffic = self.scenario = None
+        if not self._has_actors:
+            return
+        rng = np.random.default_rng(np.random.SeedSequence([base, 0xAC7]))
+        self.traffic = Traffic(self.world, self.net, self._lights, rng)
+        self._route_junctions = route_junctions(self.net, self.route)
+        if self.scenario_name is not None:
+            from .world.scenarios import get_scenario
+
+            self.scenario = get_scenario(self.scenario_name).place(self, np.random.default_rng(
+                np.random.SeedSequence([base, 0x5CE])))
+        self.traffic.spawn(self.traffic_density, start_xy)
+
+    def _begin_actor_step(self, t0: float) -> None:
+        st = self.state
+        half = self.scooter_spec.deck_length / 2
+        if self.scenario is not None:
+            self.scenario.update(self, t0)
+        claims = scooter_claims(self._route_junctions, st.s + half, st.s - half, st.speed)
+        self.traffic.begin_step(t0, self.substeps * self.dt, self.substeps, (st.x, st.y, st.yaw, st.speed), claims)
+
+    def _actor_stop(self, s: float, speed: float) -> RouteStop | None:
+        tr = self.traffic
+        if tr is None:
+            return None
+        sp = self.scooter_spec
+        found = actor_conflict(self.route, s + sp.deck_length / 2, *self._pose_now, speed, tr.circles(),
+                               v_max=min(sp.top_speed, self.planner.speed_limit()), accel=sp.max_accel,
+                               deck_length=sp.deck_length, half_width=sp.deck_width / 2)
+        if found is None:
+            return None
+        s_stop, actor = found
+        px, py = self.route.point_at(s_stop)
+        return RouteStop(float(s_stop), "actor", actor, float(px), float(py))
 
     def _render(self) -> np.ndarray:
         """Draw the observation and read the expert's steering cue off the path before the disc covers it."""
@@ -391,6 +485,10 @@ class DrivingEnv(gym.Env):
             "crossings": list(crossings),  # controlled stop lines crossed this step (light / stop_sign)
             "termination": self.termination,
             "time_limit_s": self._limit,
+            "actors": self.traffic.infos() if self.traffic is not None else [],
+            "footprint_m": [self.scooter_spec.deck_length, self.scooter_spec.deck_width],
+            "scenario": self.scenario_name,
+            **({"scenario_status": self.scenario.status} if self.scenario is not None else {}),
             **({"pose_error_m": self.pose_error_m()} if self.localization is not None else {}),
         }
 

@@ -1,0 +1,183 @@
+"""Pedestrians: the sidewalk network background walkers wander on, and the walker itself.
+
+A sidewalk runs along each side of every road, ``sidewalk_m`` wide, outside the carriageway and cut
+back at the junctions like the lanes. A background walker walks a sidewalk to its end; at a junction
+it turns the corner onto the nearest sidewalk of another road, and on the way it crosses at the
+road's crosswalk half the time (at a dead end it crosses to the other side). Before stepping onto a
+crosswalk it waits while a car or the scooter is on it or heading for it within 3 s (gap acceptance).
+A scenario walker follows one fixed path after its trigger and never reacts.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .layout import Crosswalk
+from .roads import RoadNetwork, _point_polyline, _polyline_offset, _trim
+from .vehicles import pose_on
+
+PED_RADIUS = 0.35
+PED_HEIGHT = 1.75
+#: Gap acceptance at a crosswalk: no vehicle on it, none reaching it within this many seconds.
+CROSS_GAP_S = 3.0
+
+
+class Sidewalks:
+    """The sidewalk centrelines of a town: ``legs[(road, side)]`` runs from the road's start node to its
+    end node, ``side`` +1 on the right of that direction, -1 on the left."""
+
+    def __init__(self, net: RoadNetwork):
+        lay = net.layout
+        self.net = net
+        self.legs: dict[tuple[int, int], np.ndarray] = {}
+        self.road = {r.id: r for r in lay.roads}
+        for r in lay.roads:
+            centre = np.asarray(r.points, float)
+            for side in (1, -1):
+                off = _polyline_offset(centre, side * (r.width / 2 + lay.sidewalk_m / 2))
+                try:
+                    self.legs[(r.id, side)] = _trim(off, net.node_radius[r.start], net.node_radius[r.end])
+                except Exception:  # a road too short for a sidewalk outside its junctions
+                    continue
+        self.crosswalk = {(c.road, c.junction): c for c in lay.crosswalks}
+        self.length_m = float(sum(_length(p) for p in self.legs.values()))
+
+    def oriented(self, key: tuple[int, int], to_node: int) -> np.ndarray:
+        """Leg ``key`` as walked toward ``to_node``."""
+        pts = self.legs[key]
+        return pts if self.road[key[0]].end == to_node else pts[::-1]
+
+    def piece(self, key: tuple[int, int], to_node: int, rng: np.random.Generator) -> tuple[list, tuple, int]:
+        """The points of walking leg ``key`` toward ``to_node`` (crossing at its crosswalk half the time) and
+        the leg and node the walker stands at afterwards; also the index of the first point on the road, if it
+        crosses (-1 otherwise)."""
+        pts = self.oriented(key, to_node)
+        cw = self.crosswalk.get((key[0], to_node))
+        other = (key[0], -key[1])
+        if cw is not None and other in self.legs and rng.uniform() < 0.5:
+            _, s_here = _point_polyline(np.array([cw.x, cw.y]), pts)
+            far = self.oriented(other, to_node)
+            _, s_far = _point_polyline(np.array([cw.x, cw.y]), far)
+            a = _cut(pts, 0.0, s_here)
+            b = _cut(far, s_far, _length(far))
+            return [*a, *b], other, len(a)
+        return list(pts), key, -1
+
+    def turn(self, key: tuple[int, int], node: int) -> tuple[tuple[int, int], int]:
+        """The leg a walker at the end of ``key`` at ``node`` walks next (the corner's nearest other
+        sidewalk; the other side of the road at a dead end), and the node it then walks toward."""
+        end = self.oriented(key, node)[-1]
+        best, best_d = None, math.inf
+        for k2 in self.legs:
+            r2 = self.road[k2[0]]
+            if k2[0] == key[0] or node not in (r2.start, r2.end):
+                continue
+            p = self.legs[k2][0] if r2.start == node else self.legs[k2][-1]
+            d = math.hypot(*(p - end))
+            if d < best_d:
+                best, best_d = k2, d
+        if best is None:
+            best = (key[0], -key[1])
+        r = self.road[best[0]]
+        return best, (r.end if r.start == node else r.start)
+
+
+def _length(pts: np.ndarray) -> float:
+    return float(np.hypot(*np.diff(pts, axis=0).T).sum())
+
+
+def _cut(pts: np.ndarray, a: float, b: float) -> list:
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+    s = np.concatenate([[a], cum[(cum > a) & (cum < b)], [b]])
+    return list(np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], axis=1))
+
+
+class Pedestrian:
+    """A walker: a polyline path (grown as it goes, for background walkers), arc length ``s``, a speed."""
+
+    kind = "pedestrian"
+    length = width = 2 * PED_RADIUS
+
+    def __init__(self, aid: int, points, speed: float, *, sidewalks: Sidewalks | None = None,
+                 leg: tuple[int, int] | None = None, to_node: int | None = None,
+                 rng: np.random.Generator | None = None, crossings: tuple[int, ...] = (), active: bool = True):
+        self.id, self.speed = aid, float(speed)
+        self.sidewalks, self.leg, self.to_node, self.rng = sidewalks, leg, to_node, rng
+        self.points = np.asarray(points, float).reshape(-1, 2)
+        self._recum()
+        self.cross_s = [float(self.cum[i]) for i in crossings if 0 < i < len(self.cum)]  # where it steps on a road
+        self.s = 0.0
+        self.v = 0.0
+        self.active = active  # False: waits where it is until a scenario starts it
+        self.start_at: float | None = None  # a triggered walker starts walking at this time
+        self.hidden = False
+
+    def _recum(self) -> None:
+        d = np.hypot(*np.diff(self.points, axis=0).T)
+        self.cum = np.concatenate([[0.0], np.cumsum(d)])
+        self._lists = (self.cum.tolist(), self.points[:, 0].tolist(), self.points[:, 1].tolist())
+        self._end = self._lists[0][-1]
+
+    @property
+    def background(self) -> bool:
+        return self.sidewalks is not None
+
+    def _grow(self) -> None:
+        sw = self.sidewalks
+        key, node = sw.turn(self.leg, self.to_node)
+        pts, leg, i_cross = sw.piece(key, node, self.rng)
+        base = len(self.points)
+        self.points = np.vstack([self.points, np.asarray(pts)])
+        self._recum()
+        if i_cross > 0:
+            self.cross_s.append(float(self.cum[base + i_cross]))
+        self.leg, self.to_node = leg, node
+        # forget what lies well behind, so the arrays stay small on long episodes
+        keep = int(np.searchsorted(self.cum, self.s - 5.0))
+        if keep > 2:
+            shift = float(self.cum[keep])
+            self.points = self.points[keep:]
+            self._recum()
+            self.s -= shift
+            self.cross_s = [c - shift for c in self.cross_s if c - shift > -10]
+
+    def plan(self, t: float, dt: float, vehicles: np.ndarray) -> None:
+        """This step's speed. ``vehicles``: rows (x, y, vx, vy) of the cars and the scooter."""
+        if self.hidden or not self.active or (self.start_at is not None and t < self.start_at - 1e-9):
+            self.v = 0.0
+            return
+        if self.background:
+            while self.s + 3.0 > self._end:
+                self._grow()
+        v = self.speed
+        ahead = [c for c in self.cross_s if self.s - 1e-6 <= c <= self.s + v * dt + 0.3] if self.cross_s else ()
+        if ahead and len(vehicles) and not self._gap_ok(ahead[0], vehicles):
+            self.v = 0.0  # wait at the kerb
+            return
+        self.v = v if self.s < self._end else 0.0
+
+    def _gap_ok(self, s_cross: float, vehicles: np.ndarray) -> bool:
+        i = min(int(np.searchsorted(self.cum, s_cross)), len(self.cum) - 1)
+        j = min(i + 1, len(self.points) - 1)
+        mid = (self.points[i] + self.points[min(j + 1, len(self.points) - 1)]) / 2
+        rel = mid - vehicles[:, :2]
+        d = np.hypot(rel[:, 0], rel[:, 1])
+        closing = (rel[:, 0] * vehicles[:, 2] + rel[:, 1] * vehicles[:, 3]) / np.maximum(d, 1e-6)
+        return not bool(np.any((d < 5.0) | ((closing > 0.2) & (d - 5.0 < closing * CROSS_GAP_S))))
+
+    def advance(self, dt: float) -> None:
+        self.s = min(self.s + self.v * dt, self._end)
+
+    def pose(self) -> tuple[float, float, float]:
+        return pose_on(*self._lists, self.s)
+
+
+def crosswalk_path(cw: Crosswalk, sidewalk_m: float, start_side: int) -> np.ndarray:
+    """A scenario walker's path straight over crosswalk ``cw``, from the sidewalk on ``start_side``
+    (+1: the end its ``yaw`` points away from) to the far sidewalk's middle."""
+    ux, uy = math.cos(cw.yaw), math.sin(cw.yaw)
+    half = cw.length / 2 + sidewalk_m / 2
+    a = np.array([cw.x - start_side * half * ux, cw.y - start_side * half * uy])
+    b = np.array([cw.x + start_side * half * ux, cw.y + start_side * half * uy])
+    return np.stack([a, b])
