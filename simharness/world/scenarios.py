@@ -11,7 +11,7 @@ pedestrian_crossing  a walker crosses a crosswalk on the route when the scooter 
                      away, after an idle of U(0, 1.5) s, at U(1.2, 2.0) m/s, not reacting (CARLA
                      ScenarioRunner's PedestrianCrossing).
 jaywalker            a walker steps out from behind a car parked on the kerb, across the road at
-                     U(2, 3) m/s, when the scooter is <= 1.6 s or <= 9 m away (DynamicObjectCrossing).
+                     U(2, 3) m/s, when the scooter is <= 0.9 s or <= 5 m away (DynamicObjectCrossing).
 lead_vehicle_brake   a car 15 m ahead drives the route at 5 m/s and brakes at 7 m/s^2 to a standstill
                      once the scooter is within 12 m behind it, waits 2 s, drives on.
 red_light_runner     at a signalised junction the scooter reaches on green, a car on a crossing
@@ -153,7 +153,7 @@ class Jaywalker(Scenario):
         a = p + right * (kerb + 0.65) + fwd * 0.6
         b = p - right * (kerb + lw + 1.0) + fwd * 0.6
         walker = env.traffic.add_pedestrian(np.stack([a, b]), float(rng.uniform(2.0, 3.0)), active=False)
-        return _WalkerRun(walker, s, 1.6, 9.0, 0.0)
+        return _WalkerRun(walker, s, 0.9, 5.0, 0.0)
 
 
 # ---- vehicles -----------------------------------------------------------------------------------
@@ -274,7 +274,7 @@ class _JunctionCarScenario(Scenario):
         car = env.traffic.add_vehicle([lin.id, con, lout.id], s, 0.0, IDMParams(v0), active=False,
                                       ignore_controls=self.ignore_controls, ignore_scooter=True,
                                       end_s=lin.length + env.net.segments[con].length + lout.length - 3.0)
-        return _CarRun(car, s_in, self.tta, self.dist, self.green_light(env, route, s_in))
+        return _CarRun(car, s_in, self.tta, self.dist, self.green_light(env, env.route, s_in))
 
     def green_light(self, env, route, s_in):
         return None
