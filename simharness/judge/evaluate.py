@@ -254,6 +254,8 @@ def run_episode(case: RouteCase, cfg: RunConfig, driver, out_dir: Path | None = 
         "town_seed": case.town_seed,
         "route_index": case.route_index,
         "seed": case.seed,
+        **({"scenario": case.scenario, "scenario_status": info.get("scenario_status")} if case.scenario else {}),
+        **({"traffic": case.traffic} if case.traffic else {}),
         "start": [round(float(v), 3) for v in route_xy[0]],
         "goal": [round(float(v), 3) for v in route_xy[-1]],
         **result.to_dict(),
@@ -500,6 +502,7 @@ def build_parser() -> ArgumentParser:
         f"({', '.join(CONTROL_PRESETS)}) or lights=0.4,stop=0.2,all_way=0.3 (default {DEFAULT_EVAL_CONTROLS}: "
         "at least one controlled approach per 0.5 km; all: every junction controlled)",
     )
+    add_actor_arguments(g)
     g = p.add_argument_group("control and latency")
     g.add_argument(
         "--control-hz",
@@ -578,18 +581,43 @@ def build_parser() -> ArgumentParser:
     return p
 
 
+def add_actor_arguments(g) -> None:
+    """``--scenario``, ``--traffic`` and ``--list-scenarios`` (edge-run and edge-collect share them)."""
+    from ..world.actors import TRAFFIC_PRESETS
+
+    g.add_argument("--scenario", metavar="NAME[,NAME...]", default=None,
+                   help="drive every route once per scenario (see --list-scenarios; 'all' for every one)")
+    g.add_argument("--traffic", metavar="DENSITY", default=None,
+                   help=f"background walkers and cars per km of road: a preset ({', '.join(TRAFFIC_PRESETS)}), "
+                   "a number of walkers per km (cars: half as many) or walkers=W,cars=C (default: none)")
+    g.add_argument("--list-scenarios", action="store_true", help="print the scenario catalogue and exit")
+
+
+def list_scenarios() -> str:
+    from ..world import scenarios
+
+    lines = [ln for ln in (scenarios.__doc__ or "").split("\n\n", 2)[-1].splitlines() if ln.strip()]
+    return "\n".join(lines)
+
+
 def _build_suite(a) -> Suite:
     if a.suite:
+        if a.scenario or a.traffic:
+            raise EvalError("--scenario and --traffic build a suite; a saved --suite already fixes both")
         return Suite.load(a.suite)
     if a.town and not Path(a.town).is_file():
         raise SuiteError(f"town layout not found: {a.town}")
     return default_suite(
-        a.routes, a.town_seed, a.routes_per_town, town_file=a.town, town_scale=a.town_scale, controls=a.controls
+        a.routes, a.town_seed, a.routes_per_town, town_file=a.town, town_scale=a.town_scale, controls=a.controls,
+        scenarios=a.scenario, traffic=a.traffic,
     )
 
 
 def _main(argv: Sequence[str] | None) -> int:
     a = build_parser().parse_args(argv)
+    if a.list_scenarios:
+        print(list_scenarios())
+        return 0
     if a.expert and a.bundle:
         raise EvalError("give either BUNDLE or --expert, not both")
     if not a.expert and not a.bundle and not a.save_suite:

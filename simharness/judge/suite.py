@@ -14,7 +14,8 @@ without ``start``/``goal`` the env's ``route_index`` picks the route (``edge-run
 The default suite asks for the ``eval`` control mix, rich enough to cross a controlled stop line at least
 every 0.5 km. A suite may also carry ``perturbations`` (``noise``/``noise_model``, ``dynamics``/``dynamics_model``,
 ``latency_from``), written by ``edge-run --save-suite`` with ``--noise``/``--dynamics``/``--latency-from``,
-so every model is judged under the same ones.
+so every model is judged under the same ones. An episode may name a ``scenario`` (``world.scenarios``) and a
+``traffic`` density (``{"walkers_per_km": W, "cars_per_km": C}``); absent, the town has no moving actors.
 """
 from __future__ import annotations
 
@@ -27,6 +28,8 @@ from edgebc.runtime.errors import EdgeBCError
 from edgebc.runtime.versioned import VERSION_KEY, check_format, parse_object, read_bytes
 
 from ..errors import SimError
+from ..world.actors import TrafficDensity
+from ..world.scenarios import get_scenario, parse_scenarios
 from ..world.town import HELD_OUT_TOWN_SEEDS_FROM, ControlMix
 
 FORMAT = "edgebc.suite"
@@ -54,6 +57,8 @@ class RouteCase:
     start: tuple[float, float] | None = None
     goal: tuple[float, float] | None = None
     controls: dict | None = None          # generator control shares (None: the generator's default)
+    scenario: str | None = None           # a scenario of world.scenarios (None: none)
+    traffic: dict | None = None           # background density, TrafficDensity fields (None: no traffic)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -61,7 +66,8 @@ class RouteCase:
 
     @property
     def town_key(self) -> tuple:
-        return (self.town_file, self.town_seed, self.town_scale, tuple(sorted((self.controls or {}).items())))
+        return (self.town_file, self.town_seed, self.town_scale, tuple(sorted((self.controls or {}).items())),
+                self.scenario, tuple(sorted((self.traffic or {}).items())))
 
     def reset_options(self) -> dict:
         if self.start is not None and self.goal is not None:
@@ -133,6 +139,10 @@ class Suite:
                     e["town_file"] = str((base / e["town_file"]).resolve())
                 if e.get("controls") is not None:
                     e["controls"] = ControlMix.parse(e["controls"]).to_dict()
+                if e.get("scenario") is not None:
+                    e["scenario"] = get_scenario(e["scenario"]).name
+                if e.get("traffic") is not None:
+                    e["traffic"] = TrafficDensity.parse(e["traffic"]).to_dict()
                 cases.append(RouteCase(**e))
             except SimError as err:
                 raise SuiteError(f"{where}: episode {e.get('id')!r}: {err}") from None
@@ -156,11 +166,14 @@ def default_suite(
     town_file: str | None = None,
     town_scale: str | None = None,
     controls: "ControlMix | str | None" = DEFAULT_EVAL_CONTROLS,
+    scenarios: "str | list[str] | None" = None,
+    traffic: "TrafficDensity | str | float | None" = None,
 ) -> Suite:
     """``routes`` episodes over consecutive towns from ``town_seed``, ``routes_per_town`` routes each
     (or all in one layout file, whose own controls stand). Generated towns get the ``controls`` mix
     (default: the ``eval`` preset; None: the generator's default). Routes are picked by the env's
-    ``route_index``; ``resolve`` pins them."""
+    ``route_index``; ``resolve`` pins them. With ``scenarios`` (``NAME[,NAME...]``, ``all`` or a list) the
+    ``routes`` episodes are driven once per scenario; ``traffic`` sets every episode's background density."""
     if routes < 1:
         raise SuiteError(f"--routes must be >= 1, got {routes}")
     if routes_per_town < 1:
@@ -169,6 +182,23 @@ def default_suite(
         mix = None if town_file or controls is None else ControlMix.parse(controls).to_dict()
     except SimError as e:
         raise SuiteError(f"--controls: {e}") from None
+    try:
+        names = parse_scenarios(scenarios) if isinstance(scenarios, str) else list(scenarios or [])
+        names = [get_scenario(n).name for n in names]
+        dens = TrafficDensity.parse(traffic)
+    except SimError as e:
+        raise SuiteError(str(e)) from None
+    dens_d = None if dens.empty else dens.to_dict()
+    base = _plain_cases(routes, town_seed, routes_per_town, town_file, town_scale, mix)
+    cases = [replace(c, traffic=dens_d) for c in base] if not names else [
+        replace(c, id=f"{n}-{c.id}", scenario=n, traffic=dens_d) for n in names for c in base]
+    where = Path(town_file).stem if town_file else f"t{town_seed}"
+    tag = (f"-{'+'.join(names) if len(names) < 3 else f'{len(names)}scenarios'}" if names else "") + (
+        f"-traffic{dens.walkers_per_km:g}w{dens.cars_per_km:g}c" if dens_d else "")
+    return Suite(name=f"{where}-{routes}routes{tag}", cases=cases)
+
+
+def _plain_cases(routes, town_seed, routes_per_town, town_file, town_scale, mix) -> list[RouteCase]:
     cases = []
     for k in range(routes):
         ts = town_seed if town_file else town_seed + k // routes_per_town
@@ -184,22 +214,22 @@ def default_suite(
                 controls=mix,
             )
         )
-    where = Path(town_file).stem if town_file else f"t{town_seed}"
-    return Suite(name=f"{where}-{routes}routes", cases=cases)
+    return cases
 
 
 def make_env(case: RouteCase, **env_kwargs):
     """A DrivingEnv for the case's town (generated from its seed, or loaded from its layout file)."""
     from ..env import DrivingEnv
 
+    actors = {"scenario": case.scenario, "traffic": case.traffic}
     if case.town_file:
         if not Path(case.town_file).is_file():
             raise SuiteError(f"town layout not found: {case.town_file}")
-        return DrivingEnv(case.town_file, town_seed=case.town_seed, **env_kwargs)
+        return DrivingEnv(case.town_file, town_seed=case.town_seed, **actors, **env_kwargs)
     from ..world.town import generate_town
 
     town = generate_town(case.town_seed, scale=case.town_scale or "small", controls=case.controls)
-    return DrivingEnv(town, town_seed=case.town_seed, **env_kwargs)
+    return DrivingEnv(town, town_seed=case.town_seed, **actors, **env_kwargs)
 
 
 def route_endpoints(env) -> tuple[tuple[float, float], tuple[float, float]]:
