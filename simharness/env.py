@@ -373,8 +373,9 @@ class DrivingEnv(gym.Env):
                 continue
             actor = tr.actor_of_body.get(body) if tr is not None else None
             speed = tr.contact_speed.get(body, speed_before) if tr is not None else speed_before
-            events.append({"kind": "collision", "with": kind, "t": self.t, "x": x, "y": y, "speed": round(abs(speed), 3),
-                           "at_fault": bool(abs(speed) >= AT_REST_SPEED), "actor": actor})
+            events.append({"kind": "collision", "with": kind, "t": self.t, "x": x, "y": y,
+                           "speed": round(abs(speed), 3), "at_fault": bool(abs(speed) >= AT_REST_SPEED),
+                           "actor": actor})
         self._touching = now
         return events
 
