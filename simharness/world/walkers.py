@@ -65,22 +65,33 @@ class Sidewalks:
         return list(pts), key, -1
 
     def turn(self, key: tuple[int, int], node: int) -> tuple[tuple[int, int], int]:
-        """The leg a walker at the end of ``key`` at ``node`` walks next (the corner's nearest other
-        sidewalk; the other side of the road at a dead end), and the node it then walks toward."""
+        """The leg a walker at the end of ``key`` at ``node`` walks next: the nearest sidewalk of another road
+        it can reach without stepping on a carriageway (round the corner, or straight on past a T), else back
+        along its own; and the node it then walks toward."""
         end = self.oriented(key, node)[-1]
-        best, best_d = None, math.inf
+        cands = []
         for k2 in self.legs:
             r2 = self.road[k2[0]]
             if k2[0] == key[0] or node not in (r2.start, r2.end):
                 continue
             p = self.legs[k2][0] if r2.start == node else self.legs[k2][-1]
-            d = math.hypot(*(p - end))
-            if d < best_d:
-                best, best_d = k2, d
+            cands.append((math.hypot(*(p - end)), k2, p))
+        best = next((k2 for _, k2, p in sorted(cands) if self._off_road(end, p)), None)
         if best is None:
-            best = (key[0], -key[1])
+            best = key
+            r = self.road[key[0]]
+            return key, (r.start if r.end == node else r.end)
         r = self.road[best[0]]
         return best, (r.end if r.start == node else r.start)
+
+    def _off_road(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """Whether the straight walk a -> b keeps off every carriageway."""
+        for f in np.linspace(0.0, 1.0, 7):
+            q = a + f * (b - a)
+            for r in self.road.values():
+                if _point_polyline(q, np.asarray(r.points, float))[0] < r.width / 2 + 0.2:
+                    return False
+        return True
 
 
 def _length(pts: np.ndarray) -> float:

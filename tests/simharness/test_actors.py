@@ -1,0 +1,159 @@
+"""Moving actors: cars follow lanes and stop for red lights, walkers keep to sidewalks and crosswalks, contacts
+with the scooter are collisions by class with fault and speed, density 0 leaves the world as it was."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from edgebc.runtime.actions import Action
+from edgebc.simharness.env import DrivingEnv
+from edgebc.simharness.errors import SimError
+from edgebc.simharness.world.actors import TrafficDensity
+from edgebc.simharness.world.layout import TownLayout
+from edgebc.simharness.world.town import generate_town, t_junction
+from edgebc.simharness.world.vehicles import IDMParams
+
+#: A density that rounds to no background actor but gives the episode a Traffic to add actors to by hand.
+HAND = TrafficDensity(walkers_per_km=0.01)
+SIDE_ROUTE = ((1.75, 15.0), (1.75, 38.0))  # on the side road, clear of the main road
+
+
+def _steps(env, n, action=Action.STOP):
+    infos = []
+    for _ in range(n):
+        infos.append(env.step(action)[4])
+    return infos
+
+
+def test_a_car_follows_its_lane_and_waits_at_a_red_light_then_goes_on_green():
+    town = t_junction("light", light={"green_s": 5.0, "yellow_s": 1.0, "red_s": 20.0, "offset_s": 6.0})  # red 0..20 s
+    with DrivingEnv(town, traffic=HAND) as env:
+        env.reset(seed=0, options={"route": SIDE_ROUTE})
+        east = next(ln for ln in env.net.lanes if ln.road == 0 and ln.to_node == 1)
+        car = env.traffic.add_vehicle([east.id], 10.0, 8.0, IDMParams(8.0))
+        infos = _steps(env, 150)  # 15 s of red
+        me = [a for a in infos[-1]["actors"] if a["id"] == car.id][0]
+        line_x = east.points[-1][0]
+        assert abs(me["y"] - east.points[-1][1]) < 0.05  # on its lane
+        assert line_x - 3.0 < me["x"] + car.length / 2 <= line_x + 0.3 and abs(me["vx"]) < 0.05
+        infos = _steps(env, 120)  # green from 20 s: through the junction and away
+        xs = [a["x"] for i in infos for a in i["actors"] if a["id"] == car.id]
+        assert max(xs) > 5.0 or car.hidden or car.s > east.length + 5
+
+
+def test_background_walkers_stay_on_sidewalks_except_at_crosswalks():
+    town = generate_town(0)
+    with DrivingEnv(town, traffic="walkers=16,cars=0") as env:
+        env.reset(seed=3, options={"route_index": 0})
+        walkers0 = {a["id"]: (a["x"], a["y"]) for a in env._info([])["actors"]}
+        assert len(walkers0) == round(16 * 1.2666)
+        cw = np.array([[c.x, c.y] for c in town.crosswalks])
+        infos = _steps(env, 120)
+        for info in infos[::5]:
+            for a in info["actors"]:
+                if _on_carriageway(town, a):
+                    assert np.hypot(*(cw - (a["x"], a["y"])).T).min() < 2.5, a
+        moved = [math.dist(walkers0[a["id"]], (a["x"], a["y"])) for a in infos[-1]["actors"]]
+        assert np.median(moved) > 5.0  # 12 s at 1.0-1.6 m/s, waits at kerbs aside
+
+
+def _on_carriageway(town, a) -> bool:
+    from edgebc.simharness.world.roads import _point_polyline
+
+    p = np.array([a["x"], a["y"]])
+    return any(_point_polyline(p, np.asarray(r.points))[0] < r.width / 2 - 0.1 for r in town.roads)
+
+
+def _walker_across(env, x, y0, y1, speed):
+    return env.traffic.add_pedestrian(np.array([[x, y0], [x, y1]]), speed)
+
+
+def test_driving_into_a_crossing_walker_is_an_at_fault_pedestrian_collision():
+    with DrivingEnv(t_junction(), traffic=HAND) as env:
+        env.reset(seed=0, options={"route": ((-55.0, -1.75), (40.0, -1.75))})
+        walker = _walker_across(env, -40.0, -1.95, -1.55, 0.05)  # standing in the lane, barely moving
+        infos = _steps(env, 80, Action.FORWARD)
+        hits = [e for i in infos for e in i["events"] if e["kind"] == "collision"]
+        assert hits and hits[0]["with"] == "pedestrian" and hits[0]["actor"] == walker.id
+        assert hits[0]["at_fault"] and hits[0]["speed"] > 2.0
+        assert infos[0]["footprint_m"] == [1.0, 0.24] and infos[0]["scenario"] is None
+
+
+def test_a_walker_hitting_a_stationary_scooter_is_not_its_fault():
+    with DrivingEnv(t_junction(), traffic=HAND) as env:
+        env.reset(seed=0, options={"route": ((-40.0, -1.75), (40.0, -1.75))})
+        walker = _walker_across(env, -40.0, -6.0, 3.0, 1.5)
+        infos = _steps(env, 60)
+        hits = [e for i in infos for e in i["events"] if e["kind"] == "collision"]
+        assert hits and hits[0]["with"] == "pedestrian" and hits[0]["actor"] == walker.id
+        assert not hits[0]["at_fault"] and hits[0]["speed"] < 0.1
+
+
+def test_the_expert_stops_for_a_walker_in_its_lane_and_the_image_shows_the_stop():
+    from edgebc.simharness.drivers.expert import label_from_image
+
+    with DrivingEnv(t_junction(), traffic=HAND) as env:
+        obs, info = env.reset(seed=0, options={"route": ((-55.0, -1.75), (40.0, -1.75))})
+        _walker_across(env, -30.0, -6.0, 3.0, 0.3)
+        for _ in range(200):
+            obs, _, term, trunc, info = env.step(info["expert_action"])
+            assert label_from_image(obs, env.renderer) == info["expert_action"]
+            assert not [e for e in info["events"] if e["kind"] == "collision"]
+            if info["stop"] == "actor":
+                assert info["expert_action"] == Action.STOP and (obs == 128).any()
+            if term or trunc:
+                break
+        assert info["termination"] == "goal"
+
+
+def test_density_zero_is_the_world_without_actors():
+    town = generate_town(1)
+
+    def run(**kw):
+        with DrivingEnv(town, **kw) as env:
+            obs, info = env.reset(seed=5, options={"route_index": 1})
+            out = []
+            for _ in range(150):
+                obs, _, term, trunc, info = env.step(info["expert_action"])
+                out.append((info["x"], info["y"], info["speed"], info["expert_action"]))
+            return out, env.traffic
+
+    plain, tr0 = run()
+    zero, tr1 = run(traffic="none")
+    assert plain == zero and tr0 is None and tr1 is None
+
+
+def test_same_seed_same_actor_motion():
+    town = generate_town(2)
+
+    def run():
+        with DrivingEnv(town, traffic="busy") as env:
+            obs, info = env.reset(seed=11, options={"route_index": 0})
+            return [info["actors"] for info in (env.step(info["expert_action"])[4] for _ in range(60))]
+
+    a, b = run(), run()
+    assert a == b and len(a[0]) > 20
+    assert a[0] != a[-1]  # and they do move
+
+
+def test_version_1_layouts_load_without_crosswalks():
+    d = generate_town(0).to_dict()
+    d1 = {k: v for k, v in d.items() if k != "crosswalks"} | {"format_version": 1}
+    old = TownLayout.from_dict(d1)
+    assert old.crosswalks == () and old.roads == generate_town(0).roads
+    assert len(TownLayout.from_dict(d).crosswalks) == len(generate_town(0).crosswalks) > 0
+
+
+@pytest.mark.parametrize("bad", ["lots", "walkers=-1", "cars=x", "-5", "walkers=1,bikes=2"])
+def test_bad_densities_are_one_line_errors(bad):
+    with pytest.raises(SimError) as e:
+        TrafficDensity.parse(bad)
+    assert "\n" not in str(e.value)
+
+
+def test_bad_scenario_names_are_one_line_errors():
+    with pytest.raises(SimError, match="unknown scenario 'jaywalk'.*did you mean 'jaywalker'") as e:
+        DrivingEnv(t_junction(), scenario="jaywalk")
+    assert "\n" not in str(e.value)
