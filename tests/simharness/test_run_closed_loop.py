@@ -224,3 +224,14 @@ def test_profile_sets_latency_and_control_rate(tmp_path, suite):
     assert cfg["latency_ms"] == pytest.approx(prof.budget.latency_p99_ms)
     assert cfg["control_hz"] == pytest.approx(prof.budget.control_rate_hz)
     assert not (tmp_path / "prof" / "maps").exists()
+
+
+def test_results_with_actors_do_not_depend_on_worker_count(tmp_path):
+    """Background traffic and a scenario are drawn from each episode's seed: the same motion on any worker."""
+    from edgebc.simharness.judge.suite import default_suite
+
+    s = default_suite(2, scenarios="lead_vehicle_brake", traffic="light", routes_per_town=2)
+    one = run(tmp_path, s, workers=1, expert=True, max_time_s=15.0)
+    two = run(tmp_path, s, workers=2, expert=True, max_time_s=15.0)
+    assert [e["scenario_status"] for e in one["episodes"]] == ["triggered", "triggered"]
+    assert one["episodes"] == two["episodes"] and one["aggregate"] == two["aggregate"]
