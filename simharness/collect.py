@@ -41,7 +41,10 @@ from edgebc.runtime.tables import markdown_table
 from .errors import SimError
 from .perturb import LatencyReplay, load_dynamics, load_latency_replay, load_noise
 from .pool import Backend, add_backend_args, backend_from_args, run_tasks
+from .world.actors import TrafficDensity
 from .world.layout import TownLayout
+from .world.planner import plan_route
+from .world.scenarios import get_scenario, parse_scenarios
 from .world.town import CONTROL_PRESETS, HELD_OUT_TOWN_SEEDS_FROM, SCALES, ControlMix, generate_town
 
 VERSION = 1
@@ -74,17 +77,17 @@ class _CollectWorker:
     cfg: dict
     envs: dict = field(default_factory=dict)
 
-    def env_for(self, town_seed: int):
+    def env_for(self, town_seed: int, scenario: str | None = None):
         from .env import DrivingEnv
 
-        if town_seed not in self.envs:
+        if (town_seed, scenario) not in self.envs:
             cfg = self.cfg
             layout = TownLayout.from_dict(cfg["layout"]) if cfg.get("layout") else generate_town(
                 town_seed, cfg["scale"], obstacles=cfg["obstacles"], controls=cfg["controls"])
-            self.envs[town_seed] = DrivingEnv(layout, town_seed=town_seed,
-                                              image_spec=ImageSpec.from_dict(cfg["image_spec"]),
-                                              **_perturbation_kwargs(cfg))
-        return self.envs[town_seed]
+            self.envs[(town_seed, scenario)] = DrivingEnv(
+                layout, town_seed=town_seed, image_spec=ImageSpec.from_dict(cfg["image_spec"]),
+                traffic=cfg.get("traffic"), scenario=scenario, **_perturbation_kwargs(cfg))
+        return self.envs[(town_seed, scenario)]
 
     def close(self) -> None:
         for env in self.envs.values():
@@ -118,9 +121,14 @@ def drive_pair(state: _CollectWorker, pair: int) -> list[Episode]:
     """Drive route pair ``pair`` (A->B then B->A) with the expert; deterministic in (seed, town, pair)."""
     cfg = state.cfg
     town_seed = cfg["town_seeds"][pair % len(cfg["town_seeds"])]
-    env = state.env_for(town_seed)
+    names = cfg.get("scenarios") or [None]
+    env = state.env_for(town_seed, names[pair % len(names)])
     rng = np.random.default_rng(np.random.SeedSequence([cfg["seed"], town_seed, pair]))
     a, b = env.sample_endpoints(rng)
+    for _ in range(20 if env.scenario_name else 0):  # a route pair on which the pair's scenario has a place
+        if get_scenario(env.scenario_name).applies(env, plan_route(env.net, a, b)):
+            break
+        a, b = env.sample_endpoints(rng)
     out = []
     for direction, (start, goal) in enumerate(((a, b), (b, a))):
         ep = Episode(pair, direction, town_seed)
@@ -208,6 +216,8 @@ def collect(
     dynamics: str | None = None,
     latency_from: str | None = None,
     controls: "ControlMix | str | None" = None,
+    scenario: str | None = None,
+    traffic: "TrafficDensity | str | float | None" = None,
 ) -> dict:
     """Collect a dataset into ``out``; returns its meta (class counts, episodes, timings). ``noise``,
     ``dynamics`` (preset names or files) and ``latency_from`` (a profile.json) perturb every episode."""
@@ -236,7 +246,11 @@ def collect(
         # one rule with edge-run: --town-seed seeds the routes; a layout's params.seed is provenance only
         town_seeds = town_seeds[:1]
     mix = ControlMix() if controls is None else ControlMix.parse(controls)
+    scenarios = parse_scenarios(scenario) if scenario else []  # route pair k drives scenario k mod len
+    density = TrafficDensity.parse(traffic)
     cfg = {
+        "scenarios": scenarios,
+        "traffic": None if density.empty else density.to_dict(),
         "layout": layout.to_dict() if layout is not None else None,
         "scale": scale,
         "obstacles": obstacles,
@@ -266,6 +280,8 @@ def collect(
         "dart_prob": dart_prob,
         "max_repeats": max_repeats,
         "expert": _expert_params(),
+        **({"scenarios": scenarios} if scenarios else {}),
+        **({"traffic": density.to_dict()} if not density.empty else {}),
     }
     if noise_spec is not None or dyn_spec is not None or replay is not None:
         meta["perturbations"] = {
@@ -403,6 +419,11 @@ def _main(argv=None) -> int:
                    help="vehicle dynamics preset or file; random: one plant per episode")
     g.add_argument("--latency-from", metavar="PROFILE.json", default=none,
                    help="delay the expert's actions by latencies replayed from an edge-profile report")
+    g = ap.add_argument_group("actors")
+    g.add_argument("--scenario", metavar="NAME[,NAME...]", default=None,
+                   help="route pairs drive these scenarios in turn ('all': every one; see edge-run --list-scenarios)")
+    g.add_argument("--traffic", metavar="DENSITY", default=None,
+                   help="background walkers and cars per km: a preset (none, light, busy), a number or walkers=W,cars=C")
     args = ap.parse_args(argv)
     args.frames, args.routes, args.layout = (getattr(args, k, None) for k in ("frames", "routes", "layout"))
     perturb = {k: getattr(args, k, None) for k in ("noise", "localizer", "dynamics", "latency_from")}
@@ -433,6 +454,8 @@ def _main(argv=None) -> int:
         obstacles=args.obstacles,
         max_repeats=args.max_repeats,
         controls=args.controls,
+        scenario=args.scenario,
+        traffic=args.traffic,
         **perturb,
     )
     print(f"wrote {meta['frames']} frames from {meta['episodes']} routes to {args.out} in {meta['wall_s']} s")
