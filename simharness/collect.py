@@ -423,7 +423,8 @@ def _main(argv=None) -> int:
     g.add_argument("--scenario", metavar="NAME[,NAME...]", default=None,
                    help="route pairs drive these scenarios in turn ('all': every one; see edge-run --list-scenarios)")
     g.add_argument("--traffic", metavar="DENSITY", default=None,
-                   help="background walkers and cars per km: a preset (none, light, busy), a number or walkers=W,cars=C")
+                   help="background walkers and cars per km: a preset (none, light, busy), a number, "
+                   "or walkers=W,cars=C")
     args = ap.parse_args(argv)
     args.frames, args.routes, args.layout = (getattr(args, k, None) for k in ("frames", "routes", "layout"))
     perturb = {k: getattr(args, k, None) for k in ("noise", "localizer", "dynamics", "latency_from")}
