@@ -42,6 +42,7 @@ class Sidewalks:
                     continue
         self.crosswalk = {(c.road, c.junction): c for c in lay.crosswalks}
         self.length_m = float(sum(_length(p) for p in self.legs.values()))
+        self._turns: dict[tuple, tuple] = {}  # (leg, node) -> the turn taken there: pure geometry, computed once
 
     def oriented(self, key: tuple[int, int], to_node: int) -> np.ndarray:
         """Leg ``key`` as walked toward ``to_node``."""
