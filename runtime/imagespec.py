@@ -13,6 +13,8 @@ from .errors import InputError
 BACKGROUND = 0
 PATH_VALUE = 255
 STOP_VALUE = 128
+#: Footprints of moving actors, drawn under the path only when the spec asks for them (``actors``).
+ACTOR_VALUE = 64
 VIEWS = ("camera", "bev")
 #: Side lengths a path image may have, in pixels. Below 8 a polyline is no longer readable; above 1024
 #: one frame alone is 1 MB of uint8 and a batch buffer grows into gigabytes (100000 x 100000 asked for 37 GiB).
@@ -34,9 +36,10 @@ class ImageSpecSchema(msgspec.Struct, forbid_unknown_fields=True):
     background: Literal[0] = 0
     path_value: Literal[255] = 255
     stop_value: Literal[128] = 128
+    actors: bool = False
 
     def to_spec(self) -> "ImageSpec":
-        return ImageSpec(self.height, self.width, self.view, self.n_waypoints)
+        return ImageSpec(self.height, self.width, self.view, self.n_waypoints, self.actors)
 
 
 @dataclass(frozen=True)
@@ -48,6 +51,8 @@ class ImageSpec:
     width: int = 64
     view: str = "camera"
     n_waypoints: int = 10
+    #: Also draw moving actors' footprints (ACTOR_VALUE) under the path; off keeps the reference format.
+    actors: bool = False
 
     def __post_init__(self) -> None:
         for name in ("height", "width", "n_waypoints"):
@@ -59,6 +64,9 @@ class ImageSpec:
             raise ValueError(
                 f"image size {self.height}x{self.width} is outside {MIN_SIDE}..{MAX_SIDE} pixels per side"
             )
+        if not isinstance(self.actors, (bool, np.bool_)):
+            raise ValueError(f"image actors must be true or false, got {self.actors!r}")
+        object.__setattr__(self, "actors", bool(self.actors))
         if not 1 <= self.n_waypoints <= MAX_WAYPOINTS:
             raise ValueError(f"n_waypoints {self.n_waypoints} is outside 1..{MAX_WAYPOINTS}")
         if self.view not in VIEWS:
@@ -69,7 +77,10 @@ class ImageSpec:
         return (self.height, self.width)
 
     def to_dict(self) -> dict:
-        return asdict(self) | {
+        d = asdict(self)
+        if not self.actors:  # written only when on, so specs without actors read exactly as before
+            d.pop("actors")
+        return d | {
             "dtype": "uint8",
             "background": BACKGROUND,
             "path_value": PATH_VALUE,

@@ -218,6 +218,7 @@ def collect(
     controls: "ControlMix | str | None" = None,
     scenario: str | None = None,
     traffic: "TrafficDensity | str | float | None" = None,
+    draw_actors: bool = False,
 ) -> dict:
     """Collect a dataset into ``out``; returns its meta (class counts, episodes, timings). ``noise``,
     ``dynamics`` (preset names or files) and ``latency_from`` (a profile.json) perturb every episode."""
@@ -233,7 +234,7 @@ def collect(
     if scale not in SCALES:
         raise SimError(f"unknown --town-scale {scale!r} (expected one of {', '.join(SCALES)})")
     try:
-        spec = ImageSpec(size, size, view)
+        spec = ImageSpec(size, size, view, actors=draw_actors)
     except ValueError as e:
         raise SimError(f"bad image settings: {e}") from None
     if workers < 1:
@@ -425,6 +426,8 @@ def _main(argv=None) -> int:
     g.add_argument("--traffic", metavar="DENSITY", default=None,
                    help="background walkers and cars per km: a preset (none, light, busy), a number, "
                    "or walkers=W,cars=C")
+    g.add_argument("--draw-actors", action="store_true",
+                   help="also draw actors' footprints (pixel value 64) into the images; recorded in the image spec")
     args = ap.parse_args(argv)
     args.frames, args.routes, args.layout = (getattr(args, k, None) for k in ("frames", "routes", "layout"))
     perturb = {k: getattr(args, k, None) for k in ("noise", "localizer", "dynamics", "latency_from")}
@@ -457,6 +460,7 @@ def _main(argv=None) -> int:
         controls=args.controls,
         scenario=args.scenario,
         traffic=args.traffic,
+        draw_actors=args.draw_actors,
         **perturb,
     )
     print(f"wrote {meta['frames']} frames from {meta['episodes']} routes to {args.out} in {meta['wall_s']} s")

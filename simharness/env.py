@@ -438,7 +438,8 @@ class DrivingEnv(gym.Env):
     def _render(self) -> np.ndarray:
         """Draw the observation and read the expert's steering cue off the path before the disc covers it."""
         st, r = self.state, self.renderer
-        img = r.render_path(st.x, st.y, st.yaw, st.waypoints)
+        feet = self.traffic.footprints() if self.image_spec.actors and self.traffic is not None else ()
+        img = r.render_path(st.x, st.y, st.yaw, st.waypoints, feet)
         st.path_offset_px = r.path_offset(img, self._lookahead_row)
         st.steer_threshold_px = self._steer_thr
         x, y, yaw = st.x, st.y, st.yaw
@@ -446,7 +447,7 @@ class DrivingEnv(gym.Env):
             # The observation comes from the estimated pose; the expert's cue above stays on the true one.
             x, y, yaw = self.est_pose
             s_est, _ = self._est_planner.project(x, y)
-            img = r.render_path(x, y, yaw, self._est_planner.waypoints(s_est))
+            img = r.render_path(x, y, yaw, self._est_planner.waypoints(s_est), feet)
         if st.active_stop is not None:
             r.draw_stop(img, x, y, yaw, (st.active_stop.x, st.active_stop.y))
         return img

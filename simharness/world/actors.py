@@ -302,6 +302,17 @@ class Traffic:
         return [{"id": a.id, "kind": a.kind, "x": xy[i][0], "y": xy[i][1], "yaw": yaw[i], "vx": vx[i], "vy": vy[i],
                  "length": a.length, "width": a.width} for i, a in enumerate(shown)]
 
+    def footprints(self) -> list[np.ndarray]:
+        """Each visible actor's footprint as its four world-frame corners (a pedestrian: a 0.7 m square)."""
+        shown, pose, _ = self._arrays()
+        out = []
+        for a, (x, y, yaw) in zip(shown, pose):
+            c, s = math.cos(yaw), math.sin(yaw)
+            hl, hw = a.length / 2, a.width / 2
+            out.append(np.array([(x + dx * c - dy * s, y + dx * s + dy * c)
+                                 for dx, dy in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw))]))
+        return out
+
     def circles(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The actors as circles for conflict prediction: (actor ids, centres N x 2, velocities N x 2, radii);
         a car is three circles along its length."""

@@ -3,7 +3,9 @@
 ``camera``: the waypoints on the ground seen through a pinhole camera at rider height, pitched down.
 ``bev``: an ego-centred top-down crop, the scooter at the bottom centre facing up.
 The path is a white (255) polyline on black; when the scooter must stop, a filled disc of 128 marks
-the stop point. The disc is kept inside the frame (clamped to the bottom edge if the point is
+the stop point. A spec with ``actors`` also fills moving actors' footprints with 64, under the path,
+so the path pixels (and the steering cue read from them) are the same with or without them.
+The disc is kept inside the frame (clamped to the bottom edge if the point is
 already under the camera), so an image always shows why its label is ``stop``.
 """
 from __future__ import annotations
@@ -14,7 +16,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from edgebc.runtime.imagespec import PATH_VALUE, STOP_VALUE, ImageSpec
+from edgebc.runtime.imagespec import ACTOR_VALUE, PATH_VALUE, STOP_VALUE, ImageSpec
 
 _SHIFT = 4  # cv2 fixed-point bits: sub-pixel accurate lines
 LOOKAHEAD_M = 4.5  # the expert steers toward the path where it crosses the ground this far ahead
@@ -70,9 +72,11 @@ class PathRenderer:
             self.draw_stop(img, x, y, yaw, stop_xy)
         return img
 
-    def render_path(self, x: float, y: float, yaw: float, waypoints: np.ndarray) -> np.ndarray:
-        """The path polyline alone (no stop disc)."""
+    def render_path(self, x: float, y: float, yaw: float, waypoints: np.ndarray, footprints=()) -> np.ndarray:
+        """The path polyline (no stop disc), over the ``footprints`` (world-frame 4 x 2 corner arrays) if any."""
         img = np.zeros(self.spec.shape, np.uint8)
+        for corners in footprints:
+            self._fill_footprint(img, x, y, yaw, corners)
         ego = self.to_ego(x, y, yaw, waypoints)
         if self.spec.view == "camera":
             # keep depth >= 0.3 m: nearer points project far outside the frame and add nothing
@@ -83,6 +87,16 @@ class PathRenderer:
             pts = np.clip(pts, -(1 << 20), 1 << 20).astype(np.int32)  # cv2 clips lines to the frame itself
             cv2.polylines(img, [pts], False, PATH_VALUE, self.thickness, cv2.LINE_8, _SHIFT)
         return img
+
+    def _fill_footprint(self, img: np.ndarray, x: float, y: float, yaw: float, corners: np.ndarray) -> None:
+        ego = self.to_ego(x, y, yaw, corners)
+        if self.spec.view == "camera":
+            ego = _clip_polygon_near(ego, self.cam.forward_m + (0.3 - self.cam.height_m * self._s) / self._c)
+        if len(ego) < 3:
+            return
+        uv, _ = self.project(ego)
+        pts = np.clip(np.round(uv * _ONE), -(1 << 20), 1 << 20).astype(np.int32)
+        cv2.fillPoly(img, [pts], ACTOR_VALUE, cv2.LINE_8, _SHIFT)
 
     def draw_stop(self, img: np.ndarray, x: float, y: float, yaw: float, stop_xy) -> np.ndarray:
         (u, v), = self.stop_pixel(x, y, yaw, stop_xy)
@@ -145,3 +159,18 @@ def _clip_near(ego: np.ndarray, x_min: float) -> np.ndarray:
             out.append(a + t * (b - a))
             break  # the path turned back behind us; what follows is out of view
     return np.asarray(out)
+
+
+def _clip_polygon_near(poly: np.ndarray, x_min: float) -> np.ndarray:
+    """The part of a convex polygon (ego frame) at forward >= x_min (Sutherland-Hodgman against one plane)."""
+    out = []
+    n = len(poly)
+    for i in range(n):
+        a, b = poly[i], poly[(i + 1) % n]
+        ina, inb = a[0] >= x_min, b[0] >= x_min
+        if ina:
+            out.append(a)
+        if ina != inb:
+            t = (x_min - a[0]) / (b[0] - a[0])
+            out.append(a + t * (b - a))
+    return np.asarray(out).reshape(-1, 2)

@@ -157,3 +157,24 @@ def test_bad_scenario_names_are_one_line_errors():
     with pytest.raises(SimError, match="unknown scenario 'jaywalk'.*did you mean 'jaywalker'") as e:
         DrivingEnv(t_junction(), scenario="jaywalk")
     assert "\n" not in str(e.value)
+
+
+def test_the_optional_actor_layer_draws_footprints_under_the_path_and_keeps_labels():
+    from edgebc.runtime.imagespec import ACTOR_VALUE, ImageSpec
+    from edgebc.simharness.drivers.expert import label_from_image
+
+    spec = ImageSpec(64, 64, "bev", actors=True)
+    assert ImageSpec.from_dict(spec.to_dict()) == spec and "actors" not in ImageSpec().to_dict()
+    with DrivingEnv(t_junction(), traffic=HAND, image_spec=spec) as env:
+        obs, info = env.reset(seed=0, options={"route": ((-55.0, -1.75), (40.0, -1.75))})
+        _walker_across(env, -45.0, -1.75, -1.7, 0.01)  # 8 m ahead, in the lane
+        seen = False
+        for _ in range(30):
+            obs, _, _, _, info = env.step(info["expert_action"])
+            seen |= bool((obs == ACTOR_VALUE).any())
+            assert label_from_image(obs, env.renderer) == info["expert_action"]
+        assert seen and info["expert_action"] == Action.STOP
+    with DrivingEnv(t_junction(), traffic=HAND) as env:  # off by default: no actor pixels
+        obs, info = env.reset(seed=0, options={"route": ((-55.0, -1.75), (40.0, -1.75))})
+        _walker_across(env, -45.0, -1.75, -1.7, 0.01)
+        assert not (env.step(Action.STOP)[0] == ACTOR_VALUE).any()
