@@ -248,7 +248,7 @@ class Traffic:
             a.plan(t, dt, self.lights, obs[keep], [kinds[j] for j in keep], self.claims, claims)
         movers = np.array([(r[0], r[1], r[2] * r[3], r[2] * r[4]) for r in rows[: n_cars + 1]]).reshape(-1, 4)
         for a in peds:
-            a.plan(t, dt, movers)
+            a.plan(t, dt, movers, (sx, sy) if a.background else None)
         self._moves, self._near, self._n = {}, [], substeps
         for a in self.actors:
             was_hidden, s_before = a.hidden, a.s

@@ -154,8 +154,9 @@ class Pedestrian:
             self.s -= shift
             self.cross_s = [c - shift for c in self.cross_s if c - shift > -10]
 
-    def plan(self, t: float, dt: float, vehicles: np.ndarray) -> None:
-        """This step's speed. ``vehicles``: rows (x, y, vx, vy) of the cars and the scooter."""
+    def plan(self, t: float, dt: float, vehicles: np.ndarray, scooter_xy: tuple[float, float] | None = None) -> None:
+        """This step's speed. ``vehicles``: rows (x, y, vx, vy) of the cars and the scooter; a background walker
+        also waits while the scooter stands right in its way."""
         if self.hidden or not self.active or (self.start_at is not None and t < self.start_at - 1e-9):
             self.v = 0.0
             return
@@ -163,11 +164,21 @@ class Pedestrian:
             while self.s + 3.0 > self._end:
                 self._grow()
         v = self.speed
+        if scooter_xy is not None and self._in_the_way(scooter_xy):
+            self.v = 0.0
+            return
         ahead = [c for c in self.cross_s if self.s - 1e-6 <= c <= self.s + v * dt + 0.3] if self.cross_s else ()
         if ahead and len(vehicles) and not self._gap_ok(ahead[0], vehicles):
             self.v = 0.0  # wait at the kerb
             return
         self.v = v if self.s < self._end else 0.0
+
+    def _in_the_way(self, xy) -> bool:
+        x, y, yaw = self.pose()
+        dx, dy = xy[0] - x, xy[1] - y
+        c, s = math.cos(yaw), math.sin(yaw)
+        along, lateral = dx * c + dy * s, abs(-dx * s + dy * c)
+        return 0.0 < along < PED_RADIUS + 1.4 and lateral < PED_RADIUS + 0.9
 
     def _gap_ok(self, s_cross: float, vehicles: np.ndarray) -> bool:
         i = min(int(np.searchsorted(self.cum, s_cross)), len(self.cum) - 1)
