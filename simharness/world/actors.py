@@ -213,8 +213,9 @@ class Traffic:
         x, y, yaw = pose
         if actor.hidden:
             x, y = _AWAY + 10 * actor.id, _AWAY
+        h = 0.5 * yaw  # the quaternion of a yaw-only rotation, without a call into PyBullet
         self.p.resetBasePositionAndOrientation(self.body_of[actor.id], [x, y, actor.z],
-                                               self.p.getQuaternionFromEuler([0, 0, yaw]), physicsClientId=self.c)
+                                               [0.0, 0.0, math.sin(h), math.cos(h)], physicsClientId=self.c)
 
     def begin_step(self, t: float, dt: float, substeps: int, scooter: tuple, claims: set[int]) -> None:
         """Plan and advance every actor over the coming control step of ``dt`` s; ``scooter`` is (x, y, yaw,
@@ -241,14 +242,16 @@ class Traffic:
                 kinds.append("pedestrian")
         obs = np.array(rows, float).reshape(-1, 6)
         reach2 = (40.0 + 5.0) ** 2
+        if cars:
+            close = ((obs[:n_cars, None, 0] - obs[None, :, 0]) ** 2 + (obs[:n_cars, None, 1] - obs[None, :, 1]) ** 2
+                     < reach2)
+            close[np.arange(n_cars), np.arange(n_cars)] = False
         for i, a in enumerate(cars):
-            d2 = (obs[:, 0] - obs[i, 0]) ** 2 + (obs[:, 1] - obs[i, 1]) ** 2
-            keep = np.flatnonzero(d2 < reach2)
-            keep = keep[keep != i]
+            keep = np.flatnonzero(close[i])
             a.plan(t, dt, self.lights, obs[keep], [kinds[j] for j in keep], self.claims, claims)
         movers = np.array([(r[0], r[1], r[2] * r[3], r[2] * r[4]) for r in rows[: n_cars + 1]]).reshape(-1, 4)
         for a in peds:
-            a.plan(t, dt, movers, (sx, sy) if a.background else None)
+            a.plan(t, dt, movers, (sx, sy) if a.background else None, poses[a.id])
         self._moves, self._near, self._n = {}, [], substeps
         for a in self.actors:
             was_hidden, s_before = a.hidden, a.s

@@ -154,7 +154,8 @@ class Pedestrian:
             self.s -= shift
             self.cross_s = [c - shift for c in self.cross_s if c - shift > -10]
 
-    def plan(self, t: float, dt: float, vehicles: np.ndarray, scooter_xy: tuple[float, float] | None = None) -> None:
+    def plan(self, t: float, dt: float, vehicles: np.ndarray, scooter_xy: tuple[float, float] | None = None,
+             pose: tuple[float, float, float] | None = None) -> None:
         """This step's speed. ``vehicles``: rows (x, y, vx, vy) of the cars and the scooter; a background walker
         also waits while the scooter stands right in its way."""
         if self.hidden or not self.active or (self.start_at is not None and t < self.start_at - 1e-9):
@@ -164,7 +165,7 @@ class Pedestrian:
             while self.s + 3.0 > self._end:
                 self._grow()
         v = self.speed
-        if scooter_xy is not None and self._in_the_way(scooter_xy):
+        if scooter_xy is not None and self._in_the_way(scooter_xy, pose or self.pose()):
             self.v = 0.0
             return
         ahead = [c for c in self.cross_s if self.s - 1e-6 <= c <= self.s + v * dt + 0.3] if self.cross_s else ()
@@ -173,8 +174,8 @@ class Pedestrian:
             return
         self.v = v if self.s < self._end else 0.0
 
-    def _in_the_way(self, xy) -> bool:
-        x, y, yaw = self.pose()
+    def _in_the_way(self, xy, pose) -> bool:
+        x, y, yaw = pose
         dx, dy = xy[0] - x, xy[1] - y
         c, s = math.cos(yaw), math.sin(yaw)
         along, lateral = dx * c + dy * s, abs(-dx * s + dy * c)
