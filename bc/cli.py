@@ -58,6 +58,10 @@ def _config_from_args(a):
     else:
         cfg = TrainConfig()
     apply_config_flags(cfg, a)
+    if cfg.init and not a.config and not hasattr(a, "backbone"):
+        from .train import init_backbone
+
+        cfg.backbone = init_backbone(cfg.init)  # a warm start continues the run's own backbone
     cfg.validate()
     return cfg
 

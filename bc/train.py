@@ -95,7 +95,8 @@ class TrainConfig:
     weights: str | None = field(default=None, metadata={
         "help": "local backbone state dict (.pt); nothing is downloaded"})
     init: str | None = field(default=None, metadata={
-        "help": "start from this trained checkpoint (policy.pt or run folder)"})
+        "help": "warm start from a trained run's weights (run folder or policy.pt); the backbone and image spec "
+        "must match (default --backbone: the run's)"})
     xgb: XGBConfig = field(default_factory=XGBConfig)
     images_dir: str | None = field(default=None, metadata={
         "help": "image folder for a reference CSV (default: beside the CSV)"})
@@ -185,14 +186,17 @@ def _image_spec(ds) -> ImageSpec:
     return ImageSpec(height=int(h), width=int(w))
 
 
-def _build_model(cfg: TrainConfig) -> tuple[PolicyNet, dict | None, str]:
-    """The model, its pretrained-weights record (None = from scratch) and a log line saying which."""
+def _build_model(cfg: TrainConfig) -> tuple[PolicyNet, dict | None, str, ImageSpec | None]:
+    """The model, its pretrained-weights record (None = from scratch), a log line saying which, and (for a
+    warm start) the image spec the ``--init`` run was trained on."""
     if cfg.init:
         ck = load_checkpoint(cfg.init)
+        _check_warm_start(cfg, ck)
         return (
             ck.model.train(),
             ck.meta.get("pretrained"),
-            f"starting from checkpoint {ck.path} ({ck.model.config['backbone']})",
+            f"warm start from checkpoint {ck.path} ({ck.model.config['backbone']})",
+            ck.image_spec,
         )
     kwargs = dict(cfg.backbone_kwargs)
     if cfg.input_size is not None:
@@ -203,8 +207,30 @@ def _build_model(cfg: TrainConfig) -> tuple[PolicyNet, dict | None, str]:
     if cfg.weights:
         info = load_backbone_weights(model.backbone, cfg.weights)
         ignored = f" (ignored {len(info['ignored_keys'])} classifier keys)" if info["ignored_keys"] else ""
-        return model, info, f"backbone weights loaded from {cfg.weights}{ignored}"
-    return model, None, f"backbone {cfg.backbone}: no --weights given, training from scratch (pretrained: null)"
+        return model, info, f"backbone weights loaded from {cfg.weights}{ignored}", None
+    return model, None, f"backbone {cfg.backbone}: no --weights given, training from scratch (pretrained: null)", None
+
+
+def _check_warm_start(cfg: TrainConfig, ck) -> None:
+    """A warm start continues the --init run's own network: a model option that asks for another one is refused,
+    not silently ignored."""
+    saved = ck.model.config
+    if cfg.weights:
+        raise TrainError("give --init (a trained run) or --weights (backbone weights), not both")
+    if cfg.backbone != saved["backbone"]:
+        raise TrainError(
+            f"--init {cfg.init} is a {saved['backbone']} run but the backbone asked for is {cfg.backbone}; "
+            f"pass --backbone {saved['backbone']} (or no --backbone) to warm start from it"
+        )
+    if cfg.hidden is not None and cfg.hidden != saved["hidden"]:
+        raise TrainError(f"--init {cfg.init} has an MLP head {saved['hidden']} wide, not --hidden {cfg.hidden}")
+    if cfg.input_size is not None and cfg.input_size != saved["backbone_kwargs"].get("input_size"):
+        raise TrainError(f"--init {cfg.init} was not built with --input-size {cfg.input_size}")
+
+
+def init_backbone(path: str | os.PathLike) -> str:
+    """The backbone of a trained run (``edge-train --init``'s default ``--backbone``)."""
+    return load_checkpoint(path).model.config["backbone"]
 
 
 def _fit(
@@ -339,9 +365,15 @@ def _train(cfg: TrainConfig, dataset, out_dir, verbose: bool) -> RunResult:
     gen = torch.Generator().manual_seed(cfg.seed)
 
     # The model first: a bad --weights/--init fails before minutes of data loading.
-    model, pretrained, model_note = _build_model(cfg)
+    model, pretrained, model_note, init_spec = _build_model(cfg)
     ds = load_training_data(dataset, cfg.images_dir, progress=verbose)
     spec = _image_spec(ds)
+    if init_spec is not None and init_spec != spec:
+        raise TrainError(
+            f"{dataset} holds {spec.height}x{spec.width} {spec.view} path images ({spec.n_waypoints} waypoints) but "
+            f"--init {cfg.init} was trained on {init_spec.height}x{init_spec.width} {init_spec.view} "
+            f"({init_spec.n_waypoints}); a warm start needs data of the run's own image spec"
+        )
     size_problem = getattr(model.backbone, "size_problem", None)
     if size_problem is not None and (problem := size_problem(spec.height, spec.width)):
         raise TrainError(f"{dataset}: {problem}")

@@ -4,7 +4,8 @@ A dataset is a folder::
 
     images/000000.png ...     grayscale uint8 path images
     labels.csv                file,fwd,left,right,stop (one-hot, the reference format),
-                              then episode,route,town_seed,step,t,x,y,yaw,speed
+                              then episode,route,town_seed,step,t,x,y,yaw,speed, then any extra
+                              columns a writer declared (edge-collect --driver: driver,policy_action)
     meta.json                 town parameters, image spec, seeds, class counts, version
 
 A bare reference-format CSV (just ``file,fwd,left,right,stop``, paths relative to the CSV
@@ -37,21 +38,21 @@ CONTEXT_COLUMNS: tuple[str, ...] = ("episode", "route", "town_seed", "step", "t"
 COLUMNS: tuple[str, ...] = ("file", *LABEL_COLUMNS, *CONTEXT_COLUMNS)
 
 
-def format_row(file: str, action_id: int, **context) -> list[str]:
-    """One labels.csv row: the file, the one-hot label, then the context columns (blank if absent)."""
+def format_row(file: str, action_id: int, extra_columns: tuple[str, ...] = (), **context) -> list[str]:
+    """One labels.csv row: the file, the one-hot label, then the context and extra columns (blank if absent)."""
     onehot = ["1" if i == action_id else "0" for i in range(NUM_ACTIONS)]
     ctx = []
-    for c in CONTEXT_COLUMNS:
+    for c in (*CONTEXT_COLUMNS, *extra_columns):
         v = context.get(c, "")
         ctx.append(f"{v:.4f}" if isinstance(v, float) else str(v))
     return [file, *onehot, *ctx]
 
 
-def rows_to_csv(rows: list[list[str]], header: bool = True) -> str:
+def rows_to_csv(rows: list[list[str]], header: bool = True, extra_columns: tuple[str, ...] = ()) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     if header:
-        w.writerow(COLUMNS)
+        w.writerow((*COLUMNS, *extra_columns))
     w.writerows(rows)
     return buf.getvalue()
 
@@ -71,10 +72,15 @@ class DatasetWriter:
     """Write a dataset atomically: everything goes to a temp folder renamed into place on ``close()``.
 
     Use as a context manager; an exception inside the block leaves no partial dataset behind.
+    ``extra_columns`` are per-frame columns written after the standard ones (``add(..., name=value)``).
     """
 
-    def __init__(self, out_dir: str | os.PathLike, meta: dict | None = None):
+    def __init__(self, out_dir: str | os.PathLike, meta: dict | None = None, extra_columns: tuple[str, ...] = ()):
+        clash = set(extra_columns) & set(COLUMNS)
+        if clash:
+            raise ValueError(f"extra columns {sorted(clash)} are standard columns already")
         self.out_dir = Path(out_dir)
+        self.extra_columns = tuple(extra_columns)
         self.meta = dict(meta or {})
         self._stage = staged_dir(self.out_dir)
         self._tmp: Path | None = None
@@ -91,14 +97,14 @@ class DatasetWriter:
         assert self._tmp is not None, "use DatasetWriter as a context manager"
         name = f"images/{len(self._rows):06d}.png"
         (self._tmp / name).write_bytes(encode_png(image))
-        self._rows.append(format_row(name, int(action_id), **context))
+        self._rows.append(format_row(name, int(action_id), self.extra_columns, **context))
         self.counts[int(action_id)] += 1
         return name
 
     def __exit__(self, exc_type, exc, tb) -> bool:
         if exc_type is None:
             assert self._tmp is not None
-            atomic_write_text(self._tmp / "labels.csv", rows_to_csv(self._rows))
+            atomic_write_text(self._tmp / "labels.csv", rows_to_csv(self._rows, extra_columns=self.extra_columns))
             meta = {"format": FORMAT, "version": FORMAT_VERSION, **self.meta,
                     "frames": len(self._rows), "class_counts": dict(zip(ACTIONS, self.counts))}
             atomic_write_json(self._tmp / "meta.json", meta)
@@ -187,7 +193,9 @@ def read_labels(path: str | os.PathLike) -> tuple[Path, list[str], np.ndarray, d
                 need = ",".join(("file", *LABEL_COLUMNS))
                 raise DatasetError(f"{csv_path}: missing column(s) {', '.join(missing)} (need {need})")
             files, actions = [], []
+            # the standard context columns present, then any extra ones, kept as text
             ctx_cols = [c for c in CONTEXT_COLUMNS if c in header]
+            ctx_cols += [c for c in header if c not in ctx_cols and c not in ("file", *LABEL_COLUMNS)]
             ctx: dict[str, list] = {c: [] for c in ctx_cols}
             for lineno, row in enumerate(reader, start=2):
                 try:

@@ -16,6 +16,15 @@ state: its steering cue is read from a path image drawn from the true pose, whic
 it stops for the true stop. The expert drives on that decision (plus DART), so the visited states are
 the expert's; the context columns (x, y, yaw, speed) are the true ones. Under a latency replay the
 expert's actions take effect after a replayed latency, so the data includes the drift that latency causes.
+
+``--driver BUNDLE --beta B`` collects from a policy's own states (DAgger's data): each control step the
+executed action is the expert's with probability B (its decision plus DART), else the bundle's, decided on
+the observation, drawn from a generator seeded per episode. Whoever drives, the stored image is the
+observation of that step, the very image the bundle was (or would have been) given, and the stored label is
+the expert's decision on the true state, as above. Two extra columns say per frame who drove (``driver``:
+expert or policy) and what the bundle chose (``policy_action``). Every action, the expert's too, takes effect
+after the bundle's median measured latency (as in edge-run, measured once at the start and recorded in
+meta.json), or after ``--latency-ms``, or after a latency replayed from ``--latency-from``.
 """
 from __future__ import annotations
 
@@ -31,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from edgebc.runtime.actions import ACTIONS, Action
-from edgebc.runtime.cli import ArgumentParser, float_in, int_in, progress, run_cli
+from edgebc.runtime.cli import ArgumentParser, add_trust_args, float_in, int_in, progress, run_cli, trust_kwargs
 from edgebc.runtime.dataset import OUTPUT as DATASET_OUTPUT
 from edgebc.runtime.dataset import DatasetWriter
 from edgebc.runtime.imagespec import VIEWS, ImageSpec
@@ -45,6 +54,8 @@ from .world.layout import TownLayout
 from .world.town import CONTROL_PRESETS, HELD_OUT_TOWN_SEEDS_FROM, SCALES, ControlMix, generate_town
 
 VERSION = 1
+#: Per-frame columns a --driver collection adds: who drove that step, and what the bundle chose.
+DRIVER_COLUMNS = ("driver", "policy_action")
 #: Image sides edge-collect renders: 8 is ImageSpec's minimum; 512 keeps a 20k-frame dataset near 5 GB in memory.
 SIZE_RANGE = int_in(8, 512)
 #: Identical consecutive frames kept (a red light); at least one, or no frame is ever kept and collection never ends.
@@ -73,6 +84,7 @@ class _CollectWorker:
 
     cfg: dict
     envs: dict = field(default_factory=dict)
+    policy: object = None  # the --driver bundle, loaded once per worker
 
     def env_for(self, town_seed: int):
         from .env import DrivingEnv
@@ -83,6 +95,7 @@ class _CollectWorker:
                 town_seed, cfg["scale"], obstacles=cfg["obstacles"], controls=cfg["controls"])
             self.envs[town_seed] = DrivingEnv(layout, town_seed=town_seed,
                                               image_spec=ImageSpec.from_dict(cfg["image_spec"]),
+                                              action_latency_s=cfg["latency_ms"] / 1000.0,
                                               **_perturbation_kwargs(cfg))
         return self.envs[town_seed]
 
@@ -93,7 +106,20 @@ class _CollectWorker:
 
 
 def _init_worker(cfg: dict, files=None) -> _CollectWorker:
-    return _CollectWorker(cfg)
+    worker = _CollectWorker(cfg)
+    if cfg.get("driver"):
+        files = files or {}
+        keys = cfg["trusted_keys"]
+        worker.policy = _load_driver(files.get("driver", cfg["driver"]),
+                                     [files.get(k, k) for k in keys] if keys is not None else None, cfg["allow_native"])
+    return worker
+
+
+def _load_driver(bundle: str, trusted_keys, allow_native: bool):
+    """The --driver bundle through the runtime (one thread: the workers are the parallelism)."""
+    from edgebc.runtime import load
+
+    return load(bundle, threads=1, trusted_keys=trusted_keys, allow_native=allow_native)
 
 
 def _pair_task(worker, pair: int) -> list[Episode]:
@@ -125,6 +151,7 @@ def drive_pair(state: _CollectWorker, pair: int) -> list[Episode]:
     for direction, (start, goal) in enumerate(((a, b), (b, a))):
         ep = Episode(pair, direction, town_seed)
         dart = np.random.default_rng(np.random.SeedSequence([cfg["seed"], town_seed, pair, direction, 0xDA27]))
+        mixer = np.random.default_rng(np.random.SeedSequence([cfg["seed"], town_seed, pair, direction, 0xBE7A]))
         ep_seed = int(rng.integers(2**31))
         obs, info = env.reset(seed=ep_seed, options={"route": (start, goal)})
         ep.route_length_m = info["route_length_m"]
@@ -133,6 +160,13 @@ def drive_pair(state: _CollectWorker, pair: int) -> list[Episode]:
         repeats = 0
         for step in range(100_000):
             label = info["expert_action"]
+            extra = {}
+            if state.policy is not None:
+                # the bundle decides on the observation every step (its agreement is measured), but drives
+                # only where the mixture says so; the draw is made every step so it never depends on the policy
+                policy_action = state.policy.act(obs).action_id
+                expert_drives = mixer.uniform() < cfg["beta"]
+                extra = {"driver": "expert" if expert_drives else "policy", "policy_action": ACTIONS[policy_action]}
             if ep.images and label == ep.labels[-1] and np.array_equal(obs, ep.images[-1]):
                 repeats += 1  # idle frames (waiting at a red light) add nothing new past a few
             else:
@@ -141,11 +175,13 @@ def drive_pair(state: _CollectWorker, pair: int) -> list[Episode]:
                 ep.images.append(obs)
                 ep.labels.append(label)
                 ep.context.append({"step": step, "t": info["t"], "x": info["x"], "y": info["y"],
-                                   "yaw": info["yaw"], "speed": info["speed"]})
+                                   "yaw": info["yaw"], "speed": info["speed"], **extra})
             action = label
             if cfg["dart_prob"] > 0 and label != Action.STOP and dart.uniform() < cfg["dart_prob"]:
                 # perturb the steering only: a random stop teaches nothing about recovering from drift
                 action = int(dart.choice([a_ for a_ in (Action.FORWARD, Action.LEFT, Action.RIGHT) if a_ != label]))
+            if extra and extra["driver"] == "policy":
+                action = policy_action
             if replay is not None:
                 env.action_latency_s = replay.draw_ms(replay_rng) / 1000.0
             obs, _, term, trunc, info = env.step(action)
@@ -161,10 +197,11 @@ def drive_pair(state: _CollectWorker, pair: int) -> list[Episode]:
 
 
 # ---- driver side ---------------------------------------------------------------------------
-def _pairs(cfg: dict, backend: Backend):
+def _pairs(cfg: dict, backend: Backend, files: dict | None = None):
     """Yield route-pair results in pair order, ``workers + 1`` pairs in flight (little wasted work at the end)."""
     window = backend.workers + 1 if backend.kind == "process" else None
-    for outcome in run_tasks(_pair_task, itertools.count(), backend, init=_init_worker, init_arg=cfg, window=window):
+    for outcome in run_tasks(_pair_task, itertools.count(), backend, init=_init_worker, init_arg=cfg, window=window,
+                             files=files):
         yield outcome.value
 
 
@@ -193,8 +230,8 @@ def collect(
     town_seeds=(0,),
     scale: str = "small",
     layout: TownLayout | None = None,
-    view: str = "camera",
-    size: int = 64,
+    view: str | None = None,
+    size: int | None = None,
     dart_prob: float = 0.0,
     workers: int = 1,
     seed: int = 0,
@@ -208,26 +245,60 @@ def collect(
     dynamics: str | None = None,
     latency_from: str | None = None,
     controls: "ControlMix | str | None" = None,
+    driver: str | None = None,
+    beta: float = 1.0,
+    latency_ms: float | None = None,
+    trusted_keys=None,
+    allow_native: bool = False,
 ) -> dict:
     """Collect a dataset into ``out``; returns its meta (class counts, episodes, timings). ``noise``,
-    ``dynamics`` (preset names or files) and ``latency_from`` (a profile.json) perturb every episode."""
+    ``dynamics`` (preset names or files) and ``latency_from`` (a profile.json) perturb every episode.
+
+    ``driver`` (a bundle folder) drives instead of the expert on a share ``1 - beta`` of the steps; the
+    images are then the bundle's own spec (``size``/``view`` default to it and must agree with it), and every
+    action takes effect after ``latency_ms`` (default: the bundle's median measured latency; 0 without one)."""
     if (frames is None) == (routes is None):
         raise SimError("give exactly one of --frames N or --routes N")
     if (frames is not None and frames <= 0) or (routes is not None and routes <= 0):
         raise SimError("--frames/--routes must be > 0")
     for flag, value, rng in (("--size", size, SIZE_RANGE), ("--max-repeats", max_repeats, MAX_REPEATS_RANGE)):
-        if problem := rng.check(value):
+        if value is not None and (problem := rng.check(value)):
             raise SimError(f"{flag}: {problem}")
     if not 0.0 <= dart_prob <= 1.0:
         raise SimError(f"--dart-prob must be within 0..1, got {dart_prob}")
+    if not 0.0 <= beta <= 1.0:
+        raise SimError(f"--beta must be within 0..1, got {beta}")
+    if beta != 1.0 and driver is None:
+        raise SimError("--beta mixes the expert with a --driver BUNDLE: give the bundle too")
+    if latency_ms is not None and not (0.0 <= latency_ms <= 10_000 and np.isfinite(latency_ms)):
+        raise SimError(f"--latency-ms must be within 0..10000, got {latency_ms}")
+    if latency_ms is not None and latency_from:
+        raise SimError("choose one of --latency-ms and --latency-from")
     if scale not in SCALES:
         raise SimError(f"unknown --town-scale {scale!r} (expected one of {', '.join(SCALES)})")
+    policy = _load_driver(driver, trusted_keys, allow_native) if driver is not None else None
     try:
-        spec = ImageSpec(size, size, view)
+        spec = ImageSpec(size or 64, size or 64, view or "camera")
     except ValueError as e:
         raise SimError(f"bad image settings: {e}") from None
+    if policy is not None:
+        own = policy.spec
+        if (size is not None and (size, size) != own.shape) or (view is not None and view != own.view):
+            raise SimError(
+                f"--driver {driver} sees {own.height}x{own.width} {own.view} images; drop --size/--view or give "
+                f"--size {own.height} --view {own.view}"
+            )
+        spec = own
     if workers < 1:
         raise SimError(f"--workers must be >= 1, got {workers}")
+    if latency_ms is not None:
+        latency_source = "fixed (--latency-ms)"
+    elif latency_from:
+        latency_ms, latency_source = 0.0, "replayed per step from --latency-from"
+    elif policy is not None:
+        latency_ms, latency_source = round(policy.median_act_ms(), 1), "the driver's median measured at startup"
+    else:
+        latency_ms, latency_source = 0.0, "none"
     noise_spec, noise_name = load_noise(noise, localizer)
     dyn_spec, dyn_name = load_dynamics(dynamics)
     replay = load_latency_replay(latency_from) if latency_from else None
@@ -250,6 +321,11 @@ def collect(
         "noise_model": noise_spec.to_dict() if noise_spec is not None else {},
         "dynamics_model": dyn_spec.to_dict() if dyn_spec is not None else {},
         "latency_replay": replay.to_dict() if replay is not None else {},
+        "latency_ms": float(latency_ms),
+        "driver": str(Path(driver).resolve()) if driver is not None else None,
+        "beta": float(beta),
+        "trusted_keys": [str(Path(k).resolve()) for k in trusted_keys] if trusted_keys is not None else None,
+        "allow_native": bool(allow_native),
     }
     towns = [
         layout.params if layout is not None else generate_town(s, scale, obstacles=obstacles, controls=mix).params
@@ -277,21 +353,43 @@ def collect(
             "image": "drawn from the estimated pose (what a policy sees on the road)",
             "label": "the expert's decision on the true state",
         }
+    if latency_ms or policy is not None:
+        meta["latency_ms"] = float(latency_ms)
+        meta["latency_source"] = latency_source
+    if policy is not None:
+        meta["driver"] = {
+            "bundle": cfg["driver"],
+            "name": policy.name,
+            "beta": float(beta),
+            "mixing": "per control step: the expert's action (with DART) with probability beta, else the bundle's",
+            "image": "the observation the bundle was given that step",
+            "label": "the expert's decision on the true state",
+            "provenance": policy.provenance(),
+        }
     t0 = time.perf_counter()
     total = frames if frames is not None else routes
     episodes = Counter()
     events = Counter()
     n_frames = n_eps = 0
-    with DatasetWriter(out, meta=meta) as w:
+    drove = Counter()
+    agree = 0
+    extra_columns = DRIVER_COLUMNS if policy is not None else ()
+    files = {"driver": cfg["driver"]} if policy is not None else {}
+    files |= {k: k for k in cfg["trusted_keys"] or () if policy is not None and Path(k).is_file()}
+    del policy  # the workers load their own copy
+    with DatasetWriter(out, meta=meta, extra_columns=extra_columns) as w:
         bar = progress(
             total=total, desc="collect", unit="frame" if frames else "route", disable=None if show_progress else True
         )
-        pairs = _pairs(cfg, Backend(backend, workers, ray_address))
+        pairs = _pairs(cfg, Backend(backend, workers, ray_address), files)
         try:
             for pair_eps in pairs:
                 for ep in pair_eps:
                     keep = len(ep.images) if frames is None else min(len(ep.images), frames - n_frames)
                     for i in range(keep):
+                        if extra_columns:
+                            drove[ep.context[i]["driver"]] += 1
+                            agree += ep.context[i]["policy_action"] == ACTIONS[ep.labels[i]]
                         w.add(
                             ep.images[i],
                             ep.labels[i],
@@ -323,6 +421,12 @@ def collect(
                 "workers": workers,
             }
         )
+        if extra_columns:
+            w.meta["driver"] |= {
+                "frames_by_driver": {k: drove[k] for k in ("expert", "policy")},
+                "policy_share": round(drove["policy"] / max(n_frames, 1), 4),
+                "policy_agreement": round(agree / max(n_frames, 1), 4),
+            }
         counts = dict(zip(ACTIONS, w.counts))
     return {**w.meta, "frames": n_frames, "class_counts": counts}
 
@@ -384,8 +488,10 @@ def _main(argv=None) -> int:
         f"({', '.join(CONTROL_PRESETS)}) or lights=0.4,stop=0.2,all_way=0.3",
     )
     ap.add_argument("--obstacles", type=int_in(0, 100), default=2, help="parked obstacles per generated town")
-    ap.add_argument("--view", default="camera", choices=VIEWS, help="path image view")
-    ap.add_argument("--size", type=SIZE_RANGE, default=64, help="image width and height in pixels")
+    ap.add_argument("--view", default=None, choices=VIEWS,
+                    help="path image view (default: the --driver's, else camera)")
+    ap.add_argument("--size", type=SIZE_RANGE, default=None,
+                    help="image width and height in pixels (default: the --driver's, else 64)")
     ap.add_argument(
         "--dart-prob", type=float_in(0, 1), default=0.0, help="probability that a step's steering is perturbed"
     )
@@ -403,11 +509,22 @@ def _main(argv=None) -> int:
                    help="vehicle dynamics preset or file; random: one plant per episode")
     g.add_argument("--latency-from", metavar="PROFILE.json", default=none,
                    help="delay the expert's actions by latencies replayed from an edge-profile report")
+    g.add_argument("--latency-ms", type=float_in(0, 10_000), default=none,
+                   help="fixed delay (ms) before every action takes effect (default: the --driver's median "
+                   "measured latency, else 0)")
+    g = ap.add_argument_group("a policy's own states (DAgger): the stored label stays the expert's")
+    g.add_argument("--driver", metavar="BUNDLE", default=none,
+                   help="a bundle (edge-export) that drives on a share 1 - BETA of the steps, seeing the stored image")
+    g.add_argument("--beta", type=float_in(0, 1), default=1.0,
+                   help="probability that a step's executed action is the expert's (needs --driver below 1)")
+    add_trust_args(ap)
     args = ap.parse_args(argv)
     args.frames, args.routes, args.layout = (getattr(args, k, None) for k in ("frames", "routes", "layout"))
     perturb = {k: getattr(args, k, None) for k in ("noise", "localizer", "dynamics", "latency_from")}
     files = [v for k, v in perturb.items() if v and k != "localizer" and Path(v).suffix.lower() in (".toml", ".json")]
-    check_output_dir(args.out, DATASET_OUTPUT, inputs=[args.layout, *files], force=args.force)
+    driver = getattr(args, "driver", None)
+    inputs = [args.layout, *files, driver, *(args.trusted_keys or [])]
+    check_output_dir(args.out, DATASET_OUTPUT, inputs=inputs, force=args.force)
     seeds = parse_town_seeds(args.town_seed)
     layout = TownLayout.load(args.layout) if args.layout else None
     if layout is None and max(seeds) >= HELD_OUT_TOWN_SEEDS_FROM:
@@ -433,12 +550,20 @@ def _main(argv=None) -> int:
         obstacles=args.obstacles,
         max_repeats=args.max_repeats,
         controls=args.controls,
+        driver=driver,
+        beta=args.beta,
+        latency_ms=getattr(args, "latency_ms", None),
+        **trust_kwargs(args),
         **perturb,
     )
     print(f"wrote {meta['frames']} frames from {meta['episodes']} routes to {args.out} in {meta['wall_s']} s")
     print(balance_table(meta["class_counts"]))
     ends = ", ".join(f"{k}: {v}" for k, v in sorted(meta["terminations"].items(), key=lambda kv: str(kv[0])))
     print(f"route endings: {ends}; infractions/collisions: {meta['infractions'] or 'none'}")
+    if "driver" in meta:
+        d = meta["driver"]
+        print(f"driven by the policy on {100 * d['policy_share']:.1f} % of the frames (beta {d['beta']:g}); "
+              f"it agreed with the expert's label on {100 * d['policy_agreement']:.1f} %")
     return 0
 
 
