@@ -251,7 +251,10 @@ def _fit(
         w = torch.where(counts > 0, counts.sum() / (NUM_ACTIONS * counts.clamp(min=1)), torch.zeros(()))
     steps = max(1, math.ceil(len(tr) / cfg.batch_size))
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.epochs * steps, pct_start=0.2)
+    # OneCycleLR divides by its warm-up length (0.2 * total - 1 steps), zero below 10 steps: a tiny run
+    # (one epoch of a few batches) gets a 10-step cycle it stops short of rather than a ZeroDivisionError.
+    total = max(cfg.epochs * steps, 10)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=total, pct_start=0.2)
     rows, best, best_state, best_epoch, stale = [], math.inf, None, 0, 0
     yv = y[torch.as_tensor(va)]
     for epoch in range(1, cfg.epochs + 1):
