@@ -355,7 +355,7 @@ def plot_rounds(state: dict, path) -> None:
     ax.plot(ks, [r["scores"]["driving_score_mean"] for r in state["rounds"]], "s--", label="driving score")
     ax.set_xlabel("DAgger round (0 = starting run)")
     ax.set_ylim(0, 105)
-    ax.set_xticks(ks)
+    ax.set_xticks(ks, [f"{r['round']}\nβ {r['beta']:g}" for r in state["rounds"]])
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
     cfg = state["config"]
