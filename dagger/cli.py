@@ -50,6 +50,9 @@ def build_parser() -> ArgumentParser:
     g.add_argument("--lr", type=float_in(0, 10, lo_open=True), default=None, help="peak learning rate (default: RUN's)")
     g.add_argument("--threads", type=int_in(1, 1024), default=None, help="training threads (default: RUN's)")
     g.add_argument("--fp32", action="store_true", help="export fp32 bundles instead of int8 (as make demo)")
+    g.add_argument("--min-agreement", type=float_in(0, 1), default=0.99,
+                   help="edge-export's parity threshold: a round fails when its bundle agrees with its checkpoint on "
+                   "fewer frames (labels of noisy observations leave more frames near a decision boundary)")
     g = p.add_argument_group("held-out suite")
     g.add_argument("--suite", metavar="FILE", default=None, help="a saved suite (edge-run --save-suite)")
     g.add_argument("--routes", type=int_in(1, 100_000), default=20, help="routes in the default suite")
@@ -75,7 +78,7 @@ def _main(argv: Sequence[str] | None) -> int:
         frames_per_round=a.frames_per_round, town_seeds=a.town_seed, dart_prob=a.dart_prob, seed=a.seed,
         noise=a.noise, localizer=a.localizer, dynamics=a.dynamics,
         latency_from=str(Path(a.latency_from).resolve()) if a.latency_from else None,
-        epochs=a.epochs, lr=a.lr, threads=a.threads, int8=not a.fp32,
+        epochs=a.epochs, lr=a.lr, threads=a.threads, int8=not a.fp32, min_agreement=a.min_agreement,
         suite=str(Path(a.suite).resolve()) if a.suite else None, routes=a.routes, suite_town_seed=a.suite_town_seed,
         latency_ms=a.latency_ms, maps=a.maps, workers=a.workers,
         trusted_keys=[str(Path(k).resolve()) for k in a.trusted_keys] if a.trusted_keys is not None else None,

@@ -64,6 +64,7 @@ class DaggerConfig:
     threads: int | None = None       # training threads
     int8: bool = True
     calib_size: int = 300
+    min_agreement: float = 0.99      # edge-export's parity threshold for each round's bundle
     suite: str | None = None         # a saved suite file; else the default held-out suite below
     routes: int = 20
     suite_town_seed: int = 1000
@@ -136,7 +137,7 @@ def _export(cfg: DaggerConfig, run: Path, calib: Path, out: Path) -> dict:
     from edgebc.export.bundle import export_bundle
 
     m = export_bundle(run, out, int8=cfg.int8, calib=calib if cfg.int8 else None, calib_size=cfg.calib_size,
-                      name=f"dagger-{out.parent.name}")
+                      min_agreement=cfg.min_agreement, name=f"dagger-{out.parent.name}")
     return {"precision": m["precision"], "parity": {k: c["agreement"] for k, c in m["parity"]["checks"].items()}}
 
 
@@ -196,7 +197,8 @@ def _load_state(out: Path, cfg: DaggerConfig) -> dict:
         raise DaggerError(f"--resume: {path} is not an edge-dagger {ROUNDS}")
     saved = state.get("config", {})
     # rounds and patience may grow on resume (go on for longer); everything else decides the data
-    free = ("rounds", "patience", "workers", "threads")
+    # the parity threshold only decides whether a bundle is accepted, never what it holds
+    free = ("rounds", "patience", "workers", "threads", "min_agreement")
     differ = [f.name for f in fields(DaggerConfig) if f.name not in free and saved.get(f.name) != getattr(cfg, f.name)]
     if differ:
         raise DaggerError(f"--resume: {out} was started with other settings ({', '.join(differ)} differ); "
