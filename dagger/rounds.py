@@ -115,7 +115,7 @@ def _collect(cfg: DaggerConfig, k: int, beta: float, driver: Path, out: Path) ->
     )
 
 
-def _train(cfg: DaggerConfig, data: Path, init: Path, out: Path) -> dict:
+def _train(cfg: DaggerConfig, data: Path, init: Path, out: Path) -> None:
     from edgebc.bc.train import TrainConfig, TrainError, train
 
     try:
@@ -128,17 +128,14 @@ def _train(cfg: DaggerConfig, data: Path, init: Path, out: Path) -> dict:
     tc.threads = cfg.threads if cfg.threads is not None else tc.threads
     if tc.epochs < 1:
         raise TrainError("--epochs must be >= 1 for a DAgger round")
-    r = train(tc, data, out)
-    return {"epochs_run": r.metrics["epochs_run"], "test_accuracy": r.metrics["test"]["accuracy"],
-            "wall_time_s": r.metrics["wall_time_s"]}
+    train(tc, data, out)
 
 
-def _export(cfg: DaggerConfig, run: Path, calib: Path, out: Path) -> dict:
+def _export(cfg: DaggerConfig, run: Path, calib: Path, out: Path) -> None:
     from edgebc.export.bundle import export_bundle
 
-    m = export_bundle(run, out, int8=cfg.int8, calib=calib if cfg.int8 else None, calib_size=cfg.calib_size,
-                      min_agreement=cfg.min_agreement, name=f"dagger-{out.parent.name}")
-    return {"precision": m["precision"], "parity": {k: c["agreement"] for k, c in m["parity"]["checks"].items()}}
+    export_bundle(run, out, int8=cfg.int8, calib=calib if cfg.int8 else None, calib_size=cfg.calib_size,
+                  min_agreement=cfg.min_agreement, name=f"dagger-{out.parent.name}")
 
 
 def _suite(cfg: DaggerConfig):
@@ -295,12 +292,18 @@ def _round(cfg: DaggerConfig, out: Path, k: int, beta: float, state: dict, bar, 
         rec["train_data"] = str(train_data)
         if not (run / "policy.pt").is_file():
             bar.set_postfix_str(f"round {k}: train (warm start from round {k - 1})")
-            rec["train"] = _train(cfg, train_data, Path(prev["run"]), run)
+            _train(cfg, train_data, Path(prev["run"]), run)
+        m = json.loads((run / "metrics.json").read_text())  # also when a resumed round trained before
+        rec["train"] = {"epochs_run": m["epochs_run"], "test_accuracy": m["test"]["accuracy"],
+                        "wall_time_s": m["wall_time_s"]}
         rec["run"] = str(run)
     bundle = d / "bundle"
     if not (bundle / "manifest.json").is_file():
         bar.set_postfix_str(f"round {k}: export")
-        rec["export"] = _export(cfg, Path(rec["run"]), Path(rec["train_data"]), bundle)
+        _export(cfg, Path(rec["run"]), Path(rec["train_data"]), bundle)
+    m = json.loads((bundle / "manifest.json").read_text())
+    parity = {c: v["agreement"] for c, v in m["parity"]["checks"].items()}
+    rec["export"] = {"precision": m["precision"], "parity": parity}
     rec["bundle"] = str(bundle)
     ev = d / "eval"
     if not (ev / "results.json").is_file():
