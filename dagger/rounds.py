@@ -326,7 +326,7 @@ def rounds_markdown(state: dict) -> str:
     for r in state["rounds"]:
         s = r["scores"]
         share = r.get("policy_share")
-        rows.append((r["round"], f"{r['beta']:g}", f"{r['frames_new']:,}" if r.get("frames_new") else "-",
+        rows.append((r["round"], f"{r['beta']:.3g}", f"{r['frames_new']:,}" if r.get("frames_new") else "-",
                      f"{100 * share:.0f} %" if share is not None else "-", f"{r['frames_total']:,}",
                      f"{s['success_rate_pct']:.1f} %", f"{s['driving_score_mean']:.1f}",
                      f"{s['completion_mean_pct']:.1f} %",
@@ -360,7 +360,7 @@ def plot_rounds(state: dict, path) -> None:
     ax.plot(ks, [r["scores"]["driving_score_mean"] for r in state["rounds"]], "s--", label="driving score")
     ax.set_xlabel("DAgger round (0 = starting run)")
     ax.set_ylim(0, 105)
-    ax.set_xticks(ks, [f"{r['round']}\nβ {r['beta']:g}" for r in state["rounds"]])
+    ax.set_xticks(ks, [f"{r['round']}\nβ {r['beta']:.3g}" for r in state["rounds"]])
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
     cfg = state["config"]
