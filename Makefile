@@ -23,14 +23,21 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 # The whole pipeline on its defaults: collect -> train -> export int8 -> profile -> drive held-out routes.
-DEMO ?= demo-out
-BIN  := $(VENV)/bin
+# With actors: the data holds the expert yielding to every scenario's walkers and cars, and the held-out routes
+# are driven once per scenario among light background traffic (6 x 6 = 36 episodes keeps the demo near 6 min
+# on 2 cores). `make demo SCENARIOS= TRAFFIC=none` is the actor-free world.
+DEMO         ?= demo-out
+SCENARIOS    ?= all
+TRAFFIC      ?= light
+DEMO_ROUTES  ?= 6
+BIN          := $(VENV)/bin
+ACTORS       := $(if $(SCENARIOS),--scenario $(SCENARIOS)) --traffic $(TRAFFIC)
 demo: venv
-	$(BIN)/edge-collect --out $(DEMO)/data --frames 20000 --town-seed 0-9 --dart-prob 0.1
+	$(BIN)/edge-collect --out $(DEMO)/data --frames 20000 --town-seed 0-9 --dart-prob 0.1 $(ACTORS)
 	$(BIN)/edge-train $(DEMO)/data --out $(DEMO)/run --backbone edgecnn --threads 2
 	$(BIN)/edge-export $(DEMO)/run --out $(DEMO)/bundle --int8 --calib $(DEMO)/data
 	$(BIN)/edge-profile $(DEMO)/bundle --profile cpu-2core --out $(DEMO)/profile
-	$(BIN)/edge-run $(DEMO)/bundle --routes 50 --out $(DEMO)/closed-loop
+	$(BIN)/edge-run $(DEMO)/bundle --routes $(DEMO_ROUTES) $(ACTORS) --out $(DEMO)/closed-loop
 	@$(PY) -m bench.demo_summary $(DEMO)
 
 test: venv lint browser

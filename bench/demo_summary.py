@@ -15,16 +15,45 @@ def _safety_line(agg: dict) -> str:
     by_class = agg.get("collisions_at_fault_by_class") or {}
     s = agg.get("safety") or {}
     fault = ", ".join(f"{k} {n}" for k, n in by_class.items()) or "-"
+    not_fault = sum((agg.get("collisions_not_at_fault_by_class") or {}).values())
     near = s.get("near_misses_per_km")
     ttc = s.get("ttc_min_s")
-    return (f"at fault: {fault}; near misses {'-' if near is None else f'{near:.2f}'} / km; "
+    return (f"at fault: {fault} (not at fault {not_fault}); near misses {'-' if near is None else f'{near:.2f}'} / km; "
             f"min TTC {'-' if ttc is None else f'{ttc:.1f} s'}")
+
+
+def _world_line(results: dict) -> str:
+    """What the routes were driven among: the scenarios and background traffic the suite recorded."""
+    suite, cfg = results.get("suite") or {}, results.get("config") or {}
+    scen = cfg.get("scenarios") or suite.get("scenarios") or []
+    traffic = cfg.get("traffic") or suite.get("traffic")
+    if isinstance(traffic, dict):
+        traffic = ", ".join(f"{k} {v:g}" for k, v in traffic.items())
+    return (f"{len(scen)} scenarios" if scen else "no scenario") + f"; traffic {traffic or 'none'}"
+
+
+def _per_scenario_line(episodes: list[dict]) -> str | None:
+    """Success per scenario and its at-fault collisions (None without scenarios): where a policy fails."""
+    groups: dict[str, list[dict]] = {}
+    for e in episodes:
+        if e.get("scenario"):
+            groups.setdefault(e["scenario"], []).append(e)
+    if not groups:
+        return None
+    parts = []
+    for name, eps in groups.items():
+        ok = sum(bool(e.get("success")) for e in eps)
+        hits = sum(bool(c.get("at_fault")) for e in eps for c in e.get("collisions", []))
+        parts.append(f"{name} {ok}/{len(eps)}" + (f" ({hits} at fault)" if hits else ""))
+    return ", ".join(parts)
 
 
 def summary(demo: Path) -> str:
     m = json.loads((demo / "run" / "metrics.json").read_text())
     p = json.loads((demo / "profile" / "profile.json").read_text())
-    r = json.loads((demo / "closed-loop" / "results.json").read_text())["aggregate"]
+    results = json.loads((demo / "closed-loop" / "results.json").read_text())
+    r = results["aggregate"]
+    per_scenario = _per_scenario_line(results.get("episodes") or [])
     lat = p["timing"]["latency_ms"]
     size = next(v["value"] for v in p["verdicts"] if v["budget"] == "model_size_mb")
     rows = [
@@ -46,8 +75,10 @@ def summary(demo: Path) -> str:
         ("policy process peak RSS / size", f"{p['memory']['peak_rss_mb']:.1f} MB / {size * 1000:.0f} kB"),
         (
             "closed loop: success rate",
-            f"{r['success_rate_pct']:.1f} %  over {r['episodes']} held-out routes, {r['km_driven']:.1f} km",
+            f"{r['success_rate_pct']:.1f} %  over {r['episodes']} held-out episodes, {r['km_driven']:.1f} km "
+            f"({_world_line(results)})",
         ),
+        *([("closed loop: success per scenario", per_scenario)] if per_scenario else []),
         (
             "closed loop: driving score / completion",
             f"{r['driving_score_mean']:.1f} / {r['completion_mean_pct']:.1f} %",
