@@ -22,14 +22,12 @@ def _safety_line(agg: dict) -> str:
             f"min TTC {'-' if ttc is None else f'{ttc:.1f} s'}")
 
 
-def _world_line(results: dict) -> str:
-    """What the routes were driven among: the scenarios and background traffic the suite recorded."""
-    suite, cfg = results.get("suite") or {}, results.get("config") or {}
-    scen = cfg.get("scenarios") or suite.get("scenarios") or []
-    traffic = cfg.get("traffic") or suite.get("traffic")
-    if isinstance(traffic, dict):
-        traffic = ", ".join(f"{k} {v:g}" for k, v in traffic.items())
-    return (f"{len(scen)} scenarios" if scen else "no scenario") + f"; traffic {traffic or 'none'}"
+def _world_line(episodes: list[dict]) -> str:
+    """What the routes were driven among: the scenarios and background traffic (recorded per episode)."""
+    scen = sorted({e["scenario"] for e in episodes if e.get("scenario")})
+    dens = [e["traffic"] for e in episodes if e.get("traffic")]
+    traffic = sorted({f"{d.get('walkers_per_km', 0):g} walkers + {d.get('cars_per_km', 0):g} cars / km" for d in dens})
+    return (f"{len(scen)} scenarios" if scen else "no scenario") + f"; traffic {' | '.join(traffic) or 'none'}"
 
 
 def _per_scenario_line(episodes: list[dict]) -> str | None:
@@ -76,7 +74,7 @@ def summary(demo: Path) -> str:
         (
             "closed loop: success rate",
             f"{r['success_rate_pct']:.1f} %  over {r['episodes']} held-out episodes, {r['km_driven']:.1f} km "
-            f"({_world_line(results)})",
+            f"({_world_line(results.get('episodes') or [])})",
         ),
         *([("closed loop: success per scenario", per_scenario)] if per_scenario else []),
         (
