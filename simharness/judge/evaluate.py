@@ -517,7 +517,7 @@ def build_parser() -> ArgumentParser:
         "--profile",
         metavar="NAME",
         help="device profile: its p99 latency budget is the in-loop latency, "
-        "its threads the runtime's, its control rate the loop's",
+        "its threads the runtime's, its control rate the loop's; several (A,B) or 'all' sweep them",
     )
     g.add_argument(
         "--measured-latency",
@@ -573,6 +573,17 @@ def build_parser() -> ArgumentParser:
     g.add_argument("--force", action="store_true", help="replace an --out folder that does not hold edge-run results")
     g.add_argument("--no-plots", action="store_true", help="skip the per-episode PNG maps")
     g.add_argument("--video", action="store_true", help="also write an MP4 per episode (path images beside the map)")
+    g = p.add_argument_group("sweeps (one row per value; the output folder is an edge-sweep's)")
+    g.add_argument(
+        "--sweep",
+        action="append",
+        metavar="AXIS=V1,V2",
+        help="run once per value of AXIS, every other option fixed: latency (ms, 'measured' or a profile name), "
+        "profile, noise, localizer, dynamics, control_hz, latency_ms; repeat for a grid",
+    )
+    sg = g.add_mutually_exclusive_group()
+    sg.add_argument("--resume", action="store_true", help="keep the sweep's finished episodes in --out, run the rest")
+    sg.add_argument("--fresh", action="store_true", help="start the sweep in --out over")
     add_trust_args(p)
     add_provider_arguments(p)
     return p
@@ -594,6 +605,13 @@ def _main(argv: Sequence[str] | None) -> int:
         raise EvalError("give either BUNDLE or --expert, not both")
     if not a.expert and not a.bundle and not a.save_suite:
         raise EvalError("nothing to drive: give a BUNDLE folder or --expert (see edge-run --help)")
+    from . import runsweep  # here, not at the top: the sweep machinery imports this module
+
+    sweep_axes = None
+    if runsweep.is_sweep(a):
+        sweep_axes = runsweep.axes_from_args(a)  # a many-valued --profile becomes an axis here
+    elif a.resume or a.fresh:
+        raise EvalError("--resume and --fresh continue or restart a sweep: give --sweep AXIS=V1,V2")
     latency_opts = (a.latency_ms, a.profile, a.measured_latency or None, a.latency_from)
     if sum(x is not None and x is not False for x in latency_opts) > 1:
         raise EvalError("choose one of --latency-ms, --profile, --measured-latency and --latency-from")
@@ -619,7 +637,7 @@ def _main(argv: Sequence[str] | None) -> int:
 
     name = "expert" if a.expert else (policy.name or Path(a.bundle).name) if policy else None
     out = Path(a.out or f"runs/edge-run-{name}")
-    if policy is not None or a.expert:
+    if (policy is not None or a.expert) and sweep_axes is None:  # a sweep checks its own --out
         inputs = [a.bundle, a.suite, a.town, a.profile, a.latency_from, *(a.trusted_keys or [])]
         inputs += [f for f in (a.noise, a.dynamics) if f and Path(f).suffix.lower() in (".toml", ".json")]
         check_output_dir(out, RESULTS_OUTPUT, inputs=inputs, force=a.force)
@@ -680,6 +698,8 @@ def _main(argv: Sequence[str] | None) -> int:
         latency_from=replay.source if replay is not None else None,
         latency_replay=replay.summary() if replay is not None else {},
     )
+    if sweep_axes is not None:
+        return runsweep.run_from_args(a, cfg, suite, sweep_axes, name, backend_from_args(a, a.workers))
     results = evaluate(suite, cfg, out, workers=a.workers, backend=backend_from_args(a, a.workers))
     lat = "measured per frame" if a.measured_latency else f"{latency:g} ms ({source})"
     used = cfg.bundle_provenance.get("providers")

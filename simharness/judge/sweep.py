@@ -31,14 +31,24 @@ from pathlib import Path
 from typing import Sequence
 
 from edgebc.runtime.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
-from edgebc.runtime.cli import ArgumentParser, progress, run_cli
+from edgebc.runtime.cli import ArgumentParser, add_trust_args, progress, run_cli
 from edgebc.runtime.outputs import OutputKind, check_output_dir
 
 from ..pool import Backend, add_backend_args, backend_from_args, run_tasks
 from .report import markdown_table
 from .scoring import EpisodeResult, aggregate
 from .suite import RouteCase, make_env
-from .sweepspec import AXES, PolicyRef, Sweep, SweepError, config_key, folder_digest, load_sweep
+from .sweepspec import (
+    AXES,
+    MEASURED,
+    PolicyRef,
+    Sweep,
+    SweepError,
+    config_key,
+    folder_digest,
+    load_sweep,
+    parse_controls,
+)
 
 OUTPUT_FORMAT = "edgebc.sweep_output"
 OUTPUT_FORMAT_VERSION = 1
@@ -51,8 +61,20 @@ METRICS = (
     ("collisions_per_km", "collisions_per_km", "collisions / km"),
     ("infractions_per_km", "infractions_per_km", "infractions / km"),
 )
+#: Metrics in the tables but not the plots: compliance per controlled approach.
+TABLE_METRICS = (
+    ("stop_sign_violation_pct", "stop_sign_violation_pct", "stop signs run %"),
+    ("red_light_violation_pct", "red_light_violation_pct", "red lights run %"),
+)
+RESULTS_FORMAT = "edgebc.sweep_results"
 #: Envs a worker keeps (per town and control settings): building a town costs about a second.
 ENV_CACHE = 3
+#: Loaded drivers a worker keeps (per bundle and the settings a driver depends on).
+DRIVER_CACHE = 4
+#: RunConfig fields that change the world or the loop but never how a driver is built.
+EPISODE_ONLY = {"control_hz", "latency_ms", "latency_source", "per_frame_latency", "max_time_s", "plots", "video",
+                "suite", "noise", "noise_model", "dynamics", "dynamics_model", "latency_from", "latency_replay",
+                "bundle_provenance"}
 
 
 @dataclass(frozen=True)
@@ -64,22 +86,29 @@ class EpisodeTask:
     case: RouteCase
     run: dict  # RunConfig fields
     env: dict  # extra DrivingEnv arguments from axes
+    load: dict = None  # how the bundle is loaded (trusted keys, native code, providers): speed, not decisions
 
 
 # ---- expansion -------------------------------------------------------------------------------
 
 
-def expand(sweep: Sweep) -> tuple[list[dict], dict[str, str]]:
-    """Every episode of the sweep as ``{"key", "config", "task"}``, and the bundle folders to ship by name."""
+def expand(sweep: Sweep, measured: dict[str, float] | None = None) -> tuple[list[dict], dict[str, str]]:
+    """Every episode of the sweep as ``{"key", "config", "task"}``, and the files to ship by name.
+
+    ``measured`` maps a bundle digest to its median measured latency (ms) for ``latency = "measured"``; a bundle
+    missing from it is measured now and added, so the caller can keep the values for a resume."""
     from edgebc.runtime import load
 
-    files, specs, digests = {}, {}, {}
+    measured = {} if measured is None else measured
+    files, specs, digests, policies = {}, {}, {}, {}
     for p in sweep.policies:
         if not p.expert:
-            policy = load(p.bundle, threads=1)  # a broken bundle fails here, before any episode runs
-            specs[p.label] = policy.spec.to_dict()
+            # a broken bundle fails here, before any episode runs
+            policies[p.label] = load(p.bundle, threads=1, **_trust(sweep.load))
+            specs[p.label] = policies[p.label].spec.to_dict()
             digests[p.label] = folder_digest(p.bundle)
             files[f"bundle:{digests[p.label]}"] = p.bundle
+    files |= {k: k for k in sweep.load.get("trusted_keys") or () if Path(k).is_file()}
     layouts = {}
     episodes = []
     for p in sweep.policies:
@@ -87,9 +116,12 @@ def expand(sweep: Sweep) -> tuple[list[dict], dict[str, str]]:
             for seed in sweep.seeds:
                 cases, plan = sweep.cases(combo, seed)
                 for case in cases:
-                    run = {"control_hz": 10.0, "latency_ms": 0.0, "threads": sweep.run["threads"],
-                           "max_time_s": sweep.run["max_time_s"]} | plan.run
-                    run |= {"expert": p.expert, "image_spec": specs.get(p.label, {})}
+                    run = {"control_hz": 10.0, "latency_ms": 0.0, "threads": sweep.run.get("threads", 1),
+                           "max_time_s": sweep.run.get("max_time_s")} | plan.run
+                    run |= {"expert": p.expert, "image_spec": specs.get(p.label, run.get("image_spec", {}))}
+                    if run["latency_ms"] == MEASURED:
+                        run["latency_ms"] = 0.0 if p.expert else _measured(policies[p.label], digests[p.label],
+                                                                           measured)
                     if case.town_file:
                         layouts.setdefault(case.town_file, _file_digest(case.town_file))
                     config = {
@@ -102,11 +134,25 @@ def expand(sweep: Sweep) -> tuple[list[dict], dict[str, str]]:
                     key = config_key(config)
                     name = None if p.expert else f"bundle:{digests[p.label]}"
                     episodes.append({"key": key, "policy": p.label, "axes": combo, "seed": seed, "config": config,
-                                     "task": EpisodeTask(key, name, case, run, plan.env)})
+                                     "task": EpisodeTask(key, name, case, run, plan.env, sweep.load)})
     seen = set()
     unique = [e for e in episodes if not (e["key"] in seen or seen.add(e["key"]))]
     files |= {f: f for f in layouts}
+    if any(e["config"]["run"].get("latency_from") for e in unique):
+        files |= {f: f for f in {e["config"]["run"]["latency_from"] for e in unique} - {None}}
     return unique, files
+
+
+def _trust(load_options: dict) -> dict:
+    return {"trusted_keys": load_options.get("trusted_keys"), "allow_native": bool(load_options.get("allow_native"))}
+
+
+def _measured(policy, digest: str, measured: dict[str, float]) -> float:
+    if digest not in measured:
+        from .evaluate import median_latency_ms
+
+        measured[digest] = median_latency_ms(policy)
+    return measured[digest]
 
 
 def _file_digest(path: str) -> str:
@@ -129,16 +175,19 @@ class SweepWorker:
         self.drivers: dict[str, object] = {}
         self.envs: OrderedDict = OrderedDict()
 
-    def driver(self, name: str | None, threads: int):
-        from .evaluate import ExpertDriver, PolicyDriver
+    def driver(self, cfg):
+        """The driver ``edge-run`` would build for ``cfg`` (so every option it wraps a policy with holds here),
+        kept per bundle and driver-relevant settings: loading a bundle again for every episode would cost more
+        than many episodes."""
+        from .evaluate import make_driver
 
-        if name is None:
-            return ExpertDriver()
-        if name not in self.drivers:
-            from edgebc.runtime import load
-
-            self.drivers[name] = PolicyDriver(load(self.files.get(name, name), threads=threads))
-        return self.drivers[name]
+        key = json.dumps({k: v for k, v in cfg.to_dict().items() if k not in EPISODE_ONLY}, sort_keys=True,
+                         default=str)
+        if key not in self.drivers:
+            self.drivers[key] = make_driver(cfg)
+            while len(self.drivers) > DRIVER_CACHE:
+                self.drivers.pop(next(iter(self.drivers)))
+        return self.drivers[key]
 
     def env(self, case: RouteCase, kwargs: dict):
         key = (case.town_key, json.dumps({k: str(v) for k, v in kwargs.items()}, sort_keys=True))
@@ -164,10 +213,16 @@ def _episode_task(worker, task: EpisodeTask) -> dict:
     from .evaluate import RunConfig, env_kwargs, run_episode
 
     w: SweepWorker = worker.state
-    cfg = RunConfig(bundle=worker.path(task.policy), latency_source="fixed (sweep)", plots=False, **task.run)
+    load = dict(task.load or {})
+    if load.get("trusted_keys") is not None:  # the worker's copies on a Ray node
+        load["trusted_keys"] = [worker.path(k) for k in load["trusted_keys"]]
+    run = dict(task.run)
+    if run.get("latency_from"):
+        run["latency_from"] = worker.path(run["latency_from"])
+    cfg = RunConfig(bundle=worker.path(task.policy), latency_source="fixed (sweep)", plots=False, **load, **run)
     case = task.case if not task.case.town_file else _with_town_file(task.case, worker.path(task.case.town_file))
     env = w.env(case, env_kwargs(cfg) | task.env)
-    return run_episode(case, cfg, w.driver(task.policy, cfg.threads), None, env=env)
+    return run_episode(case, cfg, w.driver(cfg), None, env=env)
 
 
 def _with_town_file(case: RouteCase, path: str) -> RouteCase:
@@ -192,7 +247,7 @@ def open_output(out: Path, resume: bool, fresh: bool = False, inputs=()) -> dict
         if not OUTPUT.recognises(out):
             raise SweepError(f"--out {out} is not empty and not an edge-sweep output: choose another folder")
         if fresh:
-            for name in (RECORDS, "results.csv", "results.md", "sweep.json"):
+            for name in (RECORDS, "results.csv", "results.md", "results.json", "sweep.json"):
                 (out / name).unlink(missing_ok=True)
             shutil.rmtree(out / "plots", ignore_errors=True)
         elif not resume:
@@ -255,26 +310,38 @@ def mean_ci(values: Sequence[float]) -> tuple[float | None, float | None, float 
 
 
 def results_rows(sweep: Sweep, episodes: list[dict], records: dict[str, dict]) -> list[dict]:
-    """One row per policy x combination: the mean and CI of each metric over seed replicates."""
+    """One row per policy x combination: the mean and CI of each metric over seed replicates.
+
+    A row also holds the latency and control rate its episodes ran at (an axis such as ``latency = "measured"``
+    or ``profile`` names them only indirectly), and the mean of every other per-km figure of the aggregate
+    (``<name>_per_km``, from the episodes' numeric ``extra`` counts)."""
     fields = EpisodeResult.__dataclass_fields__
     groups: dict[tuple, dict[int, list]] = OrderedDict()
     errors: dict[tuple, int] = {}
+    settings: dict[tuple, dict] = {}
     for e in episodes:
         gk = (e["policy"], json.dumps(e["axes"], sort_keys=True))
         groups.setdefault(gk, {})
+        run = e["config"]["run"]
+        settings.setdefault(gk, {"latency_ms_used": run.get("latency_ms"), "control_hz_used": run.get("control_hz")})
         r = records.get(e["key"])
         if r is None or "error" in r:
             errors[gk] = errors.get(gk, 0) + (r is not None)
             continue
-        groups[gk].setdefault(e["seed"], []).append(EpisodeResult(**{k: r["episode"][k] for k in fields}))
+        groups[gk].setdefault(e["seed"], []).append(
+            EpisodeResult(**{k: r["episode"][k] for k in fields if k in r["episode"]}))
     rows = []
     for (policy, axes_json), by_seed in groups.items():
         per_seed = [aggregate(v) for _, v in sorted(by_seed.items())]
         row = {"policy": policy, **json.loads(axes_json), "seeds": len(per_seed),
-               "episodes": sum(a["episodes"] for a in per_seed), "errors": errors.get((policy, axes_json), 0)}
-        for name, key, _ in METRICS:
+               "episodes": sum(a["episodes"] for a in per_seed), "errors": errors.get((policy, axes_json), 0),
+               **settings[(policy, axes_json)]}
+        for name, key, _ in METRICS + TABLE_METRICS:
             m, lo, hi = mean_ci([a.get(key) for a in per_seed])
             row |= {name: _r(m), f"{name}_ci_low": _r(lo), f"{name}_ci_high": _r(hi)}
+        known = {key for _, key, _ in METRICS + TABLE_METRICS}
+        for key in sorted({k for a in per_seed for k in a if k.endswith("_per_km") and k not in known}):
+            row[key] = _r(mean_ci([a.get(key) for a in per_seed])[0])
         rows.append(row)
     return rows
 
@@ -284,8 +351,9 @@ def _r(v):
 
 
 def results_csv(rows: list[dict], axes: list[str]) -> str:
-    cols = ["policy", *axes, "seeds", "episodes", "errors"]
-    cols += [c for name, _, _ in METRICS for c in (name, f"{name}_ci_low", f"{name}_ci_high")]
+    cols = ["policy", *axes, "seeds", "episodes", "errors", "latency_ms_used", "control_hz_used"]
+    cols += [c for name, _, _ in METRICS + TABLE_METRICS for c in (name, f"{name}_ci_low", f"{name}_ci_high")]
+    cols += sorted({k for r in rows for k in r if k.endswith("_per_km") and k not in cols})
     buf = io.StringIO()
     w = csv.DictWriter(buf, cols, extrasaction="ignore", lineterminator="\n")
     w.writeheader()
@@ -300,13 +368,22 @@ def results_markdown(sweep: Sweep, rows: list[dict], axes: list[str], backend: s
             return "-"
         return f"{m:.1f}" if lo is None else f"{m:.1f} [{lo:.1f}, {hi:.1f}]"
 
-    header = ["policy", *axes, "seeds", "episodes", "errors", *(label for _, _, label in METRICS)]
-    body = [[r["policy"], *(r.get(a) for a in axes), r["seeds"], r["episodes"], r["errors"],
-             *(cell(r, name) for name, _, _ in METRICS)] for r in rows]
+    # the latency and rate actually used, where an axis names them indirectly
+    shown = [(k, label) for k, label, axis_names in (("latency_ms_used", "latency ms", ("latency", "profile")),
+                                                     ("control_hz_used", "control Hz", ("profile",)))
+             if any(a in axes for a in axis_names)]
+    header = ["policy", *axes, *(label for _, label in shown), "seeds", "episodes", "errors",
+              *(label for _, _, label in METRICS + TABLE_METRICS)]
+    body = [[r["policy"], *(r.get(a) for a in axes), *(_g(r.get(k)) for k, _ in shown), r["seeds"], r["episodes"],
+             r["errors"], *(cell(r, name) for name, _, _ in METRICS + TABLE_METRICS)] for r in rows]
     return (f"# edge-sweep {sweep.name}\n\n"
             f"{len(rows)} rows; each metric is the mean over seed replicates with a 95 % confidence interval "
             f"(Student's t) in brackets where there are two or more. Backend: {backend}.\n\n"
             + markdown_table(header, body) + "\n")
+
+
+def _g(v) -> str:
+    return "-" if v is None else f"{v:g}"
 
 
 def axis_plots(rows: list[dict], axes: list[str]) -> dict[str, bytes]:
@@ -321,6 +398,7 @@ def axis_plots(rows: list[dict], axes: list[str]) -> dict[str, bytes]:
         values = sorted({r[axis] for r in rows}, key=lambda v: (isinstance(v, str), v))
         if len(values) < 2:
             continue
+        categorical = any(isinstance(v, str) for v in values)  # e.g. latency = [0, "measured", "jetson-nano"]
         lines: dict[str, list[dict]] = OrderedDict()
         for r in rows:
             label = ", ".join([r["policy"]] + [f"{a}={r[a]}" for a in axes if a != axis])
@@ -329,15 +407,15 @@ def axis_plots(rows: list[dict], axes: list[str]) -> dict[str, bytes]:
         for ax, (name, _, label) in zip(axs[0], METRICS):
             for line, rs in lines.items():
                 rs = sorted(rs, key=lambda r: values.index(r[axis]))
-                xs = [values.index(r[axis]) if isinstance(values[0], str) else r[axis] for r in rs]
+                xs = [values.index(r[axis]) if categorical else r[axis] for r in rs]
                 ys = [r[name] if r[name] is not None else math.nan for r in rs]
                 lo = [(y - r[f"{name}_ci_low"]) if r[f"{name}_ci_low"] is not None else 0 for y, r in zip(ys, rs)]
                 hi = [(r[f"{name}_ci_high"] - y) if r[f"{name}_ci_high"] is not None else 0 for y, r in zip(ys, rs)]
                 ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=line)
             ax.set_xlabel(axis)
             ax.set_title(label)
-            if isinstance(values[0], str):
-                ax.set_xticks(range(len(values)), values)
+            if categorical:
+                ax.set_xticks(range(len(values)), [str(v) for v in values])
         axs[0][0].legend(fontsize=7)
         fig.tight_layout()
         buf = io.BytesIO()
@@ -356,12 +434,14 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, backend: Backend, resume: bo
     out = Path(out)
     inputs = [sweep.source, sweep.suite.get("file"), sweep.suite.get("town_file"),
               *(p.bundle for p in sweep.policies)]
+    inputs += [f for f in sweep.load.get("trusted_keys") or ()]
     check_output_dir(out, OUTPUT, inputs=inputs, force=True)  # before the bundles load: a bad --out fails first
-    episodes, files = expand(sweep)
+    measured = _earlier_measurements(out) if resume else {}
+    episodes, files = expand(sweep, measured)
     records = open_output(out, resume, fresh, inputs)
     axes = [a for a in AXES if a in sweep.axes]
     marker = {"format": OUTPUT_FORMAT, "format_version": OUTPUT_FORMAT_VERSION, "sweep": sweep.to_dict(),
-              "episodes": len(episodes)}
+              "episodes": len(episodes), "measured_latency_ms": measured}
     atomic_write_json(out / "sweep.json", marker)
     todo = [e for e in episodes if "episode" not in records.get(e["key"], {})]
     by_key = {e["key"]: e for e in episodes}
@@ -387,12 +467,25 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, backend: Backend, resume: bo
         log.close()
         bar.close()
     rows = results_rows(sweep, episodes, records)
+    summary = {"episodes": len(episodes), "ran": ran, "skipped": len(episodes) - len(todo), "errors": failed}
+    atomic_write_json(out / "results.json", {"format": RESULTS_FORMAT, "format_version": 1, "sweep": sweep.to_dict(),
+                                             "axes": axes, "backend": backend.kind, "measured_latency_ms": measured,
+                                             **summary, "rows": rows})
     atomic_write_text(out / "results.csv", results_csv(rows, axes))
     atomic_write_text(out / "results.md", results_markdown(sweep, rows, axes, backend.kind))
     for rel, png in axis_plots(rows, axes).items():
         atomic_write_bytes(out / rel, png)
-    return {"episodes": len(episodes), "ran": ran, "skipped": len(episodes) - len(todo), "errors": failed,
-            "rows": rows, "out": str(out)}
+    return summary | {"rows": rows, "out": str(out), "axes": axes}
+
+
+def _earlier_measurements(out: Path) -> dict[str, float]:
+    """The latencies an earlier run of this sweep measured (``latency = "measured"``), by bundle digest: a resume
+    drives at the same values, so its episodes keep their keys."""
+    try:
+        marker = json.loads((out / "sweep.json").read_text(encoding="utf-8"))
+        return {str(k): float(v) for k, v in (marker.get("measured_latency_ms") or {}).items()}
+    except (OSError, ValueError, TypeError, AttributeError):
+        return {}
 
 
 # ---- CLI -------------------------------------------------------------------------------------
@@ -411,7 +504,11 @@ def build_parser() -> ArgumentParser:
     g.add_argument("--fresh", action="store_true", help="start over: remove an earlier edge-sweep's files in --out")
     p.add_argument("--workers", type=int, default=min(4, os.cpu_count() or 1),
                    help="parallel worker processes (with --backend ray and no address: the local instance's CPUs)")
+    p.add_argument("--controls", metavar="MIX", default=None,
+                   help="junction control mix of the generated towns, overriding the file's suite.controls: a preset "
+                   "(default, eval, all) or lights=0.4,stop=0.2,all_way=0.3 (default: the file's, else eval)")
     add_backend_args(p)
+    add_trust_args(p)
     return p
 
 
@@ -421,13 +518,24 @@ def _main(argv: Sequence[str] | None) -> int:
         raise SweepError(f"--workers must be >= 1, got {a.workers}")
     backend = backend_from_args(a, a.workers)
     sweep = load_sweep(a.spec)
+    if a.controls is not None:
+        if sweep.suite.get("file") or sweep.suite.get("town_file"):
+            raise SweepError("--controls sets the junctions of generated towns: this sweep drives a suite or layout "
+                             "file, whose own controls stand")
+        sweep.suite["controls"] = parse_controls(a.controls, "--controls")
+    if a.trusted_keys is not None:
+        missing = [k for k in a.trusted_keys if not Path(k).is_file()]
+        if missing:
+            raise SweepError(f"--trusted-keys: no such file: {missing[0]}")
+    sweep.load = {"trusted_keys": [str(Path(k).resolve()) for k in a.trusted_keys] if a.trusted_keys is not None
+                  else None, "allow_native": a.allow_native}
     out = Path(a.out or f"runs/edge-sweep-{sweep.name}")
     res = run_sweep(sweep, out, backend, resume=a.resume, fresh=a.fresh)
     print(f"edge-sweep {sweep.name}: {res['episodes']} episodes ({res['skipped']} kept from before, {res['ran']} run, "
           f"{res['errors']} errors) on {backend.kind}")
     axes = [x for x in AXES if x in sweep.axes]
     print(results_markdown(sweep, res["rows"], axes, backend.kind).split("\n\n", 2)[2], end="")
-    print(f"results: {out / 'results.csv'}  {out / 'results.md'}  records: {out / RECORDS}")
+    print(f"results: {out / 'results.csv'}  {out / 'results.md'}  {out / 'results.json'}  records: {out / RECORDS}")
     return 0
 
 

@@ -11,10 +11,15 @@ A sweep file (TOML)::
     town_seeds = "1000-1003"            # ... or generated towns (a list or a range), pooled in each row,
     routes_per_town = 2                 #     this many routes in each, per seed replicate
     # town_file = "layout.json"         #     or routes in one layout file
+    # controls = "eval"                 # junction control mix of generated towns (edge-run's --controls)
 
     [axes]                              # every combination is one row of the results
     latency_ms = [0, 100, 200]
     control_hz = [10, 5]
+    # latency = [0, "measured", "jetson-nano"]  # ms, the bundle's median measured latency, or a profile's budget
+    # profile = ["jetson-nano", "raspberry-pi-5"]  # a device profile's latency budget and control rate
+    # noise = ["none", "consumer"]      # localization presets or files; localizer = ["raw", "fused"]
+    # dynamics = ["nominal", "wet"]     # vehicle dynamics presets or files
     # town_seed = [1000, 1001]          # one row per town instead of pooling them
     # town_scale = ["small", "town01"]
 
@@ -24,7 +29,11 @@ A sweep file (TOML)::
 
 Axes plug in by registration: ``register_axis(Axis(...))`` adds a typed key under ``[axes]`` and says how a
 value changes an episode (its suite, its ``RunConfig`` fields, or extra ``DrivingEnv`` arguments). Axes that
-arrive later (scenario, traffic density, noise, dynamics, device profile) are one registration each.
+arrive later (scenario, traffic density, ...) are one registration each. An axis may also check and normalise
+its values when the file is read (``prepare``: a preset name checked, a file path resolved against the file).
+
+``Sweep.run`` holds the fixed settings of every episode: any ``RunConfig`` field (``edge-run --sweep`` puts
+all of its own options there, so a flag edge-run gains works in sweeps too); axes change them per combination.
 
 A seed replicate is a fresh draw of everything random in an episode. With generated towns that includes
 its routes: replicate ``s`` drives route indices ``s*R .. s*R+R-1`` of every town (``R`` routes per town).
@@ -47,8 +56,9 @@ import msgspec
 from edgebc.runtime.errors import EdgeBCError
 from edgebc.runtime.versioned import describe_validation_error
 
-from ..world.town import SCALES
-from .suite import HELD_OUT_TOWN_SEEDS_FROM, RouteCase, Suite, SuiteError, episode_seed
+from ..errors import SimError
+from ..world.town import SCALES, ControlMix
+from .suite import DEFAULT_EVAL_CONTROLS, HELD_OUT_TOWN_SEEDS_FROM, RouteCase, Suite, SuiteError, episode_seed
 
 
 class SweepError(EdgeBCError):
@@ -80,6 +90,9 @@ class Axis:
     apply: Callable[[EpisodePlan, Any], None]
     help: str = ""
     suite_level: bool = False  # it changes which routes are drawn (so it cannot vary a pinned suite file)
+    #: ``prepare(value, base) -> value``: checks a value when the sweep is read (a bad one raises an EdgeBCError)
+    #: and may normalise it (a file resolved against ``base``, the sweep file's folder).
+    prepare: Callable[[Any, Path], Any] | None = None
 
 
 AXES: dict[str, Axis] = {}
@@ -107,6 +120,120 @@ register_axis(Axis("town_seed", Annotated[int, msgspec.Meta(ge=0)], lambda p, v:
 register_axis(Axis("town_scale", Literal[tuple(sorted(SCALES))], _set("suite", "town_scale"),
                    "town generator scale", suite_level=True))
 
+#: A ``latency`` value resolved per policy when the sweep expands: the bundle's median measured act() latency
+#: (the expert's is 0), measured once and kept in the output folder so a resumed sweep keys episodes alike.
+MEASURED = "measured"
+
+
+def _profile(name: str):
+    from edgebc.runtime.device import load_profile
+
+    return load_profile(name)
+
+
+def _prepare_latency(value, base: Path):
+    if isinstance(value, str) and value != MEASURED:
+        try:
+            float(value)
+        except ValueError:
+            _profile(value)  # an unknown profile is one line naming the packaged ones
+        else:
+            raise SweepError(f"a latency is a number of ms >= 0, {MEASURED!r} or a device profile name")
+    return value
+
+
+def _apply_latency(plan: EpisodePlan, value) -> None:
+    if isinstance(value, str) and value != MEASURED:
+        value = _profile(value).budget.latency_p99_ms
+    plan.run["latency_ms"] = value
+
+
+def _prepare_profile(value: str, base: Path) -> str:
+    _profile(value)
+    return value
+
+
+def _apply_profile(plan: EpisodePlan, name: str) -> None:
+    # as edge-run --profile: the budget's p99 latency in the loop, at the profile's control rate (its thread
+    # count only changes speed, not results, so the sweep's own threads stay)
+    budget = _profile(name).budget
+    plan.run |= {"latency_ms": budget.latency_p99_ms, "control_hz": budget.control_rate_hz}
+
+
+def _perturbation_file(value: str, base: Path) -> str:
+    path = Path(value)
+    if path.suffix.lower() in (".toml", ".json") and not path.is_absolute() and (base / path).is_file():
+        return str((base / path).resolve())
+    return value
+
+
+def _prepare_noise(value: str, base: Path) -> str:
+    from ..perturb import load_noise
+
+    value = _perturbation_file(value, base)
+    load_noise(value)
+    return value
+
+
+def _apply_noise(plan: EpisodePlan, value: str) -> None:
+    from ..perturb import load_noise
+
+    localizer = (plan.run.get("noise_model") or {}).get("localizer")  # the fixed --localizer holds
+    spec, label = load_noise(value, localizer)
+    plan.run |= {"noise": label, "noise_model": spec.to_dict()}
+
+
+def _apply_localizer(plan: EpisodePlan, value: str) -> None:
+    from ..perturb import load_noise
+
+    if plan.run.get("noise_model"):
+        plan.run["noise_model"] = plan.run["noise_model"] | {"localizer": value}
+    else:
+        spec, label = load_noise(None, value)
+        plan.run |= {"noise": label, "noise_model": spec.to_dict()}
+
+
+def _prepare_dynamics(value: str, base: Path) -> str:
+    from ..perturb import load_dynamics
+
+    value = _perturbation_file(value, base)
+    load_dynamics(value)
+    return value
+
+
+def _apply_dynamics(plan: EpisodePlan, value: str) -> None:
+    from ..perturb import load_dynamics
+
+    spec, label = load_dynamics(value)
+    plan.run |= {"dynamics": label, "dynamics_model": spec.to_dict() if spec is not None else {}}
+
+
+register_axis(Axis("latency", Annotated[float, msgspec.Meta(ge=0.0)] | str, _apply_latency,
+                   f"in-loop latency: ms, {MEASURED!r} (the bundle's median measured latency) or a device profile "
+                   "name (its p99 budget)", prepare=_prepare_latency))
+register_axis(Axis("profile", str, _apply_profile,
+                   "device profile: its p99 latency budget in the loop at its control rate (as edge-run --profile)",
+                   prepare=_prepare_profile))
+register_axis(Axis("noise", str, _apply_noise, "localization noise preset or file (edge-run --noise)",
+                   prepare=_prepare_noise))
+register_axis(Axis("localizer", Literal["raw", "fused"], _apply_localizer,
+                   "use the GNSS fixes raw or fused with odometry (edge-run --localizer)"))
+register_axis(Axis("dynamics", str, _apply_dynamics, "vehicle dynamics preset or file (edge-run --dynamics)",
+                   prepare=_prepare_dynamics))
+
+
+def _register_safety_filter_axis() -> None:
+    """``safety_filter = ["off", "on"]`` once the closed-loop judge can wrap a policy in the runtime safety filter
+    (``RunConfig.safety_filter``); without it the axis does not exist and naming it is the unknown-axis error."""
+    from .evaluate import RunConfig
+
+    if "safety_filter" in RunConfig.__dataclass_fields__:
+        register_axis(Axis("safety_filter", Literal["off", "on"], lambda p, v: p.run.update(safety_filter=v == "on"),
+                           "wrap the policy in the runtime safety filter (edge-run --safety-filter)"))
+
+
+_register_safety_filter_axis()
+
 
 # ---- the schema ------------------------------------------------------------------------------
 
@@ -117,6 +244,7 @@ class SuiteSpec(msgspec.Struct, forbid_unknown_fields=True):
     routes_per_town: Annotated[int, msgspec.Meta(ge=1)] = 2
     town_scale: Literal[tuple(sorted(SCALES))] | None = None
     town_file: str | None = None
+    controls: str | dict | None = DEFAULT_EVAL_CONTROLS
 
 
 class RunSpec(msgspec.Struct, forbid_unknown_fields=True):
@@ -187,7 +315,12 @@ class PolicyRef:
 
 @dataclass
 class Sweep:
-    """A validated sweep file, with paths resolved against the file's folder."""
+    """A validated sweep file, with paths resolved against the file's folder.
+
+    ``run``: the fixed ``RunConfig`` settings of every episode (axes change them per combination). ``pinned``:
+    the routes of an in-memory suite (``edge-run --sweep``'s), driven instead of ``suite``'s. ``load``: how
+    bundles are loaded (``trusted_keys``, ``allow_native``, ``execution``): it changes speed, never decisions,
+    so it is not part of an episode's key."""
 
     name: str
     policies: list[PolicyRef]
@@ -196,10 +329,15 @@ class Sweep:
     axes: dict[str, list]
     run: dict
     source: str = ""
+    pinned: list[RouteCase] | None = None
+    load: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "policies": [p.__dict__ for p in self.policies], "seeds": self.seeds,
-                "suite": self.suite, "axes": self.axes, "run": self.run, "source": self.source}
+        d = {"name": self.name, "policies": [p.__dict__ for p in self.policies], "seeds": self.seeds,
+             "suite": self.suite, "axes": self.axes, "run": self.run, "source": self.source}
+        if self.pinned is not None:
+            d["pinned"] = [c.to_dict() for c in self.pinned]
+        return d
 
     @property
     def combos(self) -> list[dict[str, Any]]:
@@ -209,12 +347,12 @@ class Sweep:
 
     def cases(self, combo: dict[str, Any], seed: int) -> tuple[list[RouteCase], EpisodePlan]:
         """The routes of one combination and seed replicate, and what its axes set for each episode."""
-        plan = EpisodePlan(suite={k: v for k, v in self.suite.items() if k != "file"})
+        plan = EpisodePlan(suite={k: v for k, v in self.suite.items() if k != "file"}, run=dict(self.run))
         for name, value in combo.items():
             AXES[name].apply(plan, value)
-        if self.suite.get("file"):
-            pinned = Suite.load(self.suite["file"])
-            return [c if seed == 0 else replace(c, seed=_replicate_seed(c.seed, seed)) for c in pinned.cases], plan
+        if self.pinned is not None or self.suite.get("file"):
+            pinned = self.pinned if self.pinned is not None else Suite.load(self.suite["file"]).cases
+            return [c if seed == 0 else replace(c, seed=_replicate_seed(c.seed, seed)) for c in pinned], plan
         s = plan.suite
         per = int(s["routes_per_town"])
         if s.get("town_file"):
@@ -222,9 +360,38 @@ class Sweep:
                                town_file=s["town_file"]) for ri in range(seed * per, (seed + 1) * per)]
             return cases, plan
         cases = [RouteCase(f"t{ts}-r{ri:02d}", town_seed=ts, route_index=ri, seed=episode_seed(ts, ri),
-                           town_scale=s.get("town_scale"))
+                           town_scale=s.get("town_scale"), controls=s.get("controls"))
                  for ts in s["town_seeds"] for ri in range(seed * per, (seed + 1) * per)]
         return cases, plan
+
+
+def prepare_axes(axes: dict[str, list], base: Path, where: str, flag: str | None = None) -> dict[str, list]:
+    """Check and normalise every axis value (``Axis.prepare``); a bad one is a SweepError naming it (as
+    ``WHERE: axes.NAME[i]``, or ``FLAG NAME=VALUE`` for a command-line flag)."""
+    out = {}
+    for name, values in axes.items():
+        prep = AXES[name].prepare
+        if prep is None:
+            out[name] = list(values)
+            continue
+        out[name] = []
+        for i, v in enumerate(values):
+            try:
+                out[name].append(prep(v, base))
+            except EdgeBCError as e:
+                at = f"{flag} {name}={v}" if flag else f"{where}: axes.{name}[{i}]"
+                raise SweepError(f"{at}: {e}") from None
+    return out
+
+
+def parse_controls(value, where: str) -> dict | None:
+    """A ``controls`` setting (preset name, ``lights=0.4,...`` or a table) as the generator's shares."""
+    if value is None:
+        return None
+    try:
+        return ControlMix.parse(value).to_dict()
+    except SimError as e:
+        raise SweepError(f"{where}: {e}") from None
 
 
 def _replicate_seed(seed: int, replicate: int) -> int:
@@ -254,8 +421,13 @@ def sweep_from_dict(data: dict, base: Path = Path("."), where: str = "sweep") ->
             msg += f" (the axes are {', '.join(AXES)})"
         raise SweepError(f"{where}: {msg}") from None
     axes = {k: v for k, v in (msgspec.structs.asdict(spec.axes) if spec.axes else {}).items() if v is not None}
+    axes = prepare_axes(axes, base, where)
+    latency_axes = [a for a in ("latency_ms", "latency", "profile") if a in axes]
+    if len(latency_axes) > 1:
+        raise SweepError(f"{where}: axes: {' and '.join(latency_axes)} both set the latency: sweep one of them")
     suite = msgspec.structs.asdict(spec.suite)
     suite["town_seeds"] = _town_seeds(suite["town_seeds"], where)
+    suite["controls"] = parse_controls(suite["controls"], f"{where}: suite.controls")
     if suite["file"] and any(AXES[a].suite_level for a in axes):
         bad = next(a for a in axes if AXES[a].suite_level)
         raise SweepError(f"{where}: axes.{bad}: cannot vary the towns of a pinned suite.file")
