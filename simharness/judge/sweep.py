@@ -93,7 +93,8 @@ class EpisodeTask:
 
 
 def expand(sweep: Sweep, measured: dict[str, float] | None = None) -> tuple[list[dict], dict[str, str]]:
-    """Every episode of the sweep as ``{"key", "config", "task"}``, and the files to ship by name.
+    """Every episode of every combination as ``{"key", "config", "task"}`` (``distinct`` drops repeated keys), and
+    the files to ship by name.
 
     ``measured`` maps a bundle digest to its median measured latency (ms) for ``latency = "measured"``; a bundle
     missing from it is measured now and added, so the caller can keep the values for a resume."""
@@ -135,12 +136,16 @@ def expand(sweep: Sweep, measured: dict[str, float] | None = None) -> tuple[list
                     name = None if p.expert else f"bundle:{digests[p.label]}"
                     episodes.append({"key": key, "policy": p.label, "axes": combo, "seed": seed, "config": config,
                                      "task": EpisodeTask(key, name, case, run, plan.env, sweep.load)})
-    seen = set()
-    unique = [e for e in episodes if not (e["key"] in seen or seen.add(e["key"]))]
     files |= {f: f for f in layouts}
-    if any(e["config"]["run"].get("latency_from") for e in unique):
-        files |= {f: f for f in {e["config"]["run"]["latency_from"] for e in unique} - {None}}
-    return unique, files
+    files |= {f: f for f in {e["config"]["run"].get("latency_from") for e in episodes} - {None}}
+    return episodes, files
+
+
+def distinct(episodes: list[dict]) -> list[dict]:
+    """The episodes to run: one per key (two combinations may configure identical episodes, e.g. two device
+    profiles with one budget; each keeps its row, and the episode runs once)."""
+    seen: set[str] = set()
+    return [e for e in episodes if not (e["key"] in seen or seen.add(e["key"]))]
 
 
 def _trust(load_options: dict) -> dict:
@@ -319,9 +324,13 @@ def results_rows(sweep: Sweep, episodes: list[dict], records: dict[str, dict]) -
     groups: dict[tuple, dict[int, list]] = OrderedDict()
     errors: dict[tuple, int] = {}
     settings: dict[tuple, dict] = {}
+    seen: set[tuple] = set()
     for e in episodes:
         gk = (e["policy"], json.dumps(e["axes"], sort_keys=True))
         groups.setdefault(gk, {})
+        if (gk, e["key"]) in seen:  # a value listed twice on one axis
+            continue
+        seen.add((gk, e["key"]))
         run = e["config"]["run"]
         settings.setdefault(gk, {"latency_ms_used": run.get("latency_ms"), "control_hz_used": run.get("control_hz")})
         r = records.get(e["key"])
@@ -369,12 +378,13 @@ def results_markdown(sweep: Sweep, rows: list[dict], axes: list[str], backend: s
         return f"{m:.1f}" if lo is None else f"{m:.1f} [{lo:.1f}, {hi:.1f}]"
 
     # the latency and rate actually used, where an axis names them indirectly
-    shown = [(k, label) for k, label, axis_names in (("latency_ms_used", "latency ms", ("latency", "profile")),
-                                                     ("control_hz_used", "control Hz", ("profile",)))
-             if any(a in axes for a in axis_names)]
+    named = {a for a in axes if any(isinstance(r.get(a), str) for r in rows)}  # e.g. latency = "measured"
+    shown = [(k, label) for k, label, axis_names in (("latency_ms_used", "latency ms", {"latency", "profile"}),
+                                                     ("control_hz_used", "control Hz", {"profile"}))
+             if axis_names & named]
     header = ["policy", *axes, *(label for _, label in shown), "seeds", "episodes", "errors",
               *(label for _, _, label in METRICS + TABLE_METRICS)]
-    body = [[r["policy"], *(r.get(a) for a in axes), *(_g(r.get(k)) for k, _ in shown), r["seeds"], r["episodes"],
+    body = [[r["policy"], *(_g(r.get(a)) for a in axes), *(_g(r.get(k)) for k, _ in shown), r["seeds"], r["episodes"],
              r["errors"], *(cell(r, name) for name, _, _ in METRICS + TABLE_METRICS)] for r in rows]
     return (f"# edge-sweep {sweep.name}\n\n"
             f"{len(rows)} rows; each metric is the mean over seed replicates with a 95 % confidence interval "
@@ -383,7 +393,9 @@ def results_markdown(sweep: Sweep, rows: list[dict], axes: list[str], backend: s
 
 
 def _g(v) -> str:
-    return "-" if v is None else f"{v:g}"
+    if isinstance(v, float):
+        return f"{v:g}"
+    return "-" if v is None else str(v)
 
 
 def axis_plots(rows: list[dict], axes: list[str]) -> dict[str, bytes]:
@@ -437,7 +449,8 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, backend: Backend, resume: bo
     inputs += [f for f in sweep.load.get("trusted_keys") or ()]
     check_output_dir(out, OUTPUT, inputs=inputs, force=True)  # before the bundles load: a bad --out fails first
     measured = _earlier_measurements(out) if resume else {}
-    episodes, files = expand(sweep, measured)
+    every, files = expand(sweep, measured)
+    episodes = distinct(every)
     records = open_output(out, resume, fresh, inputs)
     axes = [a for a in AXES if a in sweep.axes]
     marker = {"format": OUTPUT_FORMAT, "format_version": OUTPUT_FORMAT_VERSION, "sweep": sweep.to_dict(),
@@ -466,7 +479,7 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, backend: Backend, resume: bo
     finally:
         log.close()
         bar.close()
-    rows = results_rows(sweep, episodes, records)
+    rows = results_rows(sweep, every, records)
     summary = {"episodes": len(episodes), "ran": ran, "skipped": len(episodes) - len(todo), "errors": failed}
     atomic_write_json(out / "results.json", {"format": RESULTS_FORMAT, "format_version": 1, "sweep": sweep.to_dict(),
                                              "axes": axes, "backend": backend.kind, "measured_latency_ms": measured,
