@@ -9,8 +9,14 @@ output folder holds:
 - ``results.csv`` and ``results.md``: one row per policy x combination of swept axes: success rate, driving
   score, collisions and infractions per km, each the mean over seed replicates with a 95 % confidence
   interval from Student's t (``mean +- t(0.975, n-1) * sd / sqrt(n)``; none for one seed);
-- ``plots/<axis>.png``: those metrics against each swept axis;
+  also stop signs and red lights run per controlled approach, and the latency and control rate actually used;
+- ``results.json``: the same rows (and any other ``<name>_per_km`` figure of the aggregate) with the sweep;
+- ``plots/<axis>.png``: those metrics against each swept axis (a latency axis marks each device profile's p99
+  budget, so a device's margin shows at a glance);
 - ``sweep.json``: the resolved sweep, which also marks the folder as an edge-sweep output.
+
+Two combinations that configure identical episodes (two device profiles with one budget) each keep their row;
+the episode runs once.
 
 ``--resume`` keeps the finished episodes of ``episodes.jsonl`` and runs only the rest (errors are tried
 again), so a crash loses at most the episodes that were in flight. Changing the sweep file and resuming
@@ -398,6 +404,26 @@ def _g(v) -> str:
     return "-" if v is None else str(v)
 
 
+#: Axes whose values are in-loop latencies in ms: their plots mark each device profile's budget.
+LATENCY_MS_AXES = ("latency", "latency_ms")
+
+
+def _mark_device_budgets(ax, upto: float, named: bool = True) -> None:
+    """A dotted line at each packaged device profile's p99 latency budget within the plotted range: where a
+    metric falls off left of a device's line, that device has no margin."""
+    from edgebc.runtime.device import load_profile, profile_names
+
+    budgets: dict[float, list[str]] = {}
+    for name in profile_names():
+        budgets.setdefault(load_profile(name).budget.latency_p99_ms, []).append(name)
+    for ms, names in sorted(budgets.items()):
+        if ms <= upto:
+            ax.axvline(ms, color="grey", linestyle=":", linewidth=1)
+            if named:
+                ax.annotate(", ".join(names), (ms, 1.0), xycoords=("data", "axes fraction"), rotation=90, fontsize=6,
+                            va="top", ha="right", color="grey")
+
+
 def axis_plots(rows: list[dict], axes: list[str]) -> dict[str, bytes]:
     """One PNG per swept axis with more than one value: each metric against it, one line per other setting."""
     import matplotlib
@@ -424,8 +450,10 @@ def axis_plots(rows: list[dict], axes: list[str]) -> dict[str, bytes]:
                 lo = [(y - r[f"{name}_ci_low"]) if r[f"{name}_ci_low"] is not None else 0 for y, r in zip(ys, rs)]
                 hi = [(r[f"{name}_ci_high"] - y) if r[f"{name}_ci_high"] is not None else 0 for y, r in zip(ys, rs)]
                 ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=line)
-            ax.set_xlabel(axis)
+            ax.set_xlabel(f"{axis} (ms)" if axis in LATENCY_MS_AXES else axis)
             ax.set_title(label)
+            if axis in LATENCY_MS_AXES and not categorical:
+                _mark_device_budgets(ax, max(values), named=ax is axs[0][0])
             if categorical:
                 ax.set_xticks(range(len(values)), [str(v) for v in values])
         axs[0][0].legend(fontsize=7)
