@@ -27,6 +27,7 @@ from bench.common import RESULTS, write_result
 from edgebc.runtime.atomic import atomic_write_text
 from edgebc.simharness.judge import sweepspec
 from edgebc.simharness.judge.report import markdown_table
+from edgebc.simharness.judge.scoring import at_fault, collision_class
 from edgebc.simharness.judge.suite import DEFAULT_EVAL_CONTROLS, HELD_OUT_TOWN_SEEDS_FROM, default_suite
 from edgebc.simharness.judge.sweep import RECORDS, expand, read_records, run_sweep
 from edgebc.simharness.judge.sweepspec import PolicyRef, Sweep, prepare_axes
@@ -34,8 +35,8 @@ from edgebc.simharness.perturb import load_noise
 from edgebc.simharness.pool import Backend
 
 DEFAULT_BUNDLE = Path("demo-out/bundle")
-#: Collisions with these count as static (the safety filter's target: none at fault under any preset).
-STATIC = {"obstacle", "building", "static"}
+#: Collision classes (scoring's) that are static bodies: the safety filter's target is none at fault, any preset.
+STATIC = ("static", "building")
 
 
 def _bundles(specs: list[str]) -> list[PolicyRef]:
@@ -75,8 +76,7 @@ def static_collisions(every: list[dict], records: dict[str, dict]) -> dict[tuple
             continue
         seen.add(r["key"])
         gk = (r["policy"], json.dumps(r["axes"], sort_keys=True))
-        n = sum(1 for c in r["episode"].get("collisions", [])
-                if str(c.get("with", "static")) in STATIC and c.get("at_fault", True))
+        n = sum(1 for c in r["episode"].get("collisions", []) if collision_class(c) in STATIC and at_fault(c))
         if gk in out:
             out[gk] += n
     return out

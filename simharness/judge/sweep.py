@@ -67,8 +67,9 @@ METRICS = (
     ("collisions_per_km", "collisions_per_km", "collisions / km"),
     ("infractions_per_km", "infractions_per_km", "infractions / km"),
 )
-#: Metrics in the tables but not the plots: compliance per controlled approach.
+#: Metrics in the tables but not the plots: the collisions the scooter caused, compliance per controlled approach.
 TABLE_METRICS = (
+    ("collisions_at_fault_per_km", "collisions_at_fault_per_km", "at-fault collisions / km"),
     ("stop_sign_violation_pct", "stop_sign_violation_pct", "stop signs run %"),
     ("red_light_violation_pct", "red_light_violation_pct", "red lights run %"),
 )
