@@ -35,6 +35,8 @@ def is_sweep(a: argparse.Namespace) -> bool:
 def axes_from_args(a: argparse.Namespace) -> dict[str, list]:
     """The swept axes of edge-run's ``--sweep`` and ``--profile`` flags, checked; a many-valued ``--profile``
     becomes the ``profile`` axis (and leaves ``a.profile`` empty, so edge-run's single-profile path skips it)."""
+    if a.video:
+        raise SweepError("--video records single episodes: run edge-run without --sweep for videos")
     axes: dict[str, list] = {}
     for text in a.sweep or ():
         name, sep, values = text.partition("=")

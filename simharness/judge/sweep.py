@@ -475,7 +475,11 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, backend: Backend, resume: bo
     out = Path(out)
     inputs = [sweep.source, sweep.suite.get("file"), sweep.suite.get("town_file"),
               *(p.bundle for p in sweep.policies)]
-    inputs += [f for f in sweep.load.get("trusted_keys") or ()]
+    inputs += [*(sweep.load.get("trusted_keys") or ()), sweep.run.get("latency_from"),
+               *{c.town_file for c in sweep.pinned or () if c.town_file}]
+    perturbations = (sweep.run.get("noise"), sweep.run.get("dynamics"), *sweep.axes.get("noise", ()),
+                     *sweep.axes.get("dynamics", ()))
+    inputs += [v for v in perturbations if isinstance(v, str) and Path(v).suffix in (".toml", ".json")]
     check_output_dir(out, OUTPUT, inputs=inputs, force=True)  # before the bundles load: a bad --out fails first
     measured = _earlier_measurements(out) if resume else {}
     every, files = expand(sweep, measured)
