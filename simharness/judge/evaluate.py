@@ -576,13 +576,15 @@ def build_parser() -> ArgumentParser:
     g.add_argument("--force", action="store_true", help="replace an --out folder that does not hold edge-run results")
     g.add_argument("--no-plots", action="store_true", help="skip the per-episode PNG maps")
     g.add_argument("--video", action="store_true", help="also write an MP4 per episode (path images beside the map)")
+    from .sweepspec import AXES  # here: the sweep machinery imports this module
+
     g = p.add_argument_group("sweeps (one row per value; the output folder is an edge-sweep's)")
     g.add_argument(
         "--sweep",
         action="append",
         metavar="AXIS=V1,V2",
-        help="run once per value of AXIS, every other option fixed: latency (ms, 'measured' or a profile name), "
-        "profile, noise, localizer, dynamics, control_hz, latency_ms; repeat for a grid",
+        help="run once per value of AXIS, every other option fixed; repeat for a grid. Axes: "
+        f"{', '.join(n for n, ax in AXES.items() if not ax.suite_level)} (latency: ms, 'measured' or a profile name)",
     )
     sg = g.add_mutually_exclusive_group()
     sg.add_argument("--resume", action="store_true", help="keep the sweep's finished episodes in --out, run the rest")
