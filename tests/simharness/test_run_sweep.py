@@ -144,3 +144,17 @@ def test_edge_sweep_honours_controls_and_checks_trusted_keys(tmp_path, capsys):
     rc = sweep_main([str(spec), "--out", str(tmp_path / "c"), "--trusted-keys", str(tmp_path / "none.pub")])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "--trusted-keys: no such file" in err and "\n" not in err
+
+
+def test_measured_latency_is_measured_once_and_kept_for_a_resume(street_suite, toy_bundle, tmp_path, capsys):
+    out = tmp_path / "out"
+    argv = [str(toy_bundle), "--suite", str(street_suite), "--sweep", "latency=measured,jetson-nano",
+            "--max-time-s", "1", "--out", str(out), "--workers", "1"]
+    assert main(argv) == 0
+    res = json.loads((out / "results.json").read_text())
+    (measured,) = res["measured_latency_ms"].values()
+    used = {r["latency"]: r["latency_ms_used"] for r in res["rows"]}
+    assert used == {"measured": measured, "jetson-nano": load_profile("jetson-nano").budget.latency_p99_ms}
+    assert "| latency ms |" in (out / "results.md").read_text()  # named values show the ms they stood for
+    assert main([*argv, "--resume"]) == 0  # the kept measurement keys the episodes alike: nothing runs again
+    assert "(2 kept from before, 0 run, 0 errors)" in capsys.readouterr().out
