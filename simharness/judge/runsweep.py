@@ -17,7 +17,7 @@ from pathlib import Path
 import msgspec
 
 from .sweep import RECORDS, results_markdown, run_sweep
-from .sweepspec import AXES, MEASURED, PolicyRef, Sweep, SweepError, prepare_axes
+from .sweepspec import AXES, MEASURED, SAFETY_ON, PolicyRef, Sweep, SweepError, prepare_axes
 
 #: RunConfig fields that are not settings of an episode: where the bundle is (the sweep ships it by digest),
 #: labels, outputs, and how the bundle is loaded (``Sweep.load``: speed, never decisions).
@@ -66,6 +66,9 @@ def axes_from_args(a: argparse.Namespace) -> dict[str, list]:
              if v is not None]
     if swept and fixed:
         raise SweepError(f"--sweep {swept[0]} sets the latency of every episode: drop {fixed[0]}")
+    if "safety_filter" in axes and (a.safety_filter is not None or a.range_sensors is not None):
+        raise SweepError("--sweep safety_filter runs the filter edge-run --safety-filter would (the bundle's, or "
+                         "the defaults for each loop): drop --safety-filter/--range-sensors")
     if a.localizer is not None and "noise" in axes and "localizer" in axes:
         raise SweepError("--localizer fixes what --sweep localizer varies: drop one")
     return prepare_axes(axes, Path("."), "edge-run", flag="--sweep")
@@ -97,6 +100,8 @@ def run_from_args(a: argparse.Namespace, cfg, suite, axes: dict[str, list], name
     settings = {k: v for k, v in cfg.to_dict().items() if k not in NOT_EPISODE_SETTINGS}
     if cfg.latency_source == "median measured at startup":
         settings["latency_ms"] = MEASURED  # measured once per sweep and kept for a resume, not at every start
+    if cfg.safety_filter_source == "defaults for this loop" and a.range_sensors is None:
+        settings["safety_filter"] = SAFETY_ON  # its defaults follow each combination's rate and latency
     sweep = Sweep(
         name=f"{name}-{'-'.join(axes)}",
         policies=[PolicyRef("expert") if cfg.expert else PolicyRef(name, cfg.bundle)],

@@ -222,14 +222,28 @@ register_axis(Axis("dynamics", str, _apply_dynamics, "vehicle dynamics preset or
                    prepare=_prepare_dynamics))
 
 
+#: A ``safety_filter`` setting resolved per policy and combination when the sweep expands: the filter
+#: ``edge-run --safety-filter`` (no file) would run, from the bundle's manifest or the defaults for the loop's
+#: control rate and latency.
+SAFETY_ON = "on"
+
+
+def _apply_safety_filter(plan: EpisodePlan, value: str) -> None:
+    if value == "on":
+        plan.run["safety_filter"] = SAFETY_ON
+    else:
+        plan.run |= {"safety_filter": {}, "safety_filter_source": "", "range_sensors": {}}
+
+
 def _register_safety_filter_axis() -> None:
-    """``safety_filter = ["off", "on"]`` once the closed-loop judge can wrap a policy in the runtime safety filter
-    (``RunConfig.safety_filter``); without it the axis does not exist and naming it is the unknown-axis error."""
+    """``safety_filter = ["off", "on"]`` where the closed-loop judge can put a policy behind the runtime safety
+    filter (``RunConfig.safety_filter``); without it the axis does not exist and naming it is the unknown-axis
+    error."""
     from .evaluate import RunConfig
 
     if "safety_filter" in RunConfig.__dataclass_fields__:
-        register_axis(Axis("safety_filter", Literal["off", "on"], lambda p, v: p.run.update(safety_filter=v == "on"),
-                           "wrap the policy in the runtime safety filter (edge-run --safety-filter)"))
+        register_axis(Axis("safety_filter", Literal["off", "on"], _apply_safety_filter,
+                           "run the policy behind the runtime safety filter (edge-run --safety-filter)"))
 
 
 _register_safety_filter_axis()

@@ -158,3 +158,18 @@ def test_measured_latency_is_measured_once_and_kept_for_a_resume(street_suite, t
     assert "| latency ms |" in (out / "results.md").read_text()  # named values show the ms they stood for
     assert main([*argv, "--resume"]) == 0  # the kept measurement keys the episodes alike: nothing runs again
     assert "(2 kept from before, 0 run, 0 errors)" in capsys.readouterr().out
+
+
+def test_a_safety_filter_axis_runs_the_filter_edge_run_would_for_each_loop(street_suite, tmp_path):
+    out = tmp_path / "out"
+    rc = main(["--expert", "--suite", str(street_suite), "--sweep", "safety_filter=off,on", "--sweep",
+               "latency=0,100", "--max-time-s", "1", "--out", str(out), "--workers", "1"])
+    assert rc == 0
+    runs = {(r["axes"]["safety_filter"], r["axes"]["latency"]): r["config"]["run"]
+            for r in map(json.loads, (out / "episodes.jsonl").read_text().splitlines())}
+    assert runs[("off", 0.0)]["safety_filter"] == {} and runs[("off", 0.0)]["range_sensors"] == {}
+    # on: range sensors on the scooter, and the default filter brakes one period plus the latency after a reading
+    assert runs[("on", 0.0)]["range_sensors"] and runs[("on", 0.0)]["safety_filter"]["latency_s"] == 0.1
+    assert runs[("on", 100.0)]["safety_filter"]["latency_s"] == 0.2
+    rows = json.loads((out / "results.json").read_text())["rows"]
+    assert [("safety_interventions_per_km" in r) for r in rows] == [False, True, False, True]
