@@ -111,6 +111,7 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--out", metavar="DIR", help="keep the sweep's episodes here (a rerun resumes); default: a temp "
                     "folder, removed")
+    ap.add_argument("--name", default="robustness", help="results/<name>.json and .md (default robustness)")
     ap.add_argument("--quick", action="store_true", help="smoke run: 2 routes of at most 20 s, fewer presets")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -172,8 +173,8 @@ def main(argv=None) -> int:
               "wall_s": round(wall, 1), "load_avg_before": [round(x, 2) for x in load_before],
               "load_avg_after": [round(x, 2) for x in load_after], "workers": args.workers, "notes": notes,
               "commands": commands, "rows": rows}
-    write_result("robustness", result)
-    atomic_write_text(RESULTS / ("robustness_quick.md" if args.quick else "robustness.md"), md)
+    write_result(args.name, result)
+    atomic_write_text(RESULTS / (f"{args.name}_quick.md" if args.quick else f"{args.name}.md"), md)
     return 0
 
 
