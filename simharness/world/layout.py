@@ -9,7 +9,7 @@ closed-loop report needs to draw the town top-down is here; lane geometry is der
 The file is strict: ``format_version`` (the key every edgebc file format uses; files written with the
 older ``version`` key still load) must be one this code reads, and an unknown top-level key is an
 error, so a misspelt ``stop_sings`` cannot load as a town without stop signs. Version 2 added
-``speed_zones``; a version-1 file reads as a town without them. Traffic lights on
+``speed_zones`` and ``crosswalks``; a version-1 file reads as a town without them. Traffic lights on
 crossing approaches of one junction must never be green or yellow at the same time.
 """
 from __future__ import annotations
@@ -34,7 +34,7 @@ FORMAT_VERSION = 2
 READ_VERSIONS = (1, 2)
 #: Top-level keys of a layout file (``junctions`` is written for readers and ignored on load).
 KEYS = frozenset({"format", "format_version", "params", "sidewalk_m", "nodes", "roads", "traffic_lights",
-                  "stop_signs", "obstacles", "buildings", "junctions", "speed_zones"})
+                  "stop_signs", "obstacles", "buildings", "junctions", "speed_zones", "crosswalks"})
 #: Slow-zone kinds: a shared pedestrian area (walking pace) and a school street.
 ZONE_KINDS = ("shared", "school")
 LEGACY_VERSION_KEY = "version"
@@ -145,6 +145,21 @@ class SpeedZone:
 
 
 @dataclass(frozen=True)
+class Crosswalk:
+    """A zebra across ``road`` near ``junction``: centre (x, y), ``yaw`` the direction of walking,
+    ``length`` across the road (its width), ``width`` along it."""
+
+    id: int
+    road: int
+    junction: int
+    x: float
+    y: float
+    yaw: float
+    length: float = 7.0
+    width: float = 3.0
+
+
+@dataclass(frozen=True)
 class Building:
     x: float
     y: float
@@ -165,6 +180,7 @@ class TownLayout:
     sidewalk_m: float = 2.0
     params: dict = field(default_factory=dict, compare=False, hash=False)  # how it was made (seed, scale, ...)
     speed_zones: tuple[SpeedZone, ...] = ()
+    crosswalks: tuple[Crosswalk, ...] = ()
 
     def __post_init__(self) -> None:
         validate(self)
@@ -194,7 +210,8 @@ class TownLayout:
     # ---- file format ---------------------------------------------------------------------
     def to_dict(self) -> dict:
         d = {"format": FORMAT, VERSION_KEY: FORMAT_VERSION, "params": self.params, "sidewalk_m": self.sidewalk_m}
-        for key in ("nodes", "roads", "traffic_lights", "stop_signs", "obstacles", "buildings", "speed_zones"):
+        for key in ("nodes", "roads", "traffic_lights", "stop_signs", "obstacles", "buildings", "speed_zones",
+                    "crosswalks"):
             d[key] = [asdict(o) for o in getattr(self, key)]
         d["junctions"] = [n.id for n in self.junctions]  # informational; derived from road degrees
         return d
@@ -223,6 +240,7 @@ class TownLayout:
                 obstacles=tuple(Obstacle(**o) for o in d.get("obstacles", [])),
                 buildings=tuple(Building(**b) for b in d.get("buildings", [])),
                 sidewalk_m=float(d.get("sidewalk_m", 2.0)),
+                crosswalks=tuple(Crosswalk(**c) for c in d.get("crosswalks", [])),
                 params=dict(d.get("params", {})),
                 speed_zones=tuple(_speed_zone(z) for z in d.get("speed_zones", [])),
             )
@@ -370,6 +388,13 @@ def validate(layout: TownLayout) -> None:
     for o in layout.obstacles:
         if min(o.length, o.width, o.height) <= 0:
             raise SimError(f"obstacle {o.id} must have positive size")
+    for c in layout.crosswalks:
+        if c.road not in roads:
+            raise SimError(f"crosswalk {c.id} references unknown road {c.road}")
+        if c.junction not in (roads[c.road].start, roads[c.road].end):
+            raise SimError(f"crosswalk {c.id}: road {c.road} does not reach junction {c.junction}")
+        if min(c.length, c.width) <= 0:
+            raise SimError(f"crosswalk {c.id} must have positive size")
     for i, b in enumerate(layout.buildings):
         if min(b.sx, b.sy, b.height) <= 0:
             raise SimError(f"building {i} must have positive size")

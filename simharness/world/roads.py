@@ -367,3 +367,15 @@ def passing_line(points: np.ndarray, lane_width: float, boxes: list[np.ndarray],
     out = np.stack([x - offset * d[:, 1], y + offset * d[:, 0]], axis=1)
     keep = np.concatenate([[True], np.hypot(*np.diff(out, axis=0).T) > 1e-6])
     return out[keep]
+
+
+def point_polyline(p: np.ndarray, pts: np.ndarray) -> tuple[float, float]:
+    """(distance, arc length of the nearest point) from ``p`` to polyline ``pts``."""
+    a, b = pts[:-1], pts[1:]
+    ab = b - a
+    L2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / L2, 0, 1)
+    d = np.hypot(*(a + t[:, None] * ab - p).T)
+    i = int(np.argmin(d))
+    cum = np.concatenate([[0.0], np.cumsum(np.sqrt(L2))])
+    return float(d[i]), float(cum[i] + t[i] * math.sqrt(L2[i]))
