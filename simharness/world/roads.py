@@ -33,6 +33,12 @@ PASS_TAPER_M = 8.0
 #: so that the route resampled every metre still clears it.
 PASS_HOLD_M = 1.0
 PASS_SLACK_M = 0.05
+#: Where the lane has room, a passing line keeps this far from a parked car (1 m: cycling guidance's door
+#: zone), with the scooter's body still 0.1 m inside its lane. The corridor's own 0.61 m put the scooter's
+#: side 0.4 m from the car, inside the 15-degree cones of the safety filter's side beams: behind the filter
+#: the scooter stopped beside 5 of 30 parked-car passes and never went on.
+PASS_CLEARANCE_M = 1.0
+BODY_IN_LANE_M = 0.1
 
 
 @dataclass
@@ -350,8 +356,12 @@ def passing_line(points: np.ndarray, lane_width: float, boxes: list[np.ndarray],
         u = np.linspace(0.0, 1.0, 9)[:-1, None]
         outline = np.concatenate([p + u * (q - p) for p, q in zip(box, np.roll(box, -1, axis=0))])
         bs, bd = _frame(points, outline)
-        left, right = bd.max() + half_width + PASS_SLACK_M, bd.min() - half_width - PASS_SLACK_M
-        options = [o for o in (left, right) if abs(o) <= edge]
+        body_edge = lane_width / 2 - (half_width - CORRIDOR_MARGIN_M) - BODY_IN_LANE_M
+        for clearance, limit in ((max(half_width, PASS_CLEARANCE_M), body_edge), (half_width, edge)):
+            left, right = bd.max() + clearance + PASS_SLACK_M, bd.min() - clearance - PASS_SLACK_M
+            options = [o for o in (left, right) if abs(o) <= limit]
+            if options:  # the door zone where the lane has room for it, else the corridor alone
+                break
         if not options:
             continue
         o = min(options, key=abs)
