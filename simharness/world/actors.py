@@ -256,6 +256,12 @@ class Traffic:
         for a in self.actors:
             was_hidden, s_before = a.hidden, a.s
             a.advance(dt)
+            if a.hidden and not was_hidden and getattr(a, "claim", None) is not None:
+                # a car that has just left the world frees the junction it held (else the junction stays
+                # held for good and every car behind waits at it until the episode times out)
+                if self.claims.get(a.claim) == a.id:
+                    del self.claims[a.claim]
+                a.claim = None
             p0 = poses[a.id]
             p1 = a.pose() if a.s != s_before or a.hidden != was_hidden else p0
             self.pose[a.id] = p1

@@ -178,3 +178,25 @@ def test_the_optional_actor_layer_draws_footprints_under_the_path_and_keeps_labe
         obs, info = env.reset(seed=0, options={"route": ((-55.0, -1.75), (40.0, -1.75))})
         _walker_across(env, -45.0, -1.75, -1.7, 0.01)
         assert not (env.step(Action.STOP)[0] == ACTOR_VALUE).any()
+
+
+def test_a_car_that_leaves_the_world_frees_the_junction_it_held():
+    # Held-out town 1000, route 0 with crossing traffic: the scenario car leaves the world (end of its path)
+    # while holding a junction; a background car then waited at that junction for good and the scooter,
+    # stopped behind it, timed out.
+    from edgebc.simharness.judge.evaluate import RunConfig, env_kwargs, make_env
+    from edgebc.simharness.judge.suite import default_suite
+
+    case = default_suite(1, scenarios="crossing_traffic", traffic="light").cases[0]
+    env = make_env(case, **env_kwargs(RunConfig(expert=True, plots=False)))
+    try:
+        _, info = env.reset(seed=case.seed, options=case.reset_options())
+        while True:
+            _, _, term, trunc, info = env.step(info["expert_action"])
+            held = env.traffic.claims
+            assert all(not a.hidden for a in env.traffic.actors if a.kind == "vehicle" and a.id in held.values())
+            if term or trunc:
+                break
+        assert info["termination"] == "goal"
+    finally:
+        env.close()
