@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import math
 import os
-import tomllib
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Sequence
 
@@ -102,15 +101,7 @@ def load_config(path: str | os.PathLike) -> SafetyFilterConfig:
     the fields (the rest keep their defaults). Every problem is one SafetyFilterError line naming the file."""
     path = Path(path)
     fix = f'a TOML/JSON file with format = "{FORMAT}", format_version = {FORMAT_VERSION} and the fields to change'
-    data = versioned.read_bytes(path, error=SafetyFilterError, fix=fix, limit=1 << 20)
-    if path.suffix.lower() == ".toml":
-        try:
-            obj = tomllib.loads(data.decode("utf-8"))
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-            raise SafetyFilterError(f"{path} is not valid TOML ({e}); {fix}") from None
-    else:
-        obj = versioned.parse_object(data, path, error=SafetyFilterError, fix=fix)
-    versioned.check_format(obj, path, format=FORMAT, versions=FORMAT_VERSION, error=SafetyFilterError, fix=fix)
+    obj = versioned.read_format_file(path, format=FORMAT, versions=FORMAT_VERSION, error=SafetyFilterError, fix=fix)
     return config_from_dict({k: v for k, v in obj.items() if k not in ("format", "format_version")}, str(path))
 
 

@@ -104,6 +104,32 @@ def validate(obj: Any, model: type[T], path: str | os.PathLike, *, error: type[E
         raise error(f"{path}: {describe_validation_error(e)}; {fix}") from None
 
 
+def read_format_file(
+    path: str | os.PathLike,
+    *,
+    format: str,
+    versions: int | Collection[int],
+    error: type[EdgeBCError],
+    fix: str,
+    limit: int = 1 << 20,
+) -> dict:
+    """A small settings file written by hand: TOML when it ends in ``.toml``, else JSON; its ``format`` and
+    ``format_version`` checked. Returns the whole object (format keys included); every failure is one line."""
+    import tomllib
+
+    path = Path(path)
+    data = read_bytes(path, error=error, fix=fix, limit=limit)
+    if path.suffix.lower() == ".toml":
+        try:
+            obj = tomllib.loads(data.decode("utf-8"))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+            raise error(f"{path} is not valid TOML ({e}); {fix}") from None
+    else:
+        obj = parse_object(data, path, error=error, fix=fix)
+    check_format(obj, path, format=format, versions=versions, error=error, fix=fix)
+    return obj
+
+
 def read_versioned(
     path: str | os.PathLike,
     model: type[T],

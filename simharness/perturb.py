@@ -19,14 +19,13 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import msgspec
 import numpy as np
 
-from edgebc.runtime.versioned import check_format, describe_validation_error, parse_object, read_bytes
+from edgebc.runtime.versioned import check_format, describe_validation_error, parse_object, read_bytes, read_format_file
 
 from .errors import SimError
 from .world.dynamics import DYNAMICS_PRESETS, DynamicsSpec
@@ -47,15 +46,7 @@ def _load_spec(arg: str, presets: dict, model: type, fmt: str, flag: str):
     path = Path(arg)
     if path.suffix.lower() not in (".toml", ".json"):
         raise SimError(f"{flag} {arg!r} is neither a preset ({names}) nor a .toml/.json file")
-    data = read_bytes(path, error=SimError, fix=fix, limit=1 << 20)
-    if path.suffix.lower() == ".toml":
-        try:
-            obj = tomllib.loads(data.decode("utf-8"))
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-            raise SimError(f"{path} is not valid TOML ({e}); {fix}") from None
-    else:
-        obj = parse_object(data, path, error=SimError, fix=fix)
-    check_format(obj, path, format=fmt, versions=FORMAT_VERSION, error=SimError, fix=fix)
+    obj = read_format_file(path, format=fmt, versions=FORMAT_VERSION, error=SimError, fix=fix)
     fields = {k: v for k, v in obj.items() if k not in ("format", "format_version", "base")}
     known = {f.name for f in dataclasses.fields(model)}
     unknown = sorted(set(fields) - known)
