@@ -185,18 +185,7 @@ def export_bundle(
             "precision": precision,
             "classes": list(ACTIONS),
             "image_spec": spec.to_dict(),
-            "input": {
-                "name": onnx_export.INPUT_NAME,
-                "shape": [None, 1, spec.height, spec.width],
-                "dtype": "float32",
-                "layout": "NCHW",
-                "encoding": "raw grayscale pixel values 0..255 (uint8 image cast to float32)",
-            },
-            "output": {
-                "name": "probs",
-                "shape": [None, len(ACTIONS)],
-                "meaning": "softmax probabilities in classes order",
-            },
+            **graph_io(spec.height, spec.width),
             "preprocessing": ck.model.pre.describe(),
             "model": {
                 "backbone": ck.meta["model"]["backbone"],
@@ -250,6 +239,24 @@ def load_signing_key(sign_key):
         return signing.load_private_key(sign_key)
     except BundleError as e:
         raise ExportError(f"--sign: {e}") from None
+
+
+def graph_io(height: int, width: int) -> dict:
+    """The manifest's ``input`` and ``output`` entries of every bundle graph: raw pixels in, probabilities out."""
+    return {
+        "input": {
+            "name": onnx_export.INPUT_NAME,
+            "shape": [None, 1, height, width],
+            "dtype": "float32",
+            "layout": "NCHW",
+            "encoding": "raw grayscale pixel values 0..255 (uint8 image cast to float32)",
+        },
+        "output": {
+            "name": "probs",
+            "shape": [None, len(ACTIONS)],
+            "meaning": "softmax probabilities in classes order",
+        },
+    }
 
 
 def graph_artifacts(bundle: Path, stem: str, fp32_name: str, *, int8: bool) -> list[dict]:

@@ -11,7 +11,7 @@ from edgebc.runtime.manifest import FORMAT, FORMAT_VERSION, MANIFEST
 
 from .. import onnx_export, quantize
 from .. import parity as par
-from ..bundle import graph_artifacts, load_signing_key, record_parity_frames, sign_manifest, tool_versions
+from ..bundle import graph_artifacts, graph_io, load_signing_key, record_parity_frames, sign_manifest, tool_versions
 from ..errors import ExportError
 from .spec import INPUT, InputSpec
 
@@ -83,18 +83,7 @@ def write_bundle(
             "precision": precision,
             "classes": list(ACTIONS),
             "image_spec": spec.image_spec().to_dict(),
-            "input": {
-                "name": INPUT,
-                "shape": [None, 1, spec.height, spec.width],
-                "dtype": "float32",
-                "layout": "NCHW",
-                "encoding": "raw grayscale pixel values 0..255 (uint8 image cast to float32)",
-            },
-            "output": {
-                "name": "probs",
-                "shape": [None, len(ACTIONS)],
-                "meaning": "softmax probabilities in classes order",
-            },
+            **graph_io(spec.height, spec.width),
             "preprocessing": spec.describe(),
             "model": model_facts,
             "artifacts": arts,
