@@ -52,7 +52,7 @@ STOP_SPEED = 0.1
 #: The stop-sign window sits inside the 4 m zone so that stopping anywhere in it serves the sign;
 #: the hard brake (6 m/s^2) stops from 20 km/h within 2.6 m, and a stop is seen up to one control
 #: period (0.56 m at 20 km/h) late, so the scooter halts 0.6-1.2 m before the line.
-STOP_WINDOW_M = {"stop_sign": 3.9, "light": 6.0, "obstacle": 6.0}
+STOP_WINDOW_M = {"stop_sign": 3.9, "light": 6.0}
 #: Below this speed (m/s) at contact a collision is not the scooter's fault.
 AT_REST_SPEED = 0.1
 MIN_ROUTE_M = 40.0
@@ -304,10 +304,6 @@ class DrivingEnv(gym.Env):
             ds = st.s - front
             if ds > STOP_WINDOW_M[st.kind]:
                 break
-            if st.kind == "obstacle":
-                if ds > -1.0:  # slightly past the stop point is still in front of the obstacle
-                    return st
-                continue
             if ds <= 0.0:  # the front is at or over the line: stopping now helps nobody
                 self._commit.pop(i, None)
                 continue

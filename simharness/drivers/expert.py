@@ -1,7 +1,7 @@
 """The rule-based expert: reads the true state and picks one of the four actions.
 
 stop  when the state has an active stop (red light, yellow it can stop for, stop sign not yet
-      served, obstacle ahead) — exactly when the path image shows the stop disc;
+      served, an actor it must yield to) — exactly when the path image shows the stop disc;
 left/right when the drawn path, in the image row of the ground 4.5 m ahead, lies more than the
       threshold (about 4 degrees of bearing) left or right of the image centre;
 forward otherwise.

@@ -32,7 +32,7 @@ class RouteStop:
     """A place along the route where the scooter may have to stop: ``s`` is the arc length of the stop point."""
 
     s: float
-    kind: str  # "light" | "stop_sign"
+    kind: str  # "light" | "stop_sign" on a route; "actor" for the env's yielding stops
     ref: int
     x: float
     y: float
