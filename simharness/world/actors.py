@@ -1,7 +1,7 @@
 """Moving actors in a town's PyBullet world: pedestrians (capsules) and cars (boxes), their density, and
 what the env reads of them.
 
-Actors are mass-0 bodies moved kinematically with ``resetBasePositionAndOrientation``, so a touch with
+Actors are mass-0 rigid bodies (maximal coordinates: no per-substep cost, see ``physics``) moved kinematically with ``resetBasePositionAndOrientation``, so a touch with
 the scooter is a real PyBullet contact while they never push each other or the buildings. Each control
 step plans every actor once, all of a kind together as array operations (``kinematics``: IDM and leader
 search for cars; walkers' in-the-way test; every actor's advance along its path); actors within ``NEAR_M``
@@ -169,7 +169,8 @@ class Traffic:
         p = self.p
         z = PED_HEIGHT / 2 if actor.kind == "pedestrian" else Vehicle.height / 2
         actor.z = z
-        body = p.createMultiBody(0, self._shape[actor.kind], basePosition=[_AWAY, _AWAY, z], physicsClientId=self.c)
+        body = p.createMultiBody(0, self._shape[actor.kind], basePosition=[_AWAY, _AWAY, z], useMaximalCoordinates=1,
+                                 physicsClientId=self.c)
         self.world.add_body_kind(body, actor.kind)
         self.body_of[actor.id] = body
         self.actor_of_body[body] = actor.id
@@ -191,7 +192,8 @@ class Traffic:
         p, c = self.p, self.c
         shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=[length / 2, width / 2, height / 2], physicsClientId=c)
         body = p.createMultiBody(0, shape, basePosition=[x, y, height / 2],
-                                 baseOrientation=p.getQuaternionFromEuler([0, 0, yaw]), physicsClientId=c)
+                                 baseOrientation=p.getQuaternionFromEuler([0, 0, yaw]), useMaximalCoordinates=1,
+                                 physicsClientId=c)
         self.world.add_body_kind(body, "obstacle")
         self.statics.append(Obstacle(body, x, y, yaw, length, width, height))
         return body

@@ -1,8 +1,12 @@
 """The PyBullet world of one town: a DIRECT client with the ground, buildings, obstacles and the scooter.
 
-Static bodies have mass 0. Buildings and obstacles are compound boxes, 16 per body (PyBullet's
-compound-shape limit), so a town is a handful of bodies; ``batchPositions`` would need one shape
-size for all. Nothing is rendered by PyBullet. Collisions come from contact points.
+Static bodies have mass 0 and are rigid bodies in maximal coordinates (``useMaximalCoordinates``), not
+fixed-base multibodies: PyBullet runs every multibody through its articulated-body pass each substep,
+fixed or not, which measured ~0.8 us a body a substep (30 parked capsules: +25 us on ~80), while a
+static rigid body costs nothing until something touches it. Contacts with them are the same contacts.
+Buildings and obstacles are compound boxes, 16 per body (PyBullet's compound-shape limit), so a town is
+a handful of bodies; ``batchPositions`` would need one shape size for all. Nothing is rendered by
+PyBullet. Collisions come from contact points.
 """
 from __future__ import annotations
 
@@ -45,7 +49,8 @@ class World:
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setTimeStep(1.0 / self.physics_hz, physicsClientId=c)
         p.setPhysicsEngineParameter(deterministicOverlappingPairs=1, physicsClientId=c)
-        self.ground = p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c), physicsClientId=c)
+        self.ground = p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c),
+                                        useMaximalCoordinates=1, physicsClientId=c)
         p.changeDynamics(self.ground, -1, lateralFriction=self.ground_friction, physicsClientId=c)
         self.kind_of = {}
         boxes = [(b.x, b.y, b.sx, b.sy, b.height, b.yaw) for b in self.layout.buildings]
@@ -67,7 +72,7 @@ class World:
                 collisionFramePositions=[[x, y, h / 2] for x, y, _, _, h, _ in chunk],
                 collisionFrameOrientations=[p.getQuaternionFromEuler([0, 0, yaw]) for *_, yaw in chunk],
                 physicsClientId=c)
-            bodies.append(p.createMultiBody(0, shape, physicsClientId=c))
+            bodies.append(p.createMultiBody(0, shape, useMaximalCoordinates=1, physicsClientId=c))
         return bodies
 
     def add_body_kind(self, body: int, kind: str) -> None:
