@@ -25,8 +25,13 @@ from .roads import RoadNetwork
 from .vehicles import LEADER_LATERAL_M, LOOKAHEAD_M, IDMParams, LanePath, Vehicle
 from .walkers import IN_THE_WAY_AHEAD_M, IN_THE_WAY_SIDE_M, PED_HEIGHT, PED_RADIUS, Pedestrian, Sidewalks
 
-#: Actors this close to the scooter (m) are moved every physics substep; a car covers ~1 m per control step.
-NEAR_M = 15.0
+#: Actors this close to the scooter (m), at the start or the end of a control step, are moved every physics
+#: substep; the rest jump to their end-of-step pose at once. Nothing farther can touch the scooter within the
+#: step: a touch needs the centres within 3.1 m (a car's half diagonal, 2.4 m, plus the scooter's, 0.7 m), and in
+#: one 0.1 s step a car at 17 m/s and the scooter at top speed close at most 2.3 m, so the gap mid-step is at
+#: least the nearer end's minus 1.2 m. 6 m leaves room for cars up to ~50 m/s. (Rays are cast after the step,
+#: when every body is at its end pose either way.)
+NEAR_M = 6.0
 #: Beyond this distance from the scooter (m) an actor's body is moved only every ``COARSE_EVERY`` control
 #: steps: in that time (0.4 s) no car closes the 25 m to ``NEAR_M``, and no range beam reaches that far.
 COARSE_M = 40.0
@@ -147,6 +152,7 @@ class Traffic:
         self._stale = np.zeros(0, bool)  # far actors whose body lags its pose (moved at the coarser rate)
         self._step_no = 0
         self._cache = None
+        self._infos: list[dict] | None = None
         p, c = self.p, self.c
         self._shape = {
             "pedestrian": p.createCollisionShape(p.GEOM_CAPSULE, radius=PED_RADIUS, height=PED_HEIGHT - 2 * PED_RADIUS,
@@ -255,7 +261,7 @@ class Traffic:
         speed) now, ``claims`` the junctions it holds."""
         sx, sy, syaw, sv = scooter
         self.scooter_claims = claims
-        self._cache = None
+        self._cache = self._infos = None
         self.touched, self.contact_speed = set(), {}
         n = len(self.actors)
         pose0 = self.poses[:n].copy()
@@ -421,6 +427,13 @@ class Traffic:
         return self._cache
 
     def infos(self) -> list[dict]:
+        """One dict per visible actor (rounded: infos repeat exactly run to run), built once a step: perception
+        and the step's info both read it, and neither changes it."""
+        if self._infos is None:
+            self._infos = self._make_infos()
+        return self._infos
+
+    def _make_infos(self) -> list[dict]:
         shown, pose, v, _, _ = self._arrays()
         if not shown:
             return []

@@ -57,6 +57,8 @@ class PathRenderer:
         self._c, self._s = math.cos(th), math.sin(th)
         self.ppm = w / camera.bev_width_m
         self.v0 = h - 1 - self.radius
+        # the ground's forward distance (ego x) where the camera's depth is 0.3 m: nearer points are clipped
+        self._near_x = camera.forward_m + (0.3 - camera.height_m * self._s) / self._c
 
     def to_ego(self, x: float, y: float, yaw: float, pts: np.ndarray) -> np.ndarray:
         """World points -> ego frame (forward, left) of a scooter at (x, y, yaw)."""
@@ -87,18 +89,21 @@ class PathRenderer:
         """The path polyline (no stop disc), over the ``footprints`` (world-frame 4 x 2 corner arrays) and the
         perceived ``tracks`` (``perception.Track``: footprint and predicted trail) if any."""
         img = np.zeros(self.spec.shape, np.uint8)
-        for corners in footprints:
-            self._fill_footprint(img, x, y, yaw, corners)
+        polys, values = list(footprints), [ACTOR_VALUE] * len(footprints)
         trail = self.spec.track_trail_s
         for k in range(len(trail) - 1, -1, -1):  # the far future first: nearer steps paint over it
             for tr in tracks:
-                self._fill_footprint(img, x, y, yaw, tr.corners(trail[k]), TRACK_TRAIL_VALUES[k])
+                polys.append(tr.corners(trail[k]))
+                values.append(TRACK_TRAIL_VALUES[k])
         for tr in tracks:
-            self._fill_footprint(img, x, y, yaw, tr.corners(), TRACK_VALUE)
+            polys.append(tr.corners())
+            values.append(TRACK_VALUE)
+        if polys:
+            self._fill_footprints(img, x, y, yaw, np.asarray(polys, float), values)
         ego = self.to_ego(x, y, yaw, waypoints)
         if self.spec.view == "camera":
             # keep depth >= 0.3 m: nearer points project far outside the frame and add nothing
-            ego = _clip_near(ego, self.cam.forward_m + (0.3 - self.cam.height_m * self._s) / self._c)
+            ego = _clip_near(ego, self._near_x)
         if len(ego) >= 2:
             uv, _ = self.project(ego)
             pts = np.round(uv * _ONE).astype(np.int64)
@@ -106,11 +111,34 @@ class PathRenderer:
             cv2.polylines(img, [pts], False, PATH_VALUE, self.thickness, cv2.LINE_8, _SHIFT)
         return img
 
+    def _fill_footprints(self, img: np.ndarray, x: float, y: float, yaw: float, polys: np.ndarray,
+                         values: list[int]) -> None:
+        """Fill the four-corner ``polys`` (N x 4 x 2, world frame) with ``values`` in order (later ones paint over
+        earlier ones). The same pixels as ``_fill_footprint`` one by one: every polygon wholly in front of the
+        camera's near plane is moved and projected in one array operation (the element-wise arithmetic is the
+        same), and only a polygon cut by the near plane goes through the clipping one at a time. A track with its
+        trail is five polygons, which cost ~54 us each one by one."""
+        n = len(polys)
+        ego = self.to_ego(x, y, yaw, polys.reshape(-1, 2))
+        whole = np.ones(n, bool)
+        if self.spec.view == "camera":
+            whole = (ego[:, 0] >= self._near_x).reshape(n, 4).all(axis=1)
+        pts = np.zeros((n, 4, 2), np.int32)
+        if whole.any():
+            rows = np.repeat(whole, 4)
+            uv, _ = self.project(ego[rows])
+            pts[whole] = np.clip(np.round(uv * _ONE), -(1 << 20), 1 << 20).astype(np.int32).reshape(-1, 4, 2)
+        for i in range(n):
+            if whole[i]:
+                cv2.fillPoly(img, [pts[i]], values[i], cv2.LINE_8, _SHIFT)
+            else:
+                self._fill_footprint(img, x, y, yaw, polys[i], values[i])
+
     def _fill_footprint(self, img: np.ndarray, x: float, y: float, yaw: float, corners: np.ndarray,
                         value: int = ACTOR_VALUE) -> None:
         ego = self.to_ego(x, y, yaw, corners)
         if self.spec.view == "camera":
-            ego = _clip_polygon_near(ego, self.cam.forward_m + (0.3 - self.cam.height_m * self._s) / self._c)
+            ego = _clip_polygon_near(ego, self._near_x)
         if len(ego) < 3:
             return
         uv, _ = self.project(ego)

@@ -77,12 +77,13 @@ class LanePath:
         self.cum = np.zeros(0)
         self.controls: list[tuple[float, str, int]] = []  # (s of the stop line, kind, ref)
         self.junctions: list[tuple[float, float, int]] = []  # (s entering, s leaving, node)
+        self._length = 0.0
         for sid in seg_ids:
             self._append(sid)
 
     @property
     def length(self) -> float:
-        return float(self.cum[-1]) if len(self.cum) else 0.0
+        return self._length
 
     def _append(self, sid: int) -> None:
         seg = self.net.segments[sid]
@@ -94,6 +95,7 @@ class LanePath:
             self.points = np.vstack([self.points, pts])
         else:
             self.points, self.cum = seg.points.copy(), seg.cum.copy()
+        self._length = float(self.cum[-1]) if len(self.cum) else 0.0
         self._lists = (self.cum.tolist(), self.points[:, 0].tolist(), self.points[:, 1].tolist())
         self._ds = np.arange(0.0, self.length + 1e-9, SAMPLE_M)  # the path every SAMPLE_M, for leader search
         self._dxy = np.stack([np.interp(self._ds, self.cum, self.points[:, 0]),
