@@ -1,6 +1,7 @@
 """Simulation speed with moving actors: control steps per second on one core with the expert, the
-renderer and 20 walkers + 10 cars (the ``busy`` density) in a generated small town, against the same
-routes without actors, measured alternately so host load hits both alike. Also the expert's endings.
+renderer and 20 walkers + 10 cars (the ``busy`` density) in a generated small town, with and without the
+camera perception model and its tracks layer, against the same routes without actors, measured alternately
+so host load hits all alike. Also the expert's endings.
 
 ``--before REV`` also runs the code of git revision REV (exported to a temporary folder) on the same
 routes, route by route in turn with this tree's code, so a change is measured on the same host load.
@@ -46,10 +47,15 @@ def drive(env, k: int) -> tuple[int, float, float, str, int, int]:
 def measure(routes, traffic: str) -> dict:
     """Per run (``none``, ``traffic``): steps, wall, endings, at-fault collisions, actors; runs alternate per route."""
     from edgebc.simharness.env import DrivingEnv
+    from edgebc.simharness.world.render import ImageSpec
     from edgebc.simharness.world.town import generate_town
 
     town = generate_town(0, "small")
-    envs = {"none": DrivingEnv(town), traffic: DrivingEnv(town, traffic=traffic)}
+    # the issue's target configuration: the same actors, seen through the camera perception model, with the
+    # perceived-tracks layer drawn (line-of-sight rays, tracker, trails), as perceived-mode collection runs
+    envs = {"none": DrivingEnv(town), traffic: DrivingEnv(town, traffic=traffic),
+            f"{traffic}+perception": DrivingEnv(town, traffic=traffic, yield_cue="perceived", perception="camera",
+                                                image_spec=ImageSpec(tracks=True))}
     tot = {name: {"steps": 0, "wall_s": 0.0, "cpu_s": 0.0, "ends": Counter(), "at_fault": 0, "actors": 0}
            for name in envs}
     try:
@@ -174,7 +180,8 @@ def main(argv=None) -> int:
               "collect_frames_per_s": collecting["after"],
               "loadavg_1m_during": {"min": min(load), "max": max(load), "samples": len(load)},
               "targets": {"none": ">= 2000 control steps/s per worker",
-                          args.traffic: ">= 1000 control steps/s per worker with 20 walkers + 10 cars"}}
+                          f"{args.traffic}+perception": ">= 1000 control steps/s per worker with 20 walkers + 10 "
+                                                        "cars and the perception model on"}}
     if args.before is not None:
         result |= {"before_rev": args.before, "before": versions["before"],
                    "before_collect_frames_per_s": collecting["before"],

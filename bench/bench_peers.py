@@ -1,7 +1,8 @@
 """edgebc beside the simulators a user would otherwise pick, on the same machine in the same run: highway-env
 1.12 (``highway-v0`` and ``highway-fast-v0``, their default traffic, state observations), MetaDrive 0.4.3 where
 its assets are on disk (its first ``reset()`` downloads them from GitHub otherwise; never estimated), and
-edgebc's closed loop with busy traffic (and without actors), in rounds that alternate so host load hits all.
+edgebc's closed loop with busy traffic (with and without the camera perception model, and without actors), in
+rounds that alternate so host load hits all.
 
 Per simulator: policy steps/s per worker (one process, wall clock), policy steps per CPU-second (per core: the
 process's own CPU time, steadier than wall time on a shared host), simulated frames (physics or kinematic
@@ -40,11 +41,15 @@ def _timed(run) -> tuple[float, float, int, int, float]:
     return time.perf_counter() - w0, time.process_time() - c0, steps, frames, sim_s
 
 
-def edgebc_runner(traffic: str | None, max_steps: int):
+def edgebc_runner(traffic: str | None, max_steps: int, perception: bool = False):
+    """The expert in edgebc's closed loop; ``perception``: the camera perception model (line-of-sight rays,
+    tracker) on, with the perceived-tracks layer drawn into every image, as in perceived-mode collection."""
     from edgebc.simharness.env import DrivingEnv
+    from edgebc.simharness.world.render import ImageSpec
     from edgebc.simharness.world.town import generate_town
 
-    env = DrivingEnv(generate_town(0, "small"), traffic=traffic)
+    seen = dict(yield_cue="perceived", perception="camera", image_spec=ImageSpec(tracks=True)) if perception else {}
+    env = DrivingEnv(generate_town(0, "small"), traffic=traffic, **seen)
     route = iter(range(10**6))
 
     def run():
@@ -60,7 +65,7 @@ def edgebc_runner(traffic: str | None, max_steps: int):
         return steps, steps * env.substeps, steps / env.control_hz
 
     return run, {"town": "generate_town(0, 'small')", "traffic": traffic or "none", "driver": "expert",
-                 "control_hz": 10.0, "frames_per_step": 12}
+                 "control_hz": 10.0, "frames_per_step": 12, "perception": "camera" if perception else None}
 
 
 def highway_runner(name: str, max_steps: int):
@@ -143,6 +148,7 @@ def main(argv=None) -> int:
     budget = {"edgebc": 300, "highway-v0": 8, "highway-fast-v0": 30, "metadrive": 200}  # policy steps per round
     runners, config = {}, {}
     for key, make in (("edgebc busy", lambda: edgebc_runner("busy", budget["edgebc"])),
+                      ("edgebc busy+perception", lambda: edgebc_runner("busy", budget["edgebc"], perception=True)),
                       ("edgebc none", lambda: edgebc_runner(None, budget["edgebc"])),
                       ("highway-env highway-v0", lambda: highway_runner("highway-v0", budget["highway-v0"])),
                       ("highway-env highway-fast-v0",

@@ -3,7 +3,11 @@ and the expert's route success rate, which is what makes the harness fit to judg
 
     python -m bench.bench_sim [--quick]
 
-Also compares the physics rate chosen (120 Hz) with 240 Hz: speed, and the braking distance from 20 km/h.
+Also compares the physics rate chosen (120 Hz) with 240 Hz: speed, and the braking distance from 20 km/h; and
+cheaper solver settings than the one in use (PyBullet's: 50 iterations, residual threshold 1e-7, so every iteration
+runs): an early stop at residual 1e-4 or 1e-3, and fewer iterations. For each, how far a scripted ride (accelerate,
+brake to rest, turn both ways, stop and go) strays from the 240 Hz ride, and the CPU time of one substep.
+``--solver-only`` runs just that (``results/sim_solver.json``).
 """
 from __future__ import annotations
 
@@ -11,10 +15,17 @@ import argparse
 import time
 from collections import Counter
 
+import numpy as np
+
 from bench.common import write_result
 from edgebc.runtime.actions import Action
 from edgebc.simharness.env import DrivingEnv
 from edgebc.simharness.world.town import generate_town, t_junction
+
+F, L, R, S = Action.FORWARD, Action.LEFT, Action.RIGHT, Action.STOP
+#: The scripted ride of the solver comparison: 31 s of driving on a straight 300 m arm.
+RIDE = [F] * 50 + [S] * 25 + [F] * 40 + [L] * 8 + [F] * 10 + [R] * 8 + [F] * 30 + [S] * 5 + [F] * 5 + [S] * 30 \
+    + [F] * 60 + [R] * 6 + [L] * 6 + [S] * 30
 
 
 def drive_routes(env: DrivingEnv, routes: range) -> dict:
@@ -57,6 +68,77 @@ def braking_distance(physics_hz: float) -> tuple[float, float]:
         return info["x"] - x0, v0
 
 
+def ride(physics_hz: float, solver: dict) -> tuple[np.ndarray, float]:
+    """(x, y, speed) after each step of ``RIDE`` with PyBullet engine parameters ``solver``, and the mean CPU
+    microseconds of one physics substep."""
+    import pybullet as p
+
+    with DrivingEnv(t_junction(arm_m=150), physics_hz=physics_hz, max_time_s=200) as env:
+        env.reset(options={"route": ((-145.0, -1.75), (145.0, -1.75))})
+        p.setPhysicsEngineParameter(**solver, physicsClientId=env.world.client)
+        step, n, cpu = env.world.step_physics, [0], [0.0]
+
+        def timed():
+            t = time.process_time()
+            step()
+            cpu[0] += time.process_time() - t
+            n[0] += 1
+
+        env.world.step_physics = timed
+        out = []
+        for a in RIDE:
+            info = env.step(a)[4]
+            out.append((info["x"], info["y"], info["speed"]))
+        return np.array(out), 1e6 * cpu[0] / max(1, n[0])
+
+
+def closed_loop_us(solver: dict, routes=(1, 2)) -> float:
+    """Mean CPU microseconds of one physics substep while the expert drives ``routes`` of small town 0."""
+    import pybullet as p
+
+    with DrivingEnv(generate_town(0, "small")) as env:
+        step, n, cpu = env.world.step_physics, [0], [0.0]
+
+        def timed():
+            t = time.process_time()
+            step()
+            cpu[0] += time.process_time() - t
+            n[0] += 1
+
+        env.world.step_physics = timed
+        for k in routes:
+            obs, info = env.reset(seed=k, options={"route_index": k})
+            p.setPhysicsEngineParameter(**solver, physicsClientId=env.world.client)  # reset() rebuilt the world
+            while True:
+                obs, _, term, trunc, info = env.step(info["expert_action"])
+                if term or trunc:
+                    break
+        return 1e6 * cpu[0] / max(1, n[0])
+
+
+def solver_comparison() -> dict:
+    """Each solver setting's ride against the 240 Hz, full-solver ride: largest position and speed gap."""
+    cases = {"240 Hz, residual 1e-7 (reference)": (240.0, {"solverResidualThreshold": 1e-7}),
+             "120 Hz, residual 1e-7 (in use)": (120.0, {"solverResidualThreshold": 1e-7}),
+             "120 Hz, residual 1e-4": (120.0, {"solverResidualThreshold": 1e-4}),
+             "120 Hz, residual 1e-3": (120.0, {"solverResidualThreshold": 1e-3}),
+             "120 Hz, 20 iterations": (120.0, {"solverResidualThreshold": 1e-7, "numSolverIterations": 20}),
+             "120 Hz, 10 iterations": (120.0, {"solverResidualThreshold": 1e-7, "numSolverIterations": 10})}
+    rides = {name: ride(hz, solver) for name, (hz, solver) in cases.items()}
+    ref = rides[next(iter(cases))][0]
+    out = {}
+    for name, (tr, us) in rides.items():
+        hz, solver = cases[name]
+        out[name] = {"max_position_gap_cm": round(100 * float(np.hypot(*(tr[:, :2] - ref[:, :2]).T).max()), 2),
+                     "max_speed_gap_m_s": round(float(np.abs(tr[:, 2] - ref[:, 2]).max()), 3),
+                     "us_per_substep_ride": round(us, 1),
+                     "us_per_substep_expert_routes": round(closed_loop_us(solver), 1) if hz == 120.0 else None}
+        print(f"  {name}: {out[name]['max_position_gap_cm']} cm, {out[name]['max_speed_gap_m_s']} m/s from the "
+              f"reference; {out[name]['us_per_substep_ride']} us a substep on the ride, "
+              f"{out[name]['us_per_substep_expert_routes']} on two expert routes")
+    return out
+
+
 def steps_per_s(physics_hz: float, n_steps: int) -> float:
     with DrivingEnv(generate_town(0), physics_hz=physics_hz) as env:
         done, k, t0 = 0, 0, time.perf_counter()
@@ -74,7 +156,13 @@ def steps_per_s(physics_hz: float, n_steps: int) -> float:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="10 routes in 2 towns instead of 100 in 5")
+    ap.add_argument("--solver-only", action="store_true", help="only the solver comparison (results/sim_solver.json)")
     args = ap.parse_args(argv)
+    print(f"solver: a {len(RIDE) / 10:.0f} s scripted ride against 240 Hz with the full solver")
+    solver = solver_comparison()
+    if args.solver_only:
+        write_result("sim_solver", {"ride_s": len(RIDE) / 10, "solver": solver})
+        return 0
     towns, per_town = ((0, 1), 5) if args.quick else ((0, 1, 2, 3, 4), 20)
     runs = {}
     total = {"steps": 0, "wall_s": 0.0, "routes": 0, "failed": 0}
@@ -103,6 +191,7 @@ def main(argv=None) -> int:
             }
             for hz in rate
         },
+        "solver": solver,
         "towns": runs,
     }
     print(f"expert + renderer: {result['steps_per_s_per_core']} control steps/s on one core (target 500)")

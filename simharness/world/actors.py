@@ -1,14 +1,14 @@
 """Moving actors in a town's PyBullet world: pedestrians (capsules) and cars (boxes), their density, and
 what the env reads of them.
 
-Actors are mass-0 rigid bodies (maximal coordinates: no per-substep cost, see ``physics``) moved kinematically with ``resetBasePositionAndOrientation``, so a touch with
-the scooter is a real PyBullet contact while they never push each other or the buildings. Each control
-step plans every actor once, all of a kind together as array operations (``kinematics``: IDM and leader
-search for cars; walkers' in-the-way test; every actor's advance along its path); actors within ``NEAR_M``
-of the scooter are then moved every physics substep, the rest once per control step (they cannot reach the
-scooter within one), and those beyond ``COARSE_M`` every ``COARSE_EVERY`` steps. Everything is drawn from
-the ``rng`` handed in, which the env seeds from the episode seed, and actors are planned in id order: the
-same seed gives the same motion.
+Actors are mass-0 rigid bodies (maximal coordinates: no per-substep cost, see ``physics``) moved kinematically
+with ``resetBasePositionAndOrientation``, so a touch with the scooter is a real PyBullet contact while they
+never push each other or the buildings. Each control step plans every actor once, all of a kind together as
+array operations (``kinematics``: IDM and leader search for cars; walkers' in-the-way test; every actor's
+advance along its path); actors within ``NEAR_M`` of the scooter are then moved every physics substep, the
+rest once per control step (they cannot reach the scooter within one), and those beyond ``COARSE_M`` every
+``COARSE_EVERY`` steps. Everything is drawn from the ``rng`` handed in, which the env seeds from the episode
+seed, and actors are planned in id order: the same seed gives the same motion.
 """
 from __future__ import annotations
 

@@ -66,3 +66,39 @@ def test_stop_marker_appears_at_a_red_light_and_the_expert_waits_behind_the_line
     obs, info = waited[-1]
     assert (obs == STOP_VALUE).any() and info["expert_action"] == Action.STOP and info["stop"] == "light"
     assert info["x"] + 0.5 < line_x  # the deck's front is behind the stop line
+
+
+def test_footprints_filled_in_one_pass_paint_what_one_by_one_fills_paint():
+    """render_path projects every footprint and trail polygon at once; the pixels must be those of filling
+    them one at a time in the same order (later over earlier), including polygons cut by the near plane."""
+    from edgebc.runtime.imagespec import ACTOR_VALUE, TRACK_TRAIL_VALUES, TRACK_VALUE
+    from edgebc.simharness.world.perception import Track
+
+    rng = np.random.default_rng(7)
+    cut = 0
+    for view in ("camera", "bev"):
+        r = PathRenderer(ImageSpec(tracks=True, view=view))
+        for _ in range(150):
+            x, y, yaw = rng.uniform(-5, 5, 3)
+            tracks = []
+            for _ in range(int(rng.integers(1, 5))):
+                car = rng.random() < 0.4
+                t = Track(int(rng.integers(100)), "vehicle" if car else "pedestrian", x + rng.uniform(-6, 25),
+                          y + rng.uniform(-12, 12), yaw=rng.uniform(-3, 3), length=4.5 if car else 0.7,
+                          width=1.8 if car else 0.7)
+                t.vx, t.vy = rng.uniform(-10, 10, 2)
+                tracks.append(t)
+            feet = [rng.uniform(-8, 20, (4, 2)) + (x, y) for _ in range(int(rng.integers(0, 3)))]
+            got = r.render_path(x, y, yaw, np.zeros((0, 2)), feet, tracks)
+            want = np.zeros_like(got)
+            polys = [(c, ACTOR_VALUE) for c in feet]
+            trail = r.spec.track_trail_s
+            polys += [(t.corners(trail[k]), TRACK_TRAIL_VALUES[k])
+                      for k in range(len(trail) - 1, -1, -1) for t in tracks]
+            polys += [(t.corners(), TRACK_VALUE) for t in tracks]
+            for corners, value in polys:
+                r._fill_footprint(want, x, y, yaw, corners, value)
+                ego = r.to_ego(x, y, yaw, corners)
+                cut += view == "camera" and bool((ego[:, 0] < r._near_x).any() and (ego[:, 0] >= r._near_x).any())
+            np.testing.assert_array_equal(got, want)
+    assert cut > 20  # the near-plane clipping path was exercised
