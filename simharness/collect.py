@@ -181,7 +181,11 @@ def drive_pair(state: _CollectWorker, pair: int) -> list[Episode]:
         repeats = 0
         triggered_t = None
         for step in range(100_000):
-            label = info["expert_action"]
+            if cfg.get("expert_sees") == "tracks":  # the rule on what the scooter perceives: a function of it
+                label, stop = env.perceived_expert_action(), env.perceived_stop()
+                stop_kind = stop.kind if stop is not None else None
+            else:
+                label, stop_kind = info["expert_action"], info["stop"]
             extra = {}
             if state.policy is not None:
                 # the bundle decides on the observation every step (its agreement is measured), but drives
@@ -190,7 +194,7 @@ def drive_pair(state: _CollectWorker, pair: int) -> list[Episode]:
                 expert_drives = mixer.uniform() < cfg["beta"]
                 extra = {"driver": "expert" if expert_drives else "policy", "policy_action": ACTIONS[policy_action]}
             if cfg.get("label_stop"):
-                extra[LABEL_STOP_COLUMN] = info["stop"] or ""
+                extra[LABEL_STOP_COLUMN] = stop_kind or ""
             if ep.images and label == ep.labels[-1] and np.array_equal(obs, ep.images[-1]):
                 repeats += 1  # idle frames (waiting at a red light) add nothing new past a few
             else:
@@ -270,6 +274,7 @@ def collect(
     tracks: bool | None = None,
     perception: str | None = None,
     encounter_s: float | None = None,
+    expert_sees: str = "truth",
     driver: str | None = None,
     beta: float = 1.0,
     latency_ms: float | None = None,
@@ -284,6 +289,9 @@ def collect(
     ``driver`` (a bundle folder) drives instead of the expert on a share ``1 - beta`` of the steps; the
     images are then the bundle's own spec (``size``/``view`` default to it and must agree with it), and every
     action takes effect after ``latency_ms`` (default: the bundle's median measured latency; 0 without one).
+
+    ``expert_sees="tracks"`` labels (and drives) with the expert's rule on the perceived tracks instead of the
+    true actors: every label is then a function of what the scooter perceived, the tracks the image shows.
 
     ``encounter_s`` ends an episode that many seconds after its scenario starts (a dataset dense in encounters:
     a route is ~100 s with one encounter in it); episodes without one run to their end.
@@ -306,6 +314,8 @@ def collect(
         raise SimError(f"--dart-prob must be within 0..1, got {dart_prob}")
     if encounter_s is not None and not (scenario and 0.0 < encounter_s <= 600.0):
         raise SimError(f"--encounter-s needs --scenario and a number of seconds in (0, 600], got {encounter_s}")
+    if expert_sees not in ("truth", "tracks"):
+        raise SimError(f"--expert-sees must be truth or tracks, got {expert_sees!r}")
     if not 0.0 <= beta <= 1.0:
         raise SimError(f"--beta must be within 0..1, got {beta}")
     if beta != 1.0 and driver is None:
@@ -347,6 +357,9 @@ def collect(
     dyn_spec, dyn_name = load_dynamics(dynamics)
     replay = load_latency_replay(latency_from) if latency_from else None
     perc_spec, perc_name = load_perception(perception, spec.yield_cue == "perceived" or spec.tracks)
+    if expert_sees == "tracks" and (perc_spec is None or not actors_present):
+        raise SimError("--expert-sees tracks needs actors (--scenario/--traffic) and a perception model (the "
+                       "perceived yield cue, the default with actors)")
     town_seeds = list(town_seeds)
     if layout is not None:
         # one rule with edge-run: --town-seed seeds the routes; a layout's params.seed is provenance only
@@ -374,6 +387,7 @@ def collect(
         "perception_model": perc_spec.to_dict() if perc_spec is not None else {},
         "label_stop": spec.yield_cue == "perceived",
         "encounter_s": encounter_s,
+        "expert_sees": expert_sees,
         "driver": str(Path(driver).resolve()) if driver is not None else None,
         "beta": float(beta),
         "trusted_keys": [str(Path(k).resolve()) for k in trusted_keys] if trusted_keys is not None else None,
@@ -400,7 +414,11 @@ def collect(
         **({"perception": {"name": perc_name, "model": perc_spec.to_dict()}} if perc_spec is not None else {}),
         **({"labels": "the expert's decision on the true state; with the perceived yield cue a stop for an actor "
             f"(column {LABEL_STOP_COLUMN} = actor) has no disc in its image: that label is no function of the "
-            "image alone"} if spec.yield_cue == "perceived" else {}),
+            "image alone"} if spec.yield_cue == "perceived" and expert_sees == "truth" else {}),
+        **({"expert_sees": "tracks",
+            "labels": "the expert's rule on the perceived tracks (what the scooter's perception reported), which "
+            "also drove: a stop for an actor is for a track, the one the tracks layer draws"}
+           if expert_sees == "tracks" else {}),
     }
     if noise_spec is not None or dyn_spec is not None or replay is not None:
         meta["perturbations"] = {
@@ -583,6 +601,9 @@ def build_parser() -> ArgumentParser:
                    help="also draw actors' true footprints (pixel value 64) into the images (recorded in the image "
                    "spec)")
     add_yield_arguments(g)
+    g.add_argument("--expert-sees", choices=("truth", "tracks"), default="truth",
+                   help="the expert that labels and drives yields from the true actors (default: the privileged "
+                   "teacher) or from the perceived tracks (labels that are a function of what the scooter perceives)")
     g.add_argument("--no-tracks", dest="tracks", action="store_false", default=None,
                    help="with --yield-cue perceived, leave the perceived-tracks layer out of the images (a policy "
                    "blind to actors: the ablation)")
@@ -628,6 +649,7 @@ def _main(argv=None) -> int:
         tracks=args.tracks,
         perception=args.perception,
         encounter_s=getattr(args, "encounter_s", None),
+        expert_sees=args.expert_sees,
         driver=driver,
         beta=args.beta,
         latency_ms=latency.latency_ms,

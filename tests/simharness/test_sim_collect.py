@@ -95,6 +95,7 @@ def test_collect_in_towns_with_every_junction_controlled(tmp_path):
     ["--seed", "-1"],
     ["--encounter-s", "10"],  # without --scenario there is no encounter to end on
     ["--scenario", "jaywalker", "--encounter-s", "0"],
+    ["--expert-sees", "tracks"],  # no actors, so nothing perceived to label from
 ])
 def test_bad_arguments_give_one_line_and_exit_2(tmp_path, capsys, bad):
     out = tmp_path / "ds"
@@ -118,6 +119,25 @@ def test_encounter_s_ends_an_episode_after_its_scenario_and_says_so(tmp_path):
         by_ep.setdefault(e, []).append(float(ds.context["t"][i]))
     longest = max(max(ts) for ts in by_ep.values())
     assert longest < 60.0  # a whole route of this town takes longer; the encounter ended it
+
+
+def test_expert_sees_tracks_labels_from_what_perception_reports(tmp_path):
+    """The same routes and walker: the privileged expert stops for the walker; the expert on the perceived
+    tracks, with a sensor that perceives nothing (0.01 m range), never labels an actor stop, so its labels
+    come from the perception, not from the true state."""
+    blind = tmp_path / "blind.toml"
+    blind.write_text('format = "edgebc.perception"\nformat_version = 1\nrange_m = 0.01\n')
+    common = ["--frames", "300", "--town-seed", "0", "--scenario", "pedestrian_crossing", "--encounter-s", "6",
+              "--workers", "1", "--perception", str(blind)]
+    stops = {}
+    for sees in ("truth", "tracks"):
+        out = tmp_path / sees
+        assert main(["--out", str(out), *common, "--expert-sees", sees]) == 0
+        meta = json.loads((out / "meta.json").read_text())
+        assert meta.get("expert_sees", "truth") == sees
+        ds = load_dataset(out, progress=False)
+        stops[sees] = sum(1 for k in ds.context["label_stop"] if k == "actor")
+    assert stops["truth"] > 0 and stops["tracks"] == 0
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
