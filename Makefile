@@ -32,8 +32,13 @@ TRAFFIC      ?= light
 DEMO_ROUTES  ?= 6
 BIN          := $(VENV)/bin
 ACTORS       := $(if $(SCENARIOS),--scenario $(SCENARIOS)) --traffic $(TRAFFIC)
+# With actors the labels are the expert's rule on the perceived tracks (what the tracks layer shows), not on the
+# true actors: on the 120-episode perceived suite that took the bundle from 75.8 % to 85.0 % (README, edge-run).
+# EXPERT_SEES=truth is the privileged teacher.
+EXPERT_SEES  ?= tracks
+LABELS       := $(if $(or $(SCENARIOS),$(filter-out none,$(TRAFFIC))),--expert-sees $(EXPERT_SEES))
 demo: venv
-	$(BIN)/edge-collect --out $(DEMO)/data --frames 20000 --town-seed 0-9 --dart-prob 0.1 $(ACTORS)
+	$(BIN)/edge-collect --out $(DEMO)/data --frames 20000 --town-seed 0-9 --dart-prob 0.1 $(ACTORS) $(LABELS)
 	$(BIN)/edge-train $(DEMO)/data --out $(DEMO)/run --backbone edgecnn --threads 2
 	$(BIN)/edge-export $(DEMO)/run --out $(DEMO)/bundle --int8 --calib $(DEMO)/data
 	$(BIN)/edge-profile $(DEMO)/bundle --profile cpu-2core --out $(DEMO)/profile

@@ -1,0 +1,82 @@
+"""The per-scenario table of edge-run outputs, side by side: success, driving score, at-fault collisions by class,
+at fault per km, episodes at fault, near misses per km and the minimum TTC, per scenario and over all.
+
+    python -m bench.scenario_table OUT[=LABEL] [OUT[=LABEL] ...] --name NAME
+
+Each OUT is an ``edge-run --out`` folder (its ``results.json``). Writes ``bench/results/NAME.json`` (the figures,
+the runs' configurations) and ``NAME.md`` (the table), so a closed-loop result driven by hand with edge-run is
+kept in the same form as the benches' own.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from bench.bench_scenarios import _fmt, by_scenario, figure_cells
+from bench.common import write_markdown, write_result
+
+
+def at_fault_share(episodes: list[dict]) -> float:
+    """Share of episodes (%) with at least one at-fault collision."""
+    hit = sum(any(c.get("at_fault") for c in e.get("collisions", [])) for e in episodes)
+    return round(100.0 * hit / max(len(episodes), 1), 1)
+
+
+def figures(res: dict) -> dict:
+    """{scenario: figures + at fault per km + episodes at fault %} of one edge-run ``results.json``."""
+    table = by_scenario(res)
+    per: dict[str, list] = {}
+    for e in res["episodes"]:
+        per.setdefault(e.get("scenario") or "none", []).append(e)
+    per["all"] = res["episodes"]
+    for sc, f in table.items():
+        km = f.get("km_driven") or 0.0
+        f["at_fault_per_km"] = sum((f["collisions_at_fault_by_class"] or {}).values()) / km if km > 0 else None
+        f["episodes_at_fault_pct"] = at_fault_share(per.get(sc, []))
+    return table
+
+
+def markdown(runs: dict[str, dict]) -> str:
+    head = ["scenario", "driver", "latency", "success %", "DS", "at-fault ped / veh / static / bldg",
+            "at fault / km", "episodes at fault %", "near misses / km", "min TTC s"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    scenarios = list(dict.fromkeys(sc for r in runs.values() for sc in r["table"] if sc != "all")) + ["all"]
+    for sc in scenarios:
+        for label, r in runs.items():
+            f = r["table"].get(sc)
+            if f is None:
+                continue
+            lines.append("| " + " | ".join([sc, label, f"{r['latency_ms']:.1f} ms",
+                                            *figure_cells(f, _fmt(f["at_fault_per_km"], ".2f"),
+                                                          _fmt(f["episodes_at_fault_pct"]))]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("outs", nargs="+", metavar="OUT[=LABEL]", help="edge-run --out folders, each with a label")
+    ap.add_argument("--name", required=True, help="results/NAME.json and NAME.md")
+    a = ap.parse_args(argv)
+    runs = {}
+    for arg in a.outs:
+        out, _, label = arg.partition("=")
+        path = Path(out) / "results.json"
+        try:
+            res = json.loads(path.read_text())
+        except (OSError, ValueError) as e:
+            print(f"scenario_table: cannot read {path}: {e}", file=sys.stderr)
+            return 2
+        cfg = res.get("config", {})
+        runs[label or out] = {"dir": str(Path(out).resolve()), "latency_ms": float(cfg.get("latency_ms") or 0.0),
+                              "config": cfg, "suite": cfg.get("suite"), "table": figures(res)}
+    md = markdown(runs)
+    print(md, end="")
+    write_result(a.name, {"runs": runs})
+    write_markdown(a.name, md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
