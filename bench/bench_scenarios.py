@@ -86,7 +86,11 @@ def scenario_figures(agg: dict) -> dict:
         "near_misses_per_km": s.get("near_misses_per_km"),
         "ttc_min_s": s.get("ttc_min_s"),
         "km_driven": agg.get("km_driven"),
+        "collisions_at_fault_per_km": agg.get("collisions_at_fault_per_km"),
         "terminations": agg.get("terminations"),
+        # behind a safety filter (edge-run --safety-filter): how often it stepped in, and the steps it capped speed
+        **{k: agg[k] for k in ("safety_interventions_n", "safety_interventions_per_km", "safety_speed_cap_steps_n")
+           if k in agg},
     }
 
 

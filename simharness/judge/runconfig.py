@@ -86,3 +86,13 @@ def _safety_filter(a, file_cfg, policy, control_hz: float, latency_ms: float) ->
         source = "defaults for this loop"
     sensors = dataclasses.replace(RANGE_SENSOR_PRESETS[a.range_sensors or "ultrasonic"], angles_deg=cfg.beam_angles_deg)
     return cfg.to_dict() | {"beam_angles_deg": list(cfg.beam_angles_deg)}, source, sensors.to_dict()
+
+
+def safety_for_loop(policy, control_hz: float, latency_ms: float) -> dict:
+    """The RunConfig fields of the safety filter ``edge-run --safety-filter`` (no FILE) would run for this policy
+    at this rate and latency: the bundle manifest's filter, else the defaults for this loop."""
+    from types import SimpleNamespace
+
+    config, source, sensors = _safety_filter(SimpleNamespace(safety_filter="", range_sensors=None), None, policy,
+                                             float(control_hz), float(latency_ms))
+    return {"safety_filter": config, "safety_filter_source": source, "range_sensors": sensors}

@@ -42,7 +42,7 @@ from ..options import BACKEND
 from ..pool import Backend, run_tasks
 from .drivers import make_driver, median_latency_ms
 from .episode import env_kwargs, run_episode
-from .runconfig import RunConfig, _safety_filter
+from .runconfig import RunConfig, safety_for_loop
 from .suite import RouteCase, make_env
 from .sweepspec import (
     AXES,
@@ -120,7 +120,7 @@ def expand(sweep: Sweep, measured: dict[str, float] | None = None) -> tuple[list
                         run["latency_ms"] = 0.0 if p.expert else _measured(policies[p.label], digests[p.label],
                                                                            measured)
                     if run.get("safety_filter") == SAFETY_ON:
-                        run |= _safety_for_loop(policies.get(p.label), run["control_hz"], run["latency_ms"])
+                        run |= safety_for_loop(policies.get(p.label), run["control_hz"], run["latency_ms"])
                     if case.town_file:
                         layouts.setdefault(case.town_file, _file_digest(case.town_file))
                     config = {
@@ -148,15 +148,6 @@ def distinct(episodes: list[dict]) -> list[dict]:
 
 def _trust(load_options: dict) -> dict:
     return {"trusted_keys": load_options.get("trusted_keys"), "allow_native": bool(load_options.get("allow_native"))}
-
-
-def _safety_for_loop(policy, control_hz: float, latency_ms: float) -> dict:
-    """The safety filter ``edge-run --safety-filter`` would run for this policy at this rate and latency."""
-    from types import SimpleNamespace
-
-    config, source, sensors = _safety_filter(SimpleNamespace(safety_filter="", range_sensors=None), None, policy,
-                                             float(control_hz), float(latency_ms))
-    return {"safety_filter": config, "safety_filter_source": source, "range_sensors": sensors}
 
 
 def _measured(policy, digest: str, measured: dict[str, float]) -> float:
