@@ -150,6 +150,8 @@ def reusable(path: str, meta: dict, built: dict) -> dict:
     out = {}
     for row, run in old.get("runs", {}).items():
         bundle = "blind" if row.startswith("blind") else "tracks" if row.startswith("tracks") else None
+        if bundle and bundle not in built["models"]:
+            continue  # not asked for: this run built no such bundle
         if bundle and (old["build"]["models"].get(bundle, {}).get("test_confusion")
                        != built["models"].get(bundle, {}).get("test_confusion")):
             print(f"--reuse {path}: row {row} drove another {bundle} bundle; not reused")
