@@ -147,6 +147,10 @@ def reusable(path: str, meta: dict, built: dict) -> dict:
     if not same:
         print(f"--reuse {path}: another suite ({ {k: old.get(k) for k in meta} } != {meta}); reusing nothing")
         return {}
+    views = (old.get("build", {}).get("view") or "camera", built.get("view") or "camera")
+    if views[0] != views[1]:
+        print(f"--reuse {path}: another view ({views[0]}, this run {views[1]}); reusing nothing")
+        return {}
     out = {}
     for row, run in old.get("runs", {}).items():
         bundle = "blind" if row.startswith("blind") else "tracks" if row.startswith("tracks") else None
