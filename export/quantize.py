@@ -16,7 +16,11 @@ CALIB_METHODS = ("minmax", "entropy", "percentile")
 
 
 class PathImageReader:
-    """CalibrationDataReader over N x H x W uint8 images, fed as raw float32 pixels in small batches."""
+    """CalibrationDataReader over N x H x W uint8 images, fed as raw float32 pixels in small batches.
+
+    Every batch has the same size: the last one is filled up from the first frames. onnxruntime's histogram
+    calibrators (entropy, percentile) stack the batches' activations into one array and fail on a short last
+    batch (300 frames, the default, are 18 batches of 16 and one of 12)."""
 
     def __init__(self, input_name: str, images: np.ndarray, batch: int = 16):
         self.input_name = input_name
@@ -30,7 +34,8 @@ class PathImageReader:
     def get_next(self) -> dict | None:
         if self._i >= len(self.images):
             return None
-        x = self.images[self._i:self._i + self.batch, None].astype(np.float32)
+        idx = np.arange(self._i, self._i + min(self.batch, len(self.images))) % len(self.images)
+        x = self.images[idx, None].astype(np.float32)
         self._i += self.batch
         return {self.input_name: x}
 

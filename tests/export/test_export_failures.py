@@ -133,9 +133,11 @@ def test_runtime_never_imports_torch(bundles, name):
 
 @pytest.mark.parametrize("method", ["entropy", "percentile"])
 def test_other_calibration_methods_export_and_are_recorded(method, tiny_runs, tiny_data, tmp_path):
+    # 70 frames: not a whole number of the reader's batches of 16 (the default 300 is not either), which is
+    # what onnxruntime's histogram calibrators once failed on
     m = export_bundle(tiny_runs["mlp"], tmp_path / "b", int8=True, calib=tiny_data["calib"], calib_method=method,
-                      calib_size=64, parity=tiny_data["held"], min_agreement=0.95)
-    assert m["quantization"]["calibration"] == {"method": method, "frames": 64}
+                      calib_size=70, parity=tiny_data["held"], min_agreement=0.95)
+    assert m["quantization"]["calibration"] == {"method": method, "frames": 70}
     assert load(tmp_path / "b").predict_proba(make_arrays(8, seed=5)[0]).shape == (8, 4)
 
 
