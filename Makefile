@@ -34,13 +34,15 @@ BIN          := $(VENV)/bin
 ACTORS       := $(if $(SCENARIOS),--scenario $(SCENARIOS)) --traffic $(TRAFFIC)
 # With actors the labels are the expert's rule on the perceived tracks (what the tracks layer shows), not on the
 # true actors: on the 120-episode perceived suite that took the bundle from 75.8 % to 85.0 % (README, edge-run).
-# EXPERT_SEES=truth is the privileged teacher.
+# EXPERT_SEES=truth is the privileged teacher. The int8 export calibrates on percentiles: with minmax this
+# recipe's bundle agreed with its checkpoint on 98.9 % of held-out frames (below the 99 % parity gate), 99.6 %
+# with percentile.
 EXPERT_SEES  ?= tracks
 LABELS       := $(if $(or $(SCENARIOS),$(filter-out none,$(TRAFFIC))),--expert-sees $(EXPERT_SEES))
 demo: venv
 	$(BIN)/edge-collect --out $(DEMO)/data --frames 20000 --town-seed 0-9 --dart-prob 0.1 $(ACTORS) $(LABELS)
 	$(BIN)/edge-train $(DEMO)/data --out $(DEMO)/run --backbone edgecnn --threads 2
-	$(BIN)/edge-export $(DEMO)/run --out $(DEMO)/bundle --int8 --calib $(DEMO)/data
+	$(BIN)/edge-export $(DEMO)/run --out $(DEMO)/bundle --int8 --calib $(DEMO)/data --calib-method percentile
 	$(BIN)/edge-profile $(DEMO)/bundle --profile cpu-2core --out $(DEMO)/profile
 	$(BIN)/edge-run $(DEMO)/bundle --routes $(DEMO_ROUTES) $(ACTORS) --out $(DEMO)/closed-loop
 	@$(PY) -m bench.demo_summary $(DEMO)
