@@ -62,7 +62,7 @@ def blind_copy(src: Path, dst: Path) -> None:
 
 
 def build(work: Path, frames: int, traffic: str, epochs: list[str], encounter_s: float | None = None,
-          view: str = "camera", bundles: tuple[str, ...] = ("tracks", "blind")) -> dict:
+          view: str = "camera", bundles: tuple[str, ...] = ("tracks", "blind"), expert_sees: str = "truth") -> dict:
     """Data, blind data, runs and bundles (``bundles`` of tracks, blind) in ``work``, each step skipped when its
     output exists."""
     py = sys.executable
@@ -71,7 +71,7 @@ def build(work: Path, frames: int, traffic: str, epochs: list[str], encounter_s:
     if bundles and not data.exists():
         steps.append([py, "-m", "edgebc.simharness.collect", "--out", str(data), "--frames", str(frames),
                       "--town-seed", "0-9", "--dart-prob", "0.1", "--scenario", "all", "--traffic", traffic,
-                      "--view", view, "--workers", "2",
+                      "--view", view, "--workers", "2", "--expert-sees", expert_sees,
                       *(["--encounter-s", f"{encounter_s:g}"] if encounter_s else [])])
     if bundles and data.exists():
         built_view = json.loads((data / "meta.json").read_text())["image_spec"].get("view", "camera")
@@ -191,7 +191,8 @@ def report(a, routes, suite, scenarios, perception, perception_name, built, runs
                  for k, v in runs.items() if k in table},
         "table": table, "episodes_at_fault_pct": shares, "detail": detail, "targets": targets,
         "note": "perceived yield cue: the disc marks lights and stop signs only; labels are the expert's on the "
-        "true state. at fault = the scooter moving (>= 0.1 m/s) at contact; near misses = TTC < 1.0 s",
+        "true state (build.expert_sees = tracks: on the perceived tracks). at fault = the scooter moving "
+        "(>= 0.1 m/s) at contact; near misses = TTC < 1.0 s",
     })
     write_markdown(a.name, md, a.quick)
 
@@ -208,6 +209,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--traffic", default="light")
     ap.add_argument("--perception", default="camera", help="perception preset or file of the suite")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--expert-sees", choices=("truth", "tracks"), default="truth",
+                    help="whose labels the recipe collects: the expert on the true actors (the privileged teacher) or "
+                    "the same rule on the perceived tracks (edge-collect --expert-sees)")
     ap.add_argument("--view", choices=("camera", "bev"), default="camera",
                     help="the path image view the recipe collects (default camera)")
     ap.add_argument("--runs", default="expert,expert_on_tracks,tracks,blind,tracks_100ms",
@@ -237,7 +241,9 @@ def main(argv: list[str] | None = None) -> int:
         work.mkdir(parents=True, exist_ok=True)
         epochs = a.epochs or (2 if a.quick else None)
         built = build(work, frames, a.traffic, ["--epochs", str(epochs)] if epochs else [], a.encounter_s,
-                      a.view, bundles)
+                      a.view, bundles, a.expert_sees)
+        if (work / "data").exists():
+            built["expert_sees"] = json.loads((work / "data" / "meta.json").read_text()).get("expert_sees", "truth")
         policies = {n: load(work / f"bundle_{n}", threads=1) for n in bundles}
         lat = {n: median_latency_ms(p) for n, p in policies.items()}
         every = {
