@@ -182,7 +182,7 @@ def drive_pair(state: _CollectWorker, pair: int) -> list[Episode]:
         triggered_t = None
         for step in range(100_000):
             if cfg.get("expert_sees") == "tracks":  # the rule on what the scooter perceives: a function of it
-                label, stop = env.perceived_expert_action(), env.perceived_stop()
+                label, stop = env.perceived_decision()
                 stop_kind = stop.kind if stop is not None else None
             else:
                 label, stop_kind = info["expert_action"], info["stop"]

@@ -591,4 +591,9 @@ class DrivingEnv(gym.Env):
 
     def perceived_expert_action(self) -> int:
         """The expert's rule on the perceived tracks instead of the true actors: the perception upper bound."""
-        return self.expert.act(dataclasses.replace(self.state, active_stop=self.perceived_stop()))
+        return self.perceived_decision()[0]
+
+    def perceived_decision(self) -> tuple[int, RouteStop | None]:
+        """``perceived_expert_action()`` and the stop it acted on (``perceived_stop()``), the rule run once."""
+        stop = self.perceived_stop()
+        return self.expert.act(dataclasses.replace(self.state, active_stop=stop)), stop
