@@ -68,6 +68,20 @@ def braking_distance(physics_hz: float) -> tuple[float, float]:
         return info["x"] - x0, v0
 
 
+def time_physics(env: DrivingEnv):
+    """Wrap ``env``'s physics step in a CPU timer; returns a function giving the mean microseconds a substep."""
+    step, n, cpu = env.world.step_physics, [0], [0.0]
+
+    def timed():
+        t = time.process_time()
+        step()
+        cpu[0] += time.process_time() - t
+        n[0] += 1
+
+    env.world.step_physics = timed
+    return lambda: 1e6 * cpu[0] / max(1, n[0])
+
+
 def ride(physics_hz: float, solver: dict) -> tuple[np.ndarray, float]:
     """(x, y, speed) after each step of ``RIDE`` with PyBullet engine parameters ``solver``, and the mean CPU
     microseconds of one physics substep."""
@@ -76,20 +90,12 @@ def ride(physics_hz: float, solver: dict) -> tuple[np.ndarray, float]:
     with DrivingEnv(t_junction(arm_m=150), physics_hz=physics_hz, max_time_s=200) as env:
         env.reset(options={"route": ((-145.0, -1.75), (145.0, -1.75))})
         p.setPhysicsEngineParameter(**solver, physicsClientId=env.world.client)
-        step, n, cpu = env.world.step_physics, [0], [0.0]
-
-        def timed():
-            t = time.process_time()
-            step()
-            cpu[0] += time.process_time() - t
-            n[0] += 1
-
-        env.world.step_physics = timed
+        us = time_physics(env)
         out = []
         for a in RIDE:
             info = env.step(a)[4]
             out.append((info["x"], info["y"], info["speed"]))
-        return np.array(out), 1e6 * cpu[0] / max(1, n[0])
+        return np.array(out), us()
 
 
 def closed_loop_us(solver: dict, routes=(1, 2)) -> float:
@@ -97,15 +103,7 @@ def closed_loop_us(solver: dict, routes=(1, 2)) -> float:
     import pybullet as p
 
     with DrivingEnv(generate_town(0, "small")) as env:
-        step, n, cpu = env.world.step_physics, [0], [0.0]
-
-        def timed():
-            t = time.process_time()
-            step()
-            cpu[0] += time.process_time() - t
-            n[0] += 1
-
-        env.world.step_physics = timed
+        us = time_physics(env)
         for k in routes:
             obs, info = env.reset(seed=k, options={"route_index": k})
             p.setPhysicsEngineParameter(**solver, physicsClientId=env.world.client)  # reset() rebuilt the world
@@ -113,7 +111,7 @@ def closed_loop_us(solver: dict, routes=(1, 2)) -> float:
                 obs, _, term, trunc, info = env.step(info["expert_action"])
                 if term or trunc:
                     break
-        return 1e6 * cpu[0] / max(1, n[0])
+        return us()
 
 
 def solver_comparison() -> dict:

@@ -14,14 +14,9 @@ import json
 import sys
 from pathlib import Path
 
+from bench.bench_perceived import at_fault_per_km, at_fault_share
 from bench.bench_scenarios import _fmt, by_scenario, figure_cells
 from bench.common import write_markdown, write_result
-
-
-def at_fault_share(episodes: list[dict]) -> float:
-    """Share of episodes (%) with at least one at-fault collision."""
-    hit = sum(any(c.get("at_fault") for c in e.get("collisions", [])) for e in episodes)
-    return round(100.0 * hit / max(len(episodes), 1), 1)
 
 
 def figures(res: dict) -> dict:
@@ -32,9 +27,8 @@ def figures(res: dict) -> dict:
         per.setdefault(e.get("scenario") or "none", []).append(e)
     per["all"] = res["episodes"]
     for sc, f in table.items():
-        km = f.get("km_driven") or 0.0
-        f["at_fault_per_km"] = sum((f["collisions_at_fault_by_class"] or {}).values()) / km if km > 0 else None
-        f["episodes_at_fault_pct"] = at_fault_share(per.get(sc, []))
+        f["at_fault_per_km"] = at_fault_per_km(f)
+        f["episodes_at_fault_pct"] = at_fault_share({"episodes": per.get(sc, [])})
     return table
 
 
