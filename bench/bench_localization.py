@@ -152,10 +152,11 @@ def _corr(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(a, b)[0, 1]) if len(a) > 2 and a.std() > 0 and b.std() > 0 else float("nan")
 
 
-def update_cost(noise: str, updates: int = 3000, particles: int | None = None) -> dict:
+def update_cost(noise: str, updates: int = 3000, particles: int | None = None, lane_camera: bool = False) -> dict:
     """The filter's cost per control step alone (µs, wall and thread CPU), riding a lane of a held-out town at
-    3 m/s with a fix every other step: no simulator in the timed calls."""
-    from edgebc.runtime.localization import MapMatcher
+    3 m/s with a fix every other step (and, with ``lane_camera``, a lane reading every step): no simulator in the
+    timed calls."""
+    from edgebc.runtime.localization import LaneReading, MapMatcher
     from edgebc.simharness.world.localization import LOCALIZATION_PRESETS, lane_map, map_match_config
     from edgebc.simharness.world.roads import RoadNetwork
     from edgebc.simharness.world.town import generate_town
@@ -174,9 +175,10 @@ def update_cost(noise: str, updates: int = 3000, particles: int | None = None) -
     for i in range(updates):
         fix = (float(a[0]), float(a[1]), yaw) if i % 2 == 0 else None
         w0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-        m.update(3.0, 0.0, 0.1, fix)
+        m.update(3.0, 0.0, 0.1, fix, LaneReading(0.0, 0.0, 10.0) if lane_camera else None)
         cpu[i], wall[i] = (time.thread_time_ns() - c0) / 1e3, (time.perf_counter_ns() - w0) / 1e3
-    return {"noise": noise, "particles": cfg.particles, "updates": updates, "index_build_s": round(build_s, 3),
+    return {"noise": noise, "particles": cfg.particles, "lane_camera": lane_camera, "updates": updates,
+            "index_build_s": round(build_s, 3),
             "index_mb": round(m.grid.piece.nbytes / 1e6, 2),
             **{f"{k}_p{q}": round(float(np.percentile(v, q)), 1) for k, v in (("wall", wall), ("cpu", cpu))
                for q in (50, 99)}}
@@ -254,8 +256,9 @@ def main(argv=None) -> int:
     ap.add_argument("--localizer", default="raw,fused,map-matched", help="localizers, comma-separated")
     ap.add_argument("--latency-ms", default="100", help="in-loop latencies of the perfect imitator (ms)")
     ap.add_argument("--bundle", action="append", default=[], metavar="LABEL=DIR",
-                    help="also judge this bundle (at --bundle-latency-ms), map-matched only")
+                    help="also judge this bundle (at --bundle-latency-ms, on --bundle-localizer)")
     ap.add_argument("--bundle-latency-ms", type=float, default=100.0)
+    ap.add_argument("--bundle-localizer", default="map-matched", help="the localizers the bundles ride on")
     ap.add_argument("--open-loop", action="store_true",
                     help="drive the expert on the true pose instead of the imitator (the estimate is judged, nobody "
                     "steers by it)")
@@ -278,7 +281,8 @@ def main(argv=None) -> int:
                                             "--label-agreement " + " ".join(args.label_agreement)})
         return 0
     load0 = os.getloadavg()
-    cost = [update_cost(n, particles=p) for n in args.noise.split(",") for p in (128, 256)]
+    cost = [update_cost(n, particles=p, lane_camera=cam) for n in args.noise.split(",") for p in (128, 256)
+            for cam in (False, True)]
     if args.cost_only:
         for c in cost:
             print(c)
@@ -295,7 +299,8 @@ def main(argv=None) -> int:
         groups = [(TRUE_POSE, n, loc, 0.0, TRUE_POSE) for n in noises for loc in locs]
     for spec in args.bundle:
         label, _, folder = spec.partition("=")
-        groups += [(label, n, "map-matched", args.bundle_latency_ms, folder) for n in noises]
+        groups += [(label, n, loc, args.bundle_latency_ms, folder) for n in noises
+                   for loc in args.bundle_localizer.split(",")]
     overrides = _filter_overrides(args.filter)
     jobs = [(dataclasses.replace(c), n, loc, lat, b, overrides) for (_, n, loc, lat, b) in groups for c in suite.cases]
     load_before = os.getloadavg()
@@ -313,6 +318,7 @@ def main(argv=None) -> int:
     print(md)
     cmd = (f"python -m bench localization --routes {args.routes} --noise {args.noise} --localizer {args.localizer} "
            f"--latency-ms {args.latency_ms}" + "".join(f" --bundle {b}" for b in args.bundle)
+           + (f" --bundle-localizer {args.bundle_localizer}" if args.bundle_localizer != "map-matched" else "")
            + (" --open-loop" if args.open_loop else "") + "".join(f" --filter {kv}" for kv in args.filter)
            + (f" --name {args.name}" if args.name != "localization" else ""))
     write_result(args.name, {"quick": args.quick, "routes": len(suite), "rows": rows, "update_cost": cost,

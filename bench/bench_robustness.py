@@ -100,7 +100,7 @@ def main(argv=None) -> int:
     ap.add_argument("--routes", type=int, default=20, help="held-out routes per combination (default 20)")
     ap.add_argument("--routes-per-town", type=int, default=10, help="routes per town (edge-run's default 10)")
     ap.add_argument("--noise", default="none,consumer,urban-canyon", help="noise presets (or files), comma-separated")
-    ap.add_argument("--localizer", choices=("raw", "fused", "map-matched"), default="fused",
+    ap.add_argument("--localizer", choices=("raw", "fused", "map-matched", "map-matched+lane"), default="fused",
                     help="localizer for every noise preset")
     ap.add_argument("--dynamics", default="nominal,wet", help="dynamics presets (or files), comma-separated")
     ap.add_argument("--latency", default="measured,jetson-nano,100",

@@ -2,10 +2,10 @@
 
 A deployed scooter reads GNSS fixes (a few Hz, metres of error, a slowly wandering bias, now and then a
 multipath jump or an outage), its wheel speed and its gyro; it also carries the map of lanes it rides on.
-``MapMatcher`` fuses all four: a particle filter over the position, moved by odometry and weighted by the
-fixes; every particle carries a Kalman estimate of the receiver's bias (GNSS/INS loose coupling: the bias is a
-state, not noise); the heading has its own Kalman filter (gyro-predicted, corrected by the fixes' heading);
-and the lane map places the ride's start on a lane.
+``MapMatcher`` fuses all four (and a lane camera's readings, where the scooter has one): a particle filter over the
+position, moved by odometry and weighted by the fixes; every particle carries a Kalman estimate of the receiver's
+bias (GNSS/INS loose coupling: the bias is a state, not noise); the heading has its own Kalman filter
+(gyro-predicted, corrected by the fixes' heading); and the lane map places the ride's start on a lane.
 
 Why the bias is a state: a consumer receiver's error is mostly a bias that wanders over tens of seconds (1 m
 per axis, 30 s). A filter that treats it as white noise follows it: measured in closed loop (the expert's rule
@@ -36,6 +36,17 @@ operations per step. Why the heading is not a particle state: weighting particle
 the lane also selects those pointing back at the centre, which biases the heading (measured: 0.7 degrees
 for tens of seconds); a heading so biased draws the path askew, the scooter follows it off the lane, and
 the filter never sees it. The lane says where the scooter is, not where it points.
+
+The lane camera (``update(..., lane=LaneReading(...))``, the simulator's ``map-matched+lane``): what the fixes,
+the odometry and the map cannot observe, a forward camera can. A shipping lane-keeping module reports the
+scooter's offset from the centre of the marked lane it rides in, its heading to that lane and, near a junction,
+how far ahead the lane's markings end. Each particle's own offset from its lane and its own distance to that
+lane's end are weighed against the reading (a mixture with the camera's wrong readings), and the heading's
+filter takes the lane's direction plus the angle read. The offset pins the cross-track error however the estimate
+steered the scooter, and so, after each turn, what was along-track error before it; the end of the markings pins
+the along-track error before each junction. Two particle-filter mechanisms make the second work: a kernel jitter
+along the road after each resampling (``_roughen``), and sensor resetting along the lane when three readings in
+a row find no particle near where the markings end (``_reset_along``).
 
 Robustness: a fix whose Mahalanobis distance from the cloud's predicted fix exceeds the chi-square gate
 is a jump and is ignored (after ``relocalize_s`` of consecutive rejections the filter concludes it is the
@@ -79,6 +90,11 @@ class LaneMap:
     ends: np.ndarray
     width: np.ndarray
     name: str = "lane map"
+    #: Which pieces have markings a camera reads (M bools; None: all): lanes do, paths through a junction do not.
+    marked: np.ndarray | None = None
+    #: Per piece, how far along its lane from the piece's start the lane's markings end (the junction mouth, m;
+    #: None or inf: not known): what a lane camera's reading of "where the lines end" is matched against.
+    to_end: np.ndarray | None = None
 
     def __post_init__(self):
         a, b, w = (np.asarray(v, dtype=float) for v in (self.starts, self.ends, self.width))
@@ -87,13 +103,52 @@ class LaneMap:
                                     f"{a.shape}, {b.shape}, {w.shape}")
         if not (np.isfinite(a).all() and np.isfinite(b).all() and (w > 0).all()):
             raise LocalizationError(f"{self.name}: lane pieces must be finite with a positive width")
+        m = np.ones(len(a), dtype=bool) if self.marked is None else np.asarray(self.marked, dtype=bool)
+        if m.shape != (len(a),) or not m.any():
+            raise LocalizationError(f"{self.name}: marked must be M bools with at least one true, got {m.shape}")
         object.__setattr__(self, "starts", a)
         object.__setattr__(self, "ends", b)
         object.__setattr__(self, "width", w)
+        e = np.full(len(a), np.inf) if self.to_end is None else np.asarray(self.to_end, dtype=float)
+        if e.shape != (len(a),) or np.isnan(e).any():
+            raise LocalizationError(f"{self.name}: to_end must be M numbers (inf: unknown), got {e.shape}")
+        object.__setattr__(self, "marked", m)
+        object.__setattr__(self, "to_end", e)
+
+    def subset(self, keep: np.ndarray) -> "LaneMap":
+        """The map of the pieces ``keep`` selects."""
+        return LaneMap(self.starts[keep], self.ends[keep], self.width[keep], self.name, self.marked[keep],
+                       self.to_end[keep])
 
     def distance(self, x: float, y: float) -> float:
         """Distance from (x, y) to the nearest lane centreline of the map, whatever its direction."""
         return float(_segment_distance(np.array([x]), np.array([y]), self.starts, self.ends).min())
+
+    def locate(self, x: float, y: float, yaw: float) -> tuple[int, float, float, float]:
+        """The piece a rider at (x, y) heading ``yaw`` is on: the nearest one pointing within 60 degrees of the
+        heading, its signed offset from the centreline (m, + to the left of the direction of travel), its
+        direction (rad) and how far ahead along it the lane's markings end (m; inf: not known). What a lane
+        camera reads, on the map's own geometry (the simulator's sensor model)."""
+        a, ab = self.starts, self.ends - self.starts
+        heading = np.arctan2(ab[:, 1], ab[:, 0])
+        d = _segment_distance(np.array([x]), np.array([y]), a, self.ends)[0]
+        d[np.abs(_wrap(heading - yaw)) > _BIN_REACH] = np.inf
+        i = int(np.argmin(d))
+        n = max(float(np.hypot(*ab[i])), 1e-9)
+        offset = (ab[i, 0] * (y - a[i, 1]) - ab[i, 1] * (x - a[i, 0])) / n
+        along = (ab[i, 0] * (x - a[i, 0]) + ab[i, 1] * (y - a[i, 1])) / n
+        return i, float(offset), float(heading[i]), float(self.to_end[i] - along)
+
+
+@dataclass(frozen=True)
+class LaneReading:
+    """What a lane camera reports in one frame: the scooter's offset from the centre of the marked lane it rides
+    in (m, + left of the lane's direction), its heading relative to the lane (rad, + left), and, when the end of
+    the lane's markings (the junction mouth, a stop line) is in view, how far ahead that is (m)."""
+
+    offset_m: float
+    heading_rad: float
+    end_m: float | None = None
 
 
 @dataclass(frozen=True)
@@ -124,9 +179,25 @@ class MapMatchConfig:
     #: Wheel slip and lean the odometry model ignores, as a position random walk: how far the fixes may move the
     #: position rather than the bias (0.05 and 0.3 m/s measured 85 % success, as 0.15 does: 20 routes, consumer).
     slip_mps: float = 0.15
+    #: The lane camera (``update(..., lane=...)``): its offset from the lane centre and heading to the lane, 1
+    #: sigma, and the share of its readings that are wrong (a neighbour's line, a kerb taken for a marking): the
+    #: reading counts as this mixture with a uniform over ``camera_outlier_span_m``, so a wrong one costs little.
+    camera_offset_sigma_m: float = 0.15
+    camera_heading_sigma_deg: float = 1.5
+    camera_outlier_prob: float = 0.05
+    camera_outlier_span_m: float = 8.0
+    #: The range to the end of the markings, 1 sigma: this plus this share of the range.
+    camera_end_sigma_m: float = 0.1
+    camera_end_sigma_rel: float = 0.03
+    camera_end_span_m: float = 20.0  # the wrong readings' spread, as for the offset
+    #: This many readings of the end in a row, none within 3 sigma of any particle: the cloud is lost along the
+    #: road, and part of it is moved to where the reading says (``_reset_along``).
+    camera_reset_after: int = 3
     particles: int = 256
     #: Estimate the fix's bias (a Kalman filter per particle). Off, the bias is white noise of the fix.
     bias_state: bool = True
+    #: Jitter the positions along the road after each resampling (a regularised particle filter; ``_roughen``).
+    roughen: bool = True
     relocalize_s: float = 5.0  # consecutive rejected fixes this long: the filter is lost, restart from fixes
     #: A fix further than max(this, 4 sigma of the fix + jump_m) from every lane is refused: the wrong map.
     refuse_m: float = 10.0
@@ -134,15 +205,19 @@ class MapMatchConfig:
 
     def __post_init__(self):
         for k in ("sigma_m", "bias_sigma_m", "heading_sigma_deg", "jump_m", "odo_speed_sigma", "gyro_sigma_dps",
-                  "slip_mps"):
+                  "slip_mps", "camera_end_sigma_rel"):
             if not getattr(self, k) >= 0:
                 raise LocalizationError(f"map matching: {k} must be >= 0, got {getattr(self, k)}")
         for k in ("bias_tau_s", "lane_sigma_m", "start_lane_sigma_m", "lane_tau_s", "fix_hz", "relocalize_s",
-                  "refuse_m", "cell_m"):
+                  "refuse_m", "cell_m", "camera_offset_sigma_m", "camera_heading_sigma_deg", "camera_outlier_span_m",
+                  "camera_end_sigma_m", "camera_end_span_m"):
             if not getattr(self, k) > 0:
                 raise LocalizationError(f"map matching: {k} must be > 0, got {getattr(self, k)}")
-        if not 0 < self.off_lane_prob < 1:
-            raise LocalizationError(f"map matching: off_lane_prob must be in (0, 1), got {self.off_lane_prob}")
+        for k in ("off_lane_prob", "camera_outlier_prob"):
+            if not 0 < getattr(self, k) < 1:
+                raise LocalizationError(f"map matching: {k} must be in (0, 1), got {getattr(self, k)}")
+        if not self.camera_reset_after >= 1:
+            raise LocalizationError(f"map matching: camera_reset_after must be >= 1, got {self.camera_reset_after}")
         if not 16 <= self.particles <= 100_000:
             raise LocalizationError(f"map matching: particles must be in 16..100000, got {self.particles}")
 
@@ -199,20 +274,46 @@ class _LaneGrid:
         self.a = np.vstack([a, [[1e9, 1e9]]])
         self.ab = np.vstack([b - a, [[1.0, 0.0]]])
         self.L2 = np.einsum("ij,ij->i", self.ab, self.ab)
+        # per piece (and the sentinel): start, unit direction and the distance to its lane's end, finite so that no
+        # particle's reading is NaN
+        self.frame = np.column_stack([self.a, self.ab / np.sqrt(self.L2)[:, None],
+                                      np.append(np.minimum(lanes.to_end, 1e9), 1e9)])
         self._scale = 1.0 / cell
         self._bin_scale = _HEADING_BINS / (2 * np.pi)
 
+    def match(self, x: np.ndarray, y: np.ndarray, yaw) -> np.ndarray:
+        """The lane piece each particle is matched to (-1 where none, which indexes the far-away sentinel);
+        ``yaw`` (one heading or one per particle) need not be wrapped."""
+        mn, mx = np.minimum, np.maximum  # two ufuncs: a third of np.clip's cost on a few hundred values
+        ix = ((x - self.origin[0]) * self._scale).astype(np.intp)
+        iy = ((y - self.origin[1]) * self._scale).astype(np.intp)
+        mn(mx(ix, 0, out=ix), self.shape[0] - 1, out=ix)
+        mn(mx(iy, 0, out=iy), self.shape[1] - 1, out=iy)
+        if np.ndim(yaw) == 0:  # the filter's one heading: one sector's plane, indexed flat
+            k = int(round((float(yaw) + math.pi) * self._bin_scale)) % _HEADING_BINS
+            iy *= self.shape[0]
+            iy += ix
+            return self.piece[k].take(iy)
+        k = np.rint((np.asarray(yaw) + np.pi) * self._bin_scale).astype(np.intp) % _HEADING_BINS
+        return self.piece[k, iy, ix]
+
     def distance(self, x: np.ndarray, y: np.ndarray, yaw: np.ndarray) -> np.ndarray:
         """Distance of each particle to the lane it is matched to (1e9 where none); ``yaw`` need not be wrapped."""
-        mn, mx = np.minimum, np.maximum  # two ufuncs: a third of np.clip's cost on a few hundred values
-        ix = mn(mx(((x - self.origin[0]) * self._scale).astype(np.intp), 0), self.shape[0] - 1)
-        iy = mn(mx(((y - self.origin[1]) * self._scale).astype(np.intp), 0), self.shape[1] - 1)
-        k = np.rint((yaw + np.pi) * self._bin_scale).astype(np.intp) % _HEADING_BINS
-        p = self.piece[k, iy, ix]
+        mn, mx = np.minimum, np.maximum
+        p = self.match(x, y, yaw)
         a, ab = self.a[p], self.ab[p]
         dx, dy = x - a[:, 0], y - a[:, 1]
         t = mn(mx((dx * ab[:, 0] + dy * ab[:, 1]) / self.L2[p], 0.0), 1.0)
         return np.hypot(dx - t * ab[:, 0], dy - t * ab[:, 1])
+
+    def offset(self, x: np.ndarray, y: np.ndarray, yaw) -> tuple[np.ndarray, np.ndarray]:
+        """Each particle's signed offset from the centreline of its matched piece (+ left of its direction), how
+        far ahead along it its lane's markings end, and the piece (where none is in reach, the sentinel's -1 and
+        readings of about 1e9 m, which no reading matches)."""
+        p = self.match(x, y, yaw)
+        ax, ay, ux, uy, to_end = self.frame[p].T  # one gather: the piece's start, unit direction, end of markings
+        dx, dy = x - ax, y - ay
+        return ux * dy - uy * dx, to_end - (ux * dx + uy * dy), p
 
 
 class MapMatcher:
@@ -222,8 +323,9 @@ class MapMatcher:
     def __init__(self, lanes: LaneMap, config: MapMatchConfig = MapMatchConfig()):
         self.lanes, self.cfg = lanes, config
         c = config
-        reach = max(4.0 * c.lane_sigma_m, float(lanes.width.max()))
+        self.grid_reach = reach = max(4.0 * c.lane_sigma_m, float(lanes.width.max()))
         self.grid = _LaneGrid(lanes, c.cell_m, reach)
+        self._cam_grid: _LaneGrid | None = None
         self.refuse_m = max(c.refuse_m, 4.0 * c.fix_sigma_m + c.jump_m)
         # A scooter a whole lane off its estimate must be pulled over by the fixes, whose evidence for an offset W
         # grows at fix_hz * W^2 / (2 sigma^2) a second: the lane term, bounded at log(1/off_lane_prob) per
@@ -235,6 +337,8 @@ class MapMatcher:
         self._log_on = math.log(1.0 - c.off_lane_prob)
         self.pose = (0.0, 0.0, 0.0)
         self.rejected = 0  # fixes thrown away as jumps, this episode
+        self.lane_readings = 0  # lane-camera readings used, this episode
+        self.along_resets = 0
 
     # ---- the filter ---------------------------------------------------------------------------
     def reset(self, rng: np.random.Generator, fix: tuple[float, float, float]) -> tuple[float, float, float]:
@@ -243,6 +347,9 @@ class MapMatcher:
         self._check_on_map(fix)
         self._spawn(fix)
         self.rejected = 0
+        self.lane_readings = 0
+        self.along_resets = 0  # sensor resettings along the lane from the camera, this episode
+        self._end_misses = 0
         self._clock = 0.0
         self._rejecting_since: float | None = None  # the clock at the first of the rejected fixes in a row
         # the ride starts in a lane: pin the cloud to it (the cross-track error odometry then keeps)
@@ -252,7 +359,10 @@ class MapMatcher:
         self.pose = self._estimate()
         return self.pose
 
-    def update(self, speed: float, yaw_rate: float, dt: float, fix: tuple[float, float, float] | None):
+    def update(self, speed: float, yaw_rate: float, dt: float, fix: tuple[float, float, float] | None,
+               lane: LaneReading | None = None):
+        """One control step: the odometry, the fix of this step (or None) and the lane camera's reading of this
+        step (or None)."""
         c, n = self.cfg, self.cfg.particles
         self._clock += dt
         if dt > 0:
@@ -273,6 +383,8 @@ class MapMatcher:
                 self._lane_weight(min(dt / self.lane_tau_s, 1.0))
         if fix is not None:
             self._correct(fix)
+        if lane is not None:
+            self._correct_lane(lane)
         self._resample()
         self.pose = self._estimate()
         return self.pose
@@ -342,6 +454,77 @@ class MapMatcher:
         self.by += k * fy
         self.bias_var *= 1.0 - k
 
+    @property
+    def _camera_grid(self) -> _LaneGrid:
+        """The lookup over the marked pieces only (what a lane camera can read), built on the first reading."""
+        if self._cam_grid is None:
+            L = self.lanes
+            self._cam_grid = self.grid if L.marked.all() else _LaneGrid(L.subset(L.marked), self.cfg.cell_m,
+                                                                          self.grid_reach)
+        return self._cam_grid
+
+    def _correct_lane(self, lane: LaneReading) -> None:
+        """The lane camera's reading: the heading against the lane's direction (the heading's Kalman filter) and
+        each particle weighted by how well its own offset from its lane (and, when read, its distance to the end
+        of the lane's markings) matches the reading, each a mixture with the camera's wrong readings, so one of
+        those costs a bounded amount. It observes what the fixes and the odometry cannot: where across its lane
+        the scooter really is, wherever its estimate has put it, and, near a junction, where along it."""
+        c, g = self.cfg, self._camera_grid
+        z_off, z_rel = float(lane.offset_m), float(lane.heading_rad)
+        off, end, piece = g.offset(self.x, self.y, self.heading)
+        p = int(piece[int(np.argmax(self.logw))])  # the lane of the likeliest particle
+        if p >= 0:
+            lane_dir = math.atan2(g.ab[p, 1], g.ab[p, 0])
+            z = (lane_dir + z_rel - self.heading + math.pi) % (2 * math.pi) - math.pi
+            s_h = self.heading_var + math.radians(c.camera_heading_sigma_deg) ** 2
+            if z * z / s_h <= GATE_CHI2_1:
+                k = self.heading_var / s_h
+                self.heading += k * z
+                self.heading_var *= 1.0 - k
+        off -= z_off  # the residuals, in place (their sign does not matter)
+        self.logw += self._mixture(off, c.camera_offset_sigma_m, c.camera_outlier_span_m)
+        if lane.end_m is not None:
+            z = float(lane.end_m)
+            sig = c.camera_end_sigma_m + c.camera_end_sigma_rel * z
+            r = np.subtract(z, end, out=end)
+            if float(np.min(np.abs(r))) > 3.0 * sig:  # no particle within 3 sigma of where the markings end
+                self._end_misses += 1
+                if self._end_misses >= c.camera_reset_after:
+                    r = self._reset_along(r, sig, piece, g)
+            else:
+                self._end_misses = 0
+            self.logw += self._mixture(r, sig, c.camera_end_span_m)
+        self.lane_readings += 1
+
+    def _reset_along(self, r: np.ndarray, sig: float, piece: np.ndarray, g: _LaneGrid) -> np.ndarray:
+        """Sensor resetting (Lenser and Veloso 2000) along the lane: the camera has seen the end of the markings
+        where no particle is, ``camera_reset_after`` readings in a row, so the cloud is lost along the road (an
+        early fix far off, which the bias then explained). A tenth of the particles is moved along its lane to
+        where the reading puts it, its bias mean moved back by as much (so that it predicts the same fixes);
+        the reading's weights then choose between them and the rest. Returns the moved particles' new residuals."""
+        n = len(self.x)
+        pick = self.rng.choice(n, size=max(1, n // 10), replace=False)
+        ok = pick[piece[pick] >= 0]
+        d = -r[ok] + sig * self.rng.standard_normal(len(ok))  # forward by this much: the reading's end, jittered
+        ux, uy = g.frame[piece[ok], 2], g.frame[piece[ok], 3]
+        self.x[ok] += d * ux
+        self.y[ok] += d * uy
+        self.bx[ok] -= d * ux
+        self.by[ok] -= d * uy
+        r = r.copy()
+        r[ok] += d
+        self.along_resets += 1
+        self._end_misses = 0
+        return r
+
+    def _mixture(self, r: np.ndarray, sigma: float, span: float) -> np.ndarray:
+        """log of (1 - q) N(r; 0, sigma) + q / span, q the camera's wrong-reading share."""
+        q = self.cfg.camera_outlier_prob
+        np.square(r, out=r)
+        r *= -0.5 / (sigma * sigma)
+        r += math.log((1.0 - q) / (sigma * math.sqrt(2 * math.pi)))
+        return np.logaddexp(r, math.log(q / span), out=r)
+
     def _weights(self) -> np.ndarray:
         w = np.exp(self.logw - self.logw.max())
         return w / w.sum()
@@ -362,6 +545,25 @@ class MapMatcher:
         self.bx, self.by = self.bx[idx], self.by[idx]
         self.logw = np.zeros(n)
         self.w = np.full(n, 1.0 / n)
+        if self.cfg.roughen:
+            self._roughen()
+
+    def _roughen(self) -> None:
+        """Kernel jitter along the road after a resampling (a regularised particle filter with Liu and West's
+        shrinkage, which keeps the cloud's mean and variance): each particle's position along the heading is
+        pulled towards the mean by a = sqrt(1 - h^2) and jittered by h times the cloud's spread along, h = N^(-1/5)
+        (0.33 at 256 particles). Without it every resampling copies particles, and along the road, where the
+        fixes cannot tell the position from the bias, the copies drift to a few ancestors (measured: a cloud 0.04
+        m wide along, 5 m from the truth); such a cloud cannot follow the lane camera's reading of where the
+        markings end. Not across: there the ride's start pinned the cloud, and odometry keeps it."""
+        n = len(self.x)
+        ux, uy = math.cos(self.heading), math.sin(self.heading)
+        along = (self.x - self.x.mean()) * ux + (self.y - self.y.mean()) * uy
+        spread = float(along.std())
+        h = n ** -0.2
+        d = (math.sqrt(1.0 - h * h) - 1.0) * along + h * spread * self.rng.standard_normal(n)
+        self.x += d * ux
+        self.y += d * uy
 
     def _estimate(self) -> tuple[float, float, float]:
         w = self.w

@@ -226,7 +226,7 @@ class DrivingEnv(gym.Env):
         if self.localization is not None:
             st = self.state
             if self._localizer is None or self._localizer.spec != self.localization:  # the lane index is built once
-                lanes = lane_map(self.net) if self.localization.localizer == "map-matched" else None
+                lanes = lane_map(self.net) if self.localization.map_matched else None
                 self._localizer = Localizer(self.localization, lanes)
             self._est_planner = LocalPlanner(r, self.image_spec.n_waypoints)
             self._prev_yaw = st.yaw

@@ -113,7 +113,8 @@ def _declare_perturbations(g, h: Help) -> None:
         choices=LOCALIZERS,
         default=None,
         help=h("--localizer", "use the GNSS fixes as they come (raw), fuse them with odometry and gyro in an "
-               "EKF (fused), or also match them to the town's lanes with a particle filter (map-matched)"),
+               "EKF (fused), also match them to the town's lanes with a particle filter (map-matched), or that and "
+               "the lane camera's offset from the lane centre (map-matched+lane)"),
     )
     g.add_argument(
         "--dynamics",

@@ -231,8 +231,9 @@ register_axis(Axis("profile", str, _apply_profile,
                    prepare=_prepare_profile))
 register_axis(Axis("noise", str, _apply_noise, "localization noise preset or file (edge-run --noise)",
                    prepare=_prepare_noise))
-register_axis(Axis("localizer", Literal["raw", "fused", "map-matched"], _apply_localizer,
-                   "use the GNSS fixes raw, fused with odometry, or map-matched (edge-run --localizer)"))
+register_axis(Axis("localizer", Literal["raw", "fused", "map-matched", "map-matched+lane"], _apply_localizer,
+                   "use the GNSS fixes raw, fused with odometry, map-matched, or map-matched with the lane "
+                   "camera (edge-run --localizer)"))
 register_axis(Axis("dynamics", str, _apply_dynamics, "vehicle dynamics preset or file (edge-run --dynamics)",
                    prepare=_prepare_dynamics))
 

@@ -10,7 +10,9 @@ white noise (``heading_sigma_deg``). A fix is lost with an outage that starts wi
 localizer is an EKF over (x, y, yaw) predicted by odometry every control step and corrected by every fix
 that passes a chi-square gate (which is what throws most multipath jumps away); the ``map-matched``
 localizer is the runtime's particle filter (``edgebc.runtime.localization``), the same inputs plus the
-town's lanes, handed to it as the plain arrays a scooter would load from its map file.
+town's lanes, handed to it as the plain arrays a scooter would load from its map file; ``map-matched+lane``
+is that filter with a forward camera's lane readings too (``LaneCamera``: the offset from the lane centre, the
+heading to the lane, where the markings end ahead), which observe what the fixes cannot.
 
 Odometry: wheel speed with a relative error ``odo_speed_sigma`` and a gyro with white noise
 ``gyro_sigma_dps``, the sensors a scooter's controller already reads. Judging never sees any of this.
@@ -22,10 +24,10 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from edgebc.runtime.localization import LaneMap, MapMatchConfig, MapMatcher
+from edgebc.runtime.localization import LaneMap, LaneReading, MapMatchConfig, MapMatcher
 
-#: The localizers a spec may name.
-LOCALIZERS = ("raw", "fused", "map-matched")
+#: The localizers a spec may name. ``map-matched+lane`` is ``map-matched`` with the lane camera's readings too.
+LOCALIZERS = ("raw", "fused", "map-matched", "map-matched+lane")
 #: 2 degrees of freedom, p = 0.999: a fix further than this (in Mahalanobis distance^2) from the
 #: prediction is a jump, not information.
 _GATE_CHI2 = 13.8
@@ -49,22 +51,40 @@ class LocalizationSpec:
     jump_prob: float = 0.0  # per fix: a multipath jump starts
     jump_m: float = 0.0
     jump_s: float = 0.0
-    localizer: str = "raw"  # raw | fused | map-matched
+    localizer: str = "raw"  # raw | fused | map-matched | map-matched+lane
     odo_speed_sigma: float = 0.02  # relative
     gyro_sigma_dps: float = 0.3
+    #: The lane camera (``map-matched+lane`` only): offset from the lane centre and heading to the lane, 1 sigma;
+    #: readings per second; the share of frames with no reading (glare, a worn marking, a car over the line);
+    #: the share read off the wrong line (the offset then a lane width out).
+    lane_cam_sigma_m: float = 0.15
+    lane_cam_heading_deg: float = 1.5
+    lane_cam_hz: float = 10.0
+    lane_cam_miss_prob: float = 0.1
+    lane_cam_wrong_prob: float = 0.02
+    #: The range to where the lane's markings end (the junction mouth): read within this distance, 1 sigma this
+    #: plus this share of the range, times a scale error drawn per episode (the camera's pitch).
+    lane_cam_end_range_m: float = 20.0
+    lane_cam_end_sigma_m: float = 0.1
+    lane_cam_end_sigma_rel: float = 0.03
+    lane_cam_end_scale: float = 0.02
 
     def __post_init__(self):
         # Finite and physical: sigma_m = inf once made every pose NaN.
         for k, hi in (("sigma_m", 1000.0), ("bias_sigma_m", 1000.0), ("heading_sigma_deg", 180.0),
                       ("dropout_s", 3600.0), ("jump_m", 1000.0), ("jump_s", 3600.0), ("odo_speed_sigma", 10.0),
-                      ("gyro_sigma_dps", 360.0)):
+                      ("gyro_sigma_dps", 360.0), ("lane_cam_sigma_m", 10.0), ("lane_cam_heading_deg", 90.0),
+                      ("lane_cam_end_range_m", 200.0), ("lane_cam_end_sigma_m", 10.0), ("lane_cam_end_sigma_rel", 1.0),
+                      ("lane_cam_end_scale", 0.5)):
             if not 0 <= getattr(self, k) <= hi:
                 raise ValueError(f"{k} must be in [0, {hi:g}], got {getattr(self, k)}")
         if not 0 < self.bias_tau_s <= 1e6:
             raise ValueError(f"bias_tau_s must be in (0, 1e6], got {self.bias_tau_s}")
         if not 0 < self.fix_hz <= 100:
             raise ValueError(f"fix_hz must be in (0, 100], got {self.fix_hz}")
-        for k in ("dropout_prob", "jump_prob"):
+        if not 0 < self.lane_cam_hz <= 100:
+            raise ValueError(f"lane_cam_hz must be in (0, 100], got {self.lane_cam_hz}")
+        for k in ("dropout_prob", "jump_prob", "lane_cam_miss_prob", "lane_cam_wrong_prob"):
             if not 0 <= getattr(self, k) < 1:
                 raise ValueError(f"{k} must be in [0, 1), got {getattr(self, k)}")
         if self.between_fixes not in ("hold", "dead-reckon"):
@@ -77,6 +97,11 @@ class LocalizationSpec:
         """True when this model returns the true pose every step (the env then skips it entirely)."""
         errs = (self.sigma_m, self.bias_sigma_m, self.heading_sigma_deg, self.dropout_prob, self.jump_prob)
         return self.localizer == "raw" and not any(errs) and self.fix_hz >= 100
+
+    @property
+    def map_matched(self) -> bool:
+        """True when the localizer matches to the town's lanes (and so needs its ``LaneMap``)."""
+        return self.localizer.startswith("map-matched")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -143,17 +168,71 @@ class GnssReceiver:
 
 
 def lane_map(net, name: str = "town") -> LaneMap:
-    """The lanes and connectors of a ``RoadNetwork`` as the runtime's ``LaneMap`` (plain arrays)."""
+    """The lanes and connectors of a ``RoadNetwork`` as the runtime's ``LaneMap`` (plain arrays); the lanes are
+    marked (a camera reads them), the connectors through junctions are not."""
     pts = [s.points for s in net.segments]
+    per = lambda f: np.concatenate([np.full(len(p) - 1, f(s)) for p, s in zip(pts, net.segments)])  # noqa: E731
+    to_end = []  # a lane's markings end where it does (at the junction mouth); a connector has none
+    for p, seg in zip(pts, net.segments):
+        cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(p, axis=0).T))])
+        to_end.append(cum[-1] - cum[:-1] if seg.kind == "lane" else np.full(len(p) - 1, np.inf))
     return LaneMap(np.concatenate([p[:-1] for p in pts]), np.concatenate([p[1:] for p in pts]),
-                   np.concatenate([np.full(len(p) - 1, s.lane_width) for p, s in zip(pts, net.segments)]), name)
+                   per(lambda s: s.lane_width), name, marked=per(lambda s: s.kind == "lane"),
+                   to_end=np.concatenate(to_end))
+
+
+class LaneCamera:
+    """A forward camera's lane reading, ``lane_cam_hz`` times a second, as a shipping lane-keeping module reports
+    it: the scooter's offset from the centre of the marked lane it rides in, its heading relative to that lane,
+    and, within ``lane_cam_end_range_m``, how far ahead the lane's markings end (the junction mouth). It reads the
+    lane as the map draws it (a real one reads the markings, the kerb or the stop line, whose places the map
+    stores: the same information). No reading inside a junction (no markings), nor when the scooter is more than
+    half a lane off its lane's centre or 30 degrees off its direction (the lines are out of view), nor on a
+    missed frame; a wrong reading (the neighbour's line) is a lane width out. The range to the end carries the
+    camera's pitch error as a scale error drawn once per episode (``lane_cam_end_scale``, 1 sigma), on top of
+    white noise of ``lane_cam_end_sigma_m`` plus ``lane_cam_end_sigma_rel`` of the range."""
+
+    def __init__(self, spec: LocalizationSpec, lanes: LaneMap, rng: np.random.Generator):
+        self.spec, self.lanes, self.rng = spec, lanes, rng
+        self.period = 1.0 / spec.lane_cam_hz
+        self._next_t = -math.inf
+        self.scale = 1.0 + spec.lane_cam_end_scale * rng.normal()
+        self.readings = 0
+
+    def read(self, t: float, x: float, y: float, yaw: float) -> LaneReading | None:
+        s, rng = self.spec, self.rng
+        if t < self._next_t - 1e-9:
+            return None
+        self._next_t = t + self.period
+        miss, wrong, e_off, e_hdg, e_end = rng.random(), rng.random(), *rng.normal(size=3)  # a fixed draw per frame
+        i, offset, heading, end = self.lanes.locate(x, y, yaw)
+        rel = _wrap(yaw - heading)
+        w = float(self.lanes.width[i])
+        out_of_view = abs(offset) > w / 2 or abs(rel) > math.radians(30.0)
+        if not self.lanes.marked[i] or out_of_view or miss < s.lane_cam_miss_prob:
+            return None
+        if wrong < s.lane_cam_wrong_prob:
+            offset += w if e_off > 0 else -w
+        self.readings += 1
+        end_m = None
+        if 0.5 <= end <= s.lane_cam_end_range_m:
+            end_m = end * self.scale + (s.lane_cam_end_sigma_m + s.lane_cam_end_sigma_rel * end) * e_end
+        return LaneReading(offset + s.lane_cam_sigma_m * e_off, rel + math.radians(s.lane_cam_heading_deg) * e_hdg,
+                           end_m)
 
 
 def map_match_config(spec: LocalizationSpec) -> MapMatchConfig:
-    """The particle filter set to the receiver's and the odometry's datasheet figures."""
+    """The particle filter set to the receiver's, the odometry's and the lane camera's datasheet figures."""
     return MapMatchConfig(sigma_m=spec.sigma_m, bias_sigma_m=spec.bias_sigma_m, bias_tau_s=spec.bias_tau_s,
                           heading_sigma_deg=spec.heading_sigma_deg, jump_m=spec.jump_m, fix_hz=spec.fix_hz,
-                          odo_speed_sigma=spec.odo_speed_sigma, gyro_sigma_dps=spec.gyro_sigma_dps)
+                          odo_speed_sigma=spec.odo_speed_sigma, gyro_sigma_dps=spec.gyro_sigma_dps,
+                          camera_offset_sigma_m=max(spec.lane_cam_sigma_m, 0.01),
+                          camera_heading_sigma_deg=max(spec.lane_cam_heading_deg, 0.1),
+                          camera_outlier_prob=min(max(spec.lane_cam_wrong_prob, 0.01), 0.5),
+                          camera_end_sigma_m=max(spec.lane_cam_end_sigma_m, 0.01),
+                          # the per-episode scale error, as a share of the range (the filter cannot tell it apart)
+                          camera_end_sigma_rel=math.hypot(spec.lane_cam_end_sigma_rel, spec.lane_cam_end_scale),
+                          camera_end_span_m=spec.lane_cam_end_range_m)
 
 
 class Localizer:
@@ -165,7 +244,9 @@ class Localizer:
         self.spec = spec
         self.pose = (0.0, 0.0, 0.0)
         self.matcher = None
-        if spec.localizer == "map-matched":
+        self.lanes = lanes
+        self.camera: LaneCamera | None = None
+        if spec.map_matched:
             if lanes is None:
                 raise ValueError("the map-matched localizer needs the town's lanes")
             self.matcher = MapMatcher(lanes, map_match_config(spec))
@@ -184,8 +265,10 @@ class Localizer:
             self.P = np.diag([pos_var, pos_var, math.radians(s.heading_sigma_deg) ** 2 + 1e-6])
         elif self.matcher is not None:
             # its own stream, spawned from the episode's: the fixes stay those every other localizer sees
-            pf_rng = np.random.default_rng(rng.bit_generator.seed_seq.spawn(1)[0])
-            self.pose = self.matcher.reset(pf_rng, fx)
+            pf_seq, cam_seq = rng.bit_generator.seed_seq.spawn(2)
+            self.pose = self.matcher.reset(np.random.default_rng(pf_seq), fx)
+            if s.localizer == "map-matched+lane":
+                self.camera = LaneCamera(s, self.lanes, np.random.default_rng(cam_seq))
         return self.pose
 
     def odometry(self, speed: float, yaw_rate: float) -> tuple[float, float]:
@@ -204,7 +287,8 @@ class Localizer:
         if fx is not None:
             self.fixes += 1
         if self.matcher is not None:
-            self.pose = self.matcher.update(v, w, dt, fx)
+            lane = self.camera.read(t, x, y, yaw) if self.camera is not None else None
+            self.pose = self.matcher.update(v, w, dt, fx, lane)
         elif s.localizer == "fused":
             self._predict(v, w, dt)
             if fx is not None:
