@@ -221,9 +221,16 @@ class LaneCamera:
                            end_m)
 
 
+#: Particles of the map matcher with the lane camera: its readings keep the cloud tight, and 128 measured as
+#: 256 do (20 held-out routes, 100 ms: 100 % success under consumer and urban-canyon, pose error 0.38 / 0.44 m
+#: against 0.34 / 0.44; ``localization_lane_particles_128``) at about half the cost per step.
+LANE_CAMERA_PARTICLES = 128
+
+
 def map_match_config(spec: LocalizationSpec) -> MapMatchConfig:
     """The particle filter set to the receiver's, the odometry's and the lane camera's datasheet figures."""
-    return MapMatchConfig(sigma_m=spec.sigma_m, bias_sigma_m=spec.bias_sigma_m, bias_tau_s=spec.bias_tau_s,
+    camera = {"particles": LANE_CAMERA_PARTICLES} if spec.localizer == "map-matched+lane" else {}
+    return MapMatchConfig(**camera, sigma_m=spec.sigma_m, bias_sigma_m=spec.bias_sigma_m, bias_tau_s=spec.bias_tau_s,
                           heading_sigma_deg=spec.heading_sigma_deg, jump_m=spec.jump_m, fix_hz=spec.fix_hz,
                           odo_speed_sigma=spec.odo_speed_sigma, gyro_sigma_dps=spec.gyro_sigma_dps,
                           camera_offset_sigma_m=max(spec.lane_cam_sigma_m, 0.01),
