@@ -40,7 +40,7 @@ from edgebc.runtime.actions import NUM_ACTIONS
 from edgebc.runtime.imagespec import ImageSpec
 
 from .drivers.expert import HEADING_THRESHOLD_DEG, Expert
-from .drivers.yielding import actor_conflict
+from .drivers.yielding import YieldHold, actor_conflict
 from .errors import SimError
 from .world.actors import Traffic, TrafficDensity, route_junctions, scooter_claims
 from .world.controls import ControlTarget, controls_for
@@ -158,6 +158,7 @@ class DrivingEnv(gym.Env):
         self.world = World(town, physics_hz=physics_hz, scooter=scooter)
         self.renderer = PathRenderer(image_spec, camera)
         self.expert = Expert()
+        self._yield_hold = YieldHold()  # the perceived rule's held yield (perceived_stop)
         self._lookahead_row = self.renderer.lookahead_row()
         self._steer_thr = self.renderer.steer_threshold_px(deg=HEADING_THRESHOLD_DEG)
         self.substeps = max(1, int(round(physics_hz / control_hz)))
@@ -218,6 +219,7 @@ class DrivingEnv(gym.Env):
         self._served = np.zeros(len(self._stop_line_xy), bool)
         self._commit: dict[int, str] = {}  # route-stop index -> "stop"|"go" decided at yellow
         self._braking: set[int] = set()  # route-stop indices the scooter has begun braking for
+        self._yield_hold.reset()
         self._front_long = self._stop_line_long(*self.world.scooter.state()[:3])[0]
         # timeout scaled to the route: an average of 1.5 m/s plus a minute, room for every red light
         self._limit = self.max_time_s if self.max_time_s is not None else 60.0 + r.length_m / 1.5
@@ -580,11 +582,12 @@ class DrivingEnv(gym.Env):
 
     def perceived_stop(self) -> RouteStop | None:
         """The stop the expert's rule asks for on what the scooter perceives: the map's stop or the yielding
-        rule on the perceived tracks, whichever is nearer (the map's alone without a perception model)."""
+        rule on the perceived tracks (``yielding.YieldHold``: held past its last conflict while faster than a
+        creep), whichever is nearer (the map's alone without a perception model)."""
         st = self.state
         stop = st.map_stop
         if self.perception is not None and self.traffic is not None:
-            ys = self._actor_stop(st.s, st.speed, self.perception.circles())
+            ys = self._yield_hold.update(self.t, self._actor_stop(st.s, st.speed, self.perception.circles()), st.speed)
             if ys is not None and (stop is None or ys.s < stop.s):
                 stop = ys
         return stop

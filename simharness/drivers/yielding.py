@@ -10,6 +10,10 @@ and the scooter would be there between t - ``TIME_MARGIN_S`` and t + ``TIME_MARG
 ``CLEARANCE_M`` before the first route point the actor covers. A lead car is a conflict exactly while
 going on would close on it within the horizon, so the scooter follows it stop-and-go at a safe gap.
 Actors behind the scooter moving its way (followers) are left to yield themselves.
+
+On perceived tracks (``YieldHold``) a yield, once asked for, is held for ``HOLD_S`` after the last step whose
+prediction conflicted, as a planner damps stop/go chatter on noisy tracks, until the scooter is down to
+``CREEP_SPEED``: from there it edges on, and a fresh conflict stops it within about 1.5 m.
 """
 from __future__ import annotations
 
@@ -23,6 +27,18 @@ WINDOW_M = 20.0
 LATERAL_MARGIN_M = 0.5
 TIME_MARGIN_S = 1.0
 CLEARANCE_M = 1.0
+#: How long a yield on perceived tracks outlives its last conflicting prediction (s). A camera track's velocity
+#: is noise-dominated: on a walker standing 14 m ahead, +-2-3 m/s per axis from step to step with the camera
+#: preset, so the conflict test flickers (stop, go, go, stop, ...) and each "go" step speeds the scooter
+#: toward the walker: its rider-limited brake needs about 0.7 s to bite. Without the hold the rule on the
+#: tracks hit 3 of 20 crosswalk walkers (in the two traced it had first asked to stop 13 and 20 m out) and 12
+#: cars, 88.3 % success on the issue's 120-episode suite; with it (and ``CREEP_SPEED``) 95.8 %, no walker and
+#: 5 cars (4 red-light runners and a crossing car).
+HOLD_S = 1.0
+#: ... but not below this speed (m/s): held at rest, the next flicker would renew the hold before it ran out and
+#: the scooter would stand for good beside a walker who is not crossing (47.5 % success, 72 of 120 episodes
+#: blocked, when the hold applied at every speed). From 1.5 m/s the rider-limited stop takes about 1.5 m.
+CREEP_SPEED = 1.5
 _T = np.arange(0.0, HORIZON_S + 1e-9, DT_S)
 
 
@@ -74,3 +90,23 @@ def actor_conflict(route, s_front: float, x: float, y: float, yaw: float, speed:
     best = int(np.argmin(s_lo[ci, ki]))
     s_stop = max(s_front, float(s_lo[ci[best], ki[best]]) - CLEARANCE_M)
     return s_stop, int(ids[keep[ci[best]]])
+
+
+class YieldHold:
+    """The yielding rule's memory on perceived tracks: ``update(t, stop, speed)`` -> ``stop``, or while none is
+    asked for, the last one asked for within ``HOLD_S`` seconds as long as the scooter is not slower than
+    ``CREEP_SPEED``. Calling it again at the same ``t`` repeats the answer."""
+
+    def __init__(self, hold_s: float = HOLD_S, creep_speed: float = CREEP_SPEED):
+        self.hold_s, self.creep_speed = hold_s, creep_speed
+        self.reset()
+
+    def reset(self) -> None:
+        self.stop, self.t = None, -math.inf
+
+    def update(self, t: float, stop, speed: float):
+        if stop is not None:
+            self.stop, self.t = stop, t
+            return stop
+        held = t - self.t <= self.hold_s + 1e-9 and speed >= self.creep_speed
+        return self.stop if held else None
