@@ -61,6 +61,9 @@ from .world.scenarios import get_scenario, parse_scenarios
 from .world.town import CONTROL_PRESETS, HELD_OUT_TOWN_SEEDS_FROM, SCALES, ControlMix, generate_town
 
 VERSION = 1
+#: Who the labelling expert yields from: the true actors, the perceived tracks, or the perceived tracks with the
+#: yield held past its last conflict (``yielding.YieldHold``).
+EXPERT_SEES = ("truth", "tracks", "tracks-held")
 #: With the perceived yield cue, the kind of stop behind each frame's label (light, stop_sign, actor, or empty):
 #: a ``stop`` label for an ``actor`` has no disc in its image, so it is no function of the image alone.
 LABEL_STOP_COLUMN = "label_stop"
@@ -181,8 +184,8 @@ def drive_pair(state: _CollectWorker, pair: int) -> list[Episode]:
         repeats = 0
         triggered_t = None
         for step in range(100_000):
-            if cfg.get("expert_sees") == "tracks":  # the rule on what the scooter perceives: a function of it
-                label, stop = env.perceived_decision()
+            if cfg.get("expert_sees", "truth") != "truth":  # the rule on what the scooter perceives: a function of it
+                label, stop = env.perceived_decision(cfg["expert_sees"] == "tracks-held")
                 stop_kind = stop.kind if stop is not None else None
             else:
                 label, stop_kind = info["expert_action"], info["stop"]
@@ -314,8 +317,8 @@ def collect(
         raise SimError(f"--dart-prob must be within 0..1, got {dart_prob}")
     if encounter_s is not None and not (scenario and 0.0 < encounter_s <= 600.0):
         raise SimError(f"--encounter-s needs --scenario and a number of seconds in (0, 600], got {encounter_s}")
-    if expert_sees not in ("truth", "tracks"):
-        raise SimError(f"--expert-sees must be truth or tracks, got {expert_sees!r}")
+    if expert_sees not in EXPERT_SEES:
+        raise SimError(f"--expert-sees must be one of {', '.join(EXPERT_SEES)}, got {expert_sees!r}")
     if not 0.0 <= beta <= 1.0:
         raise SimError(f"--beta must be within 0..1, got {beta}")
     if beta != 1.0 and driver is None:
@@ -357,7 +360,7 @@ def collect(
     dyn_spec, dyn_name = load_dynamics(dynamics)
     replay = load_latency_replay(latency_from) if latency_from else None
     perc_spec, perc_name = load_perception(perception, spec.yield_cue == "perceived" or spec.tracks)
-    if expert_sees == "tracks" and (perc_spec is None or not actors_present):
+    if expert_sees != "truth" and (perc_spec is None or not actors_present):
         raise SimError("--expert-sees tracks needs actors (--scenario/--traffic) and a perception model (the "
                        "perceived yield cue, the default with actors)")
     town_seeds = list(town_seeds)
@@ -415,10 +418,10 @@ def collect(
         **({"labels": "the expert's decision on the true state; with the perceived yield cue a stop for an actor "
             f"(column {LABEL_STOP_COLUMN} = actor) has no disc in its image: that label is no function of the "
             "image alone"} if spec.yield_cue == "perceived" and expert_sees == "truth" else {}),
-        **({"expert_sees": "tracks",
+        **({"expert_sees": expert_sees,
             "labels": "the expert's rule on the perceived tracks (what the scooter's perception reported), which "
             "also drove: a stop for an actor is for a track, the one the tracks layer draws"}
-           if expert_sees == "tracks" else {}),
+           if expert_sees != "truth" else {}),
     }
     if noise_spec is not None or dyn_spec is not None or replay is not None:
         meta["perturbations"] = {
@@ -601,9 +604,10 @@ def build_parser() -> ArgumentParser:
                    help="also draw actors' true footprints (pixel value 64) into the images (recorded in the image "
                    "spec)")
     add_yield_arguments(g)
-    g.add_argument("--expert-sees", choices=("truth", "tracks"), default="truth",
+    g.add_argument("--expert-sees", choices=EXPERT_SEES, default="truth",
                    help="the expert that labels and drives yields from the true actors (default: the privileged "
-                   "teacher) or from the perceived tracks (labels that are a function of what the scooter perceives)")
+                   "teacher) or from the perceived tracks (labels that are a function of what the scooter perceives); "
+                   "tracks-held also holds a yield for 1 s past its last conflict while faster than a creep")
     g.add_argument("--no-tracks", dest="tracks", action="store_false", default=None,
                    help="with --yield-cue perceived, leave the perceived-tracks layer out of the images (a policy "
                    "blind to actors: the ablation)")

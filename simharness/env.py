@@ -580,23 +580,26 @@ class DrivingEnv(gym.Env):
         """What the expert would do in the current state."""
         return self.expert.act(self.state)
 
-    def perceived_stop(self) -> RouteStop | None:
+    def perceived_stop(self, hold: bool = False) -> RouteStop | None:
         """The stop the expert's rule asks for on what the scooter perceives: the map's stop or the yielding
-        rule on the perceived tracks (``yielding.YieldHold``: held past its last conflict while faster than a
-        creep), whichever is nearer (the map's alone without a perception model)."""
+        rule on the perceived tracks, whichever is nearer (the map's alone without a perception model). With
+        ``hold`` (``--expert-sees tracks-held``) the rule's yield is held past its last conflict while faster
+        than a creep (``yielding.YieldHold``); call it every step then, as the hold remembers."""
         st = self.state
         stop = st.map_stop
         if self.perception is not None and self.traffic is not None:
-            ys = self._yield_hold.update(self.t, self._actor_stop(st.s, st.speed, self.perception.circles()), st.speed)
+            ys = self._actor_stop(st.s, st.speed, self.perception.circles())
+            if hold:
+                ys = self._yield_hold.update(self.t, ys, st.speed)
             if ys is not None and (stop is None or ys.s < stop.s):
                 stop = ys
         return stop
 
-    def perceived_expert_action(self) -> int:
+    def perceived_expert_action(self, hold: bool = False) -> int:
         """The expert's rule on the perceived tracks instead of the true actors: the perception upper bound."""
-        return self.perceived_decision()[0]
+        return self.perceived_decision(hold)[0]
 
-    def perceived_decision(self) -> tuple[int, RouteStop | None]:
+    def perceived_decision(self, hold: bool = False) -> tuple[int, RouteStop | None]:
         """``perceived_expert_action()`` and the stop it acted on (``perceived_stop()``), the rule run once."""
-        stop = self.perceived_stop()
+        stop = self.perceived_stop(hold)
         return self.expert.act(dataclasses.replace(self.state, active_stop=stop)), stop

@@ -21,12 +21,15 @@ class ExpertDriver:
 
 
 class PerceivedExpertDriver:
-    """The expert's rule on the perceived tracks (the map's stops still known): the perception upper bound."""
+    """The expert's rule on the perceived tracks (the map's stops still known): the perception upper bound;
+    ``hold``: with its yield held past the last conflict (``--expert-sees tracks-held``)."""
 
-    name = "expert-on-tracks"
+    def __init__(self, hold: bool = False):
+        self.hold = hold
+        self.name = "expert-on-tracks-held" if hold else "expert-on-tracks"
 
     def decide(self, obs: np.ndarray, env) -> tuple[int, float]:
-        return int(env.perceived_expert_action()), 0.0
+        return int(env.perceived_expert_action(self.hold)), 0.0
 
 
 class PolicyDriver:
@@ -75,7 +78,9 @@ def make_driver(cfg: RunConfig):
 
 def _make_driver(cfg: RunConfig):
     if cfg.expert:
-        return PerceivedExpertDriver() if cfg.expert_sees == "tracks" else ExpertDriver()
+        if cfg.expert_sees.startswith("tracks"):
+            return PerceivedExpertDriver(hold=cfg.expert_sees == "tracks-held")
+        return ExpertDriver()
     from edgebc.runtime import load
     from edgebc.runtime.providers import ExecutionConfig
 

@@ -106,9 +106,10 @@ def build_parser() -> ArgumentParser:
     )
     g = ACTORS.add_to(p)
     add_yield_arguments(g)
-    g.add_argument("--expert-sees", choices=("truth", "tracks"), default="truth",
+    g.add_argument("--expert-sees", choices=("truth", "tracks", "tracks-held"), default="truth",
                    help="with --expert: yield from the true actors (default) or from the perceived tracks "
-                   "(the perception upper bound a policy could reach)")
+                   "(the perception upper bound a policy could reach); tracks-held also holds a yield for 1 s past "
+                   "its last conflict while faster than a creep")
     g = LATENCY.add_to(p, title="control and latency", help={"--latency-ms": "fixed in-loop latency per action "
                        "(default: the bundle's median measured latency; 0 for --expert)"})
     g.add_argument(

@@ -140,6 +140,21 @@ def test_expert_sees_tracks_labels_from_what_perception_reports(tmp_path):
     assert stops["truth"] > 0 and stops["tracks"] == 0
 
 
+def test_expert_sees_tracks_held_labels_hold_a_yield_that_plain_tracks_let_go(tmp_path):
+    """The same crosswalk routes with the default camera: the held rule (``tracks-held``) labels as many
+    actor stops as the plain one and more (the held ones); the choice is recorded."""
+    common = ["--frames", "300", "--town-seed", "0", "--scenario", "pedestrian_crossing", "--encounter-s", "6",
+              "--workers", "1"]
+    stops = {}
+    for sees in ("tracks", "tracks-held"):
+        out = tmp_path / sees
+        assert main(["--out", str(out), *common, "--expert-sees", sees]) == 0
+        assert json.loads((out / "meta.json").read_text())["expert_sees"] == sees
+        ds = load_dataset(out, progress=False)
+        stops[sees] = sum(1 for k in ds.context["label_stop"] if k == "actor")
+    assert stops["tracks-held"] > stops["tracks"] > 0, stops
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_a_signal_stops_collection_cleanly(tmp_path, sig):
     """SIGTERM (``timeout``, ``docker stop``) ends edge-collect like Ctrl-C: nothing staged is left, no traceback."""

@@ -33,8 +33,9 @@ def test_a_yield_is_not_held_at_a_creep():
     assert hold.update(0.4, STOP, 0.0) is STOP  # a fresh conflict still stops it
 
 
-def _after_one_conflict(monkeypatch, hold: YieldHold, seconds: float = 2.5):
-    """(t since the conflict, speed, action) of the perceived rule driving on after one conflicting step at speed."""
+def _after_one_conflict(monkeypatch, hold: YieldHold | None, seconds: float = 2.5):
+    """(t since the conflict, speed, action) of the perceived rule driving on after one conflicting step at speed
+    (``hold`` None: the rule without a hold, ``--expert-sees tracks``)."""
     with DrivingEnv(t_junction(), traffic=TrafficDensity(walkers_per_km=0.01), yield_cue="perceived") as env:
         env.reset(seed=0, options={"route": ((1.75, -40.0), (1.75, 38.0))})
         while env.state.speed < CREEP_SPEED + 2.0:
@@ -46,10 +47,11 @@ def _after_one_conflict(monkeypatch, hold: YieldHold, seconds: float = 2.5):
             return STOP if circles is not None and asked["n"] == 1 else None
 
         monkeypatch.setattr(env, "_actor_stop", once)
-        env._yield_hold = hold
+        if hold is not None:
+            env._yield_hold = hold
         t0, seen = env.t, []
         for _ in range(int(round(seconds * env.control_hz))):
-            a, v = env.perceived_expert_action(), env.state.speed
+            a, v = env.perceived_expert_action(hold is not None), env.state.speed
             seen.append((env.t - t0, v, a))
             env.step(a)
     return seen
@@ -58,6 +60,8 @@ def _after_one_conflict(monkeypatch, hold: YieldHold, seconds: float = 2.5):
 def test_one_conflict_at_speed_keeps_the_scooter_braking_for_the_hold_and_then_it_drives_on(monkeypatch):
     held = _after_one_conflict(monkeypatch, YieldHold())
     once = _after_one_conflict(monkeypatch, YieldHold(hold_s=0.0))
+    plain = _after_one_conflict(monkeypatch, None)  # --expert-sees tracks: no hold at all
+    assert plain == once
     stops = [t for t, _, a in held if a == Action.STOP]
     assert len(stops) > 3 and max(stops) <= HOLD_S + 1e-6  # more than the step that conflicted, no longer than the hold
     assert held[-1][2] != Action.STOP  # then it drives on
