@@ -153,32 +153,46 @@ def _corr(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def update_cost(noise: str, updates: int = 3000, particles: int | None = None, lane_camera: bool = False) -> dict:
-    """The filter's cost per control step alone (µs, wall and thread CPU), riding a lane of a held-out town at
-    3 m/s with a fix every other step (and, with ``lane_camera``, a lane reading every step): no simulator in the
-    timed calls."""
+    """The filter's cost per control step alone (µs, wall and thread CPU): riding the longest lane of a held-out
+    town at 3 m/s, again from its start whenever it ends (the restart untimed), a fix every other step and, with
+    ``lane_camera``, the camera's reading every step (where the markings end, within 20 m of it): no simulator in
+    the timed calls."""
     from edgebc.runtime.localization import LaneReading, MapMatcher
     from edgebc.simharness.world.localization import LOCALIZATION_PRESETS, lane_map, map_match_config
     from edgebc.simharness.world.roads import RoadNetwork
     from edgebc.simharness.world.town import generate_town
 
-    lanes = lane_map(RoadNetwork(generate_town(HELD_OUT_TOWN_SEEDS_FROM)))
+    net = RoadNetwork(generate_town(HELD_OUT_TOWN_SEEDS_FROM))
+    lanes = lane_map(net)
     cfg = map_match_config(LOCALIZATION_PRESETS[noise])
     if particles:
         cfg = dataclasses.replace(cfg, particles=particles)
     t0 = time.perf_counter()
     m = MapMatcher(lanes, cfg)
     build_s = time.perf_counter() - t0
-    a, b = lanes.starts[0], lanes.ends[0]
-    yaw = float(np.arctan2(b[1] - a[1], b[0] - a[0]))
-    m.reset(np.random.default_rng(0), (float(a[0]), float(a[1]), yaw))
+    pts = max((sg.points for sg in net.segments if sg.kind == "lane"),
+              key=lambda p: float(np.hypot(*np.diff(p, axis=0).T).sum()))
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+    s_all = np.arange(0.0, cum[-1], 0.3)
+    xs, ys = np.interp(s_all, cum, pts[:, 0]), np.interp(s_all, cum, pts[:, 1])
+    yaws = np.unwrap(np.arctan2(np.gradient(ys), np.gradient(xs)))
+    rng = np.random.default_rng(0)
     wall, cpu = np.zeros(updates), np.zeros(updates)
+    k = len(s_all)
     for i in range(updates):
-        fix = (float(a[0]), float(a[1]), yaw) if i % 2 == 0 else None
+        if k >= len(s_all):  # (re)start the ride at the lane's start: untimed
+            m.reset(rng, (float(xs[0]), float(ys[0]), float(yaws[0])))
+            k = 1
+        fix = (float(xs[k]), float(ys[k]), float(yaws[k])) if i % 2 == 0 else None
+        end = cum[-1] - s_all[k]
+        lane = LaneReading(0.0, 0.0, float(end) if 0.5 <= end <= 20.0 else None) if lane_camera else None
+        rate = float(yaws[k] - yaws[k - 1]) / 0.1
         w0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-        m.update(3.0, 0.0, 0.1, fix, LaneReading(0.0, 0.0, 10.0) if lane_camera else None)
+        m.update(3.0, rate, 0.1, fix, lane)
         cpu[i], wall[i] = (time.thread_time_ns() - c0) / 1e3, (time.perf_counter_ns() - w0) / 1e3
+        k += 1
     return {"noise": noise, "particles": cfg.particles, "lane_camera": lane_camera, "updates": updates,
-            "index_build_s": round(build_s, 3),
+            "lane_m": round(float(cum[-1]), 1), "index_build_s": round(build_s, 3),
             "index_mb": round(m.grid.piece.nbytes / 1e6, 2),
             **{f"{k}_p{q}": round(float(np.percentile(v, q)), 1) for k, v in (("wall", wall), ("cpu", cpu))
                for q in (50, 99)}}
