@@ -558,8 +558,11 @@ class MapMatcher:
         markings end. Not across: there the ride's start pinned the cloud, and odometry keeps it."""
         n = len(self.x)
         ux, uy = math.cos(self.heading), math.sin(self.heading)
-        along = (self.x - self.x.mean()) * ux + (self.y - self.y.mean()) * uy
-        spread = float(along.std())
+        # x.sum() / n is x.mean() and this is along.std(), the same operations without numpy's generic reduction
+        # wrappers (a third of the cost at a few hundred particles; bit for bit the same)
+        along = (self.x - self.x.sum() / n) * ux + (self.y - self.y.sum() / n) * uy
+        dev = along - along.sum() / n
+        spread = math.sqrt(float((dev * dev).sum()) / n)
         h = n ** -0.2
         d = (math.sqrt(1.0 - h * h) - 1.0) * along + h * spread * self.rng.standard_normal(n)
         self.x += d * ux
