@@ -248,9 +248,9 @@ class TownLayout:
         except SimError as e:
             raise SimError(f"{source}: {e}") from None
         except (KeyError, TypeError, ValueError, AttributeError) as e:
-            raise SimError(
-                f"{source}: malformed layout ({type(e).__name__}: {e}); see edgebc.simharness.world.layout"
-            ) from None
+            # one line whatever the file holds: a key with a newline in it reaches the message through the TypeError
+            why = " ".join(f"{type(e).__name__}: {e}".split())
+            raise SimError(f"{source}: malformed layout ({why}); see edgebc.simharness.world.layout") from None
 
     def save(self, path: str | os.PathLike) -> Path:
         return atomic_write_json(path, self.to_dict())

@@ -271,3 +271,15 @@ def test_edge_train_config_nesting_deep_is_one_line(tmp_path, capsys):
     assert main([str(tmp_path / "data"), "--config", str(tmp_path / "config.json"), "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err.strip()
     assert "nests deeper than 64 levels" in err and "\n" not in err and "Traceback" not in err
+
+
+def test_a_layout_entry_with_a_newline_in_a_key_is_refused_in_one_line():
+    """Found by the property test above: the TypeError naming the unknown key carried its newline into the
+    message."""
+    from edgebc.simharness.errors import SimError
+    from edgebc.simharness.world.layout import TownLayout
+
+    for key in ("obstacles", "traffic_lights", "crosswalks"):
+        obj = _small_town()
+        obj[key] = [{"\n": None}]
+        _one_line_or_ok(lambda: TownLayout.from_dict(obj), SimError)  # noqa: B023 (called at once)
