@@ -114,6 +114,11 @@ class LaneMap:
             raise LocalizationError(f"{self.name}: to_end must be M numbers (inf: unknown), got {e.shape}")
         object.__setattr__(self, "marked", m)
         object.__setattr__(self, "to_end", e)
+        # what every locate() needs, once: a lane camera reads at 10 Hz, and these cost half of a call on a town
+        ab = b - a
+        object.__setattr__(self, "_ab", ab)
+        object.__setattr__(self, "_L2", np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12))
+        object.__setattr__(self, "_heading", np.arctan2(ab[:, 1], ab[:, 0]))
 
     def subset(self, keep: np.ndarray) -> "LaneMap":
         """The map of the pieces ``keep`` selects."""
@@ -129,9 +134,8 @@ class LaneMap:
         heading, its signed offset from the centreline (m, + to the left of the direction of travel), its
         direction (rad) and how far ahead along it the lane's markings end (m; inf: not known). What a lane
         camera reads, on the map's own geometry (the simulator's sensor model)."""
-        a, ab = self.starts, self.ends - self.starts
-        heading = np.arctan2(ab[:, 1], ab[:, 0])
-        d = _segment_distance(np.array([x]), np.array([y]), a, self.ends)[0]
+        a, ab, heading = self.starts, self._ab, self._heading
+        d = _segment_distance(np.array([x]), np.array([y]), a, self.ends, ab, self._L2)[0]
         d[np.abs(_wrap(heading - yaw)) > _BIN_REACH] = np.inf
         i = int(np.argmin(d))
         n = max(float(np.hypot(*ab[i])), 1e-9)
@@ -231,10 +235,12 @@ def _wrap(a):
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def _segment_distance(px: np.ndarray, py: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Distances (len(px) x len(a)) from points to segments a->b."""
-    ab = b - a
-    L2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
+def _segment_distance(px: np.ndarray, py: np.ndarray, a: np.ndarray, b: np.ndarray, ab=None, L2=None) -> np.ndarray:
+    """Distances (len(px) x len(a)) from points to segments a->b (``ab`` and ``L2``: b - a and its squared
+    length, where the caller keeps them)."""
+    if ab is None:
+        ab = b - a
+        L2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
     dx, dy = px[:, None] - a[None, :, 0], py[:, None] - a[None, :, 1]
     t = np.clip((dx * ab[:, 0] + dy * ab[:, 1]) / L2, 0.0, 1.0)
     return np.hypot(dx - t * ab[:, 0], dy - t * ab[:, 1])
