@@ -425,13 +425,7 @@ class MapMatcher:
     def _correct(self, fix) -> None:
         c = self.cfg
         if c.heading_sigma_deg:  # the heading's own Kalman filter: gyro-predicted, corrected by the fix's heading
-            r_h = math.radians(c.heading_sigma_deg) ** 2
-            z = (fix[2] - self.heading + math.pi) % (2 * math.pi) - math.pi
-            s_h = self.heading_var + r_h
-            if z * z / s_h <= GATE_CHI2_1:
-                k = self.heading_var / s_h
-                self.heading += k * z
-                self.heading_var *= 1.0 - k
+            self._correct_heading(fix[2], math.radians(c.heading_sigma_deg) ** 2)
         w = self._weights()
         px, py = self.x + self.bx, self.y + self.by  # the fix each particle predicts
         mx, my = float(w @ px), float(w @ py)
@@ -479,14 +473,9 @@ class MapMatcher:
         z_off, z_rel = float(lane.offset_m), float(lane.heading_rad)
         off, end, piece = g.offset(self.x, self.y, self.heading)
         p = int(piece[int(np.argmax(self.logw))])  # the lane of the likeliest particle
-        if p >= 0:
+        if p >= 0:  # the lane's direction plus the angle read
             lane_dir = math.atan2(g.ab[p, 1], g.ab[p, 0])
-            z = (lane_dir + z_rel - self.heading + math.pi) % (2 * math.pi) - math.pi
-            s_h = self.heading_var + math.radians(c.camera_heading_sigma_deg) ** 2
-            if z * z / s_h <= GATE_CHI2_1:
-                k = self.heading_var / s_h
-                self.heading += k * z
-                self.heading_var *= 1.0 - k
+            self._correct_heading(lane_dir + z_rel, math.radians(c.camera_heading_sigma_deg) ** 2)
         off -= z_off  # the residuals, in place (their sign does not matter)
         self.logw += self._mixture(off, c.camera_offset_sigma_m, c.camera_outlier_span_m)
         if lane.end_m is not None:
@@ -530,6 +519,15 @@ class MapMatcher:
         r *= -0.5 / (sigma * sigma)
         r += math.log((1.0 - q) / (sigma * math.sqrt(2 * math.pi)))
         return np.logaddexp(r, math.log(q / span), out=r)
+
+    def _correct_heading(self, measured: float, var: float) -> None:
+        """The heading's Kalman update by a measured heading of variance ``var``, gated (a jump is ignored)."""
+        z = (measured - self.heading + math.pi) % (2 * math.pi) - math.pi
+        s_h = self.heading_var + var
+        if z * z / s_h <= GATE_CHI2_1:
+            k = self.heading_var / s_h
+            self.heading += k * z
+            self.heading_var *= 1.0 - k
 
     def _weights(self) -> np.ndarray:
         w = np.exp(self.logw - self.logw.max())
