@@ -197,7 +197,6 @@ class LaneCamera:
         self.period = 1.0 / spec.lane_cam_hz
         self._next_t = -math.inf
         self.scale = 1.0 + spec.lane_cam_end_scale * rng.normal()
-        self.readings = 0
 
     def read(self, t: float, x: float, y: float, yaw: float) -> LaneReading | None:
         s, rng = self.spec, self.rng
@@ -213,7 +212,6 @@ class LaneCamera:
             return None
         if wrong < s.lane_cam_wrong_prob:
             offset += w if e_off > 0 else -w
-        self.readings += 1
         end_m = None
         if 0.5 <= end <= s.lane_cam_end_range_m:
             end_m = end * self.scale + (s.lane_cam_end_sigma_m + s.lane_cam_end_sigma_rel * end) * e_end
