@@ -38,6 +38,7 @@ from pathlib import Path
 
 from bench.bench_scenarios import SLOW_LATENCY_MS, _fmt, build_facts, by_scenario, failures, figure_cells
 from bench.common import write_markdown, write_result
+from edgebc.simharness.drivers.yielding import EXPERT_SEES
 
 
 def blind_copy(src: Path, dst: Path) -> None:
@@ -209,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--traffic", default="light")
     ap.add_argument("--perception", default="camera", help="perception preset or file of the suite")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--expert-sees", choices=("truth", "tracks", "tracks-held"), default="truth",
+    ap.add_argument("--expert-sees", choices=EXPERT_SEES, default="truth",
                     help="whose labels the recipe collects: the expert on the true actors (the privileged teacher) or "
                     "the same rule on the perceived tracks (edge-collect --expert-sees)")
     ap.add_argument("--view", choices=("camera", "bev"), default="camera",

@@ -50,6 +50,7 @@ from edgebc.runtime.options import TRUST
 from edgebc.runtime.outputs import check_output_dir
 from edgebc.runtime.tables import markdown_table
 
+from .drivers.yielding import EXPERT_SEES
 from .errors import SimError
 from .options import ACTORS, BACKEND, LATENCY, PERTURBATION_FILES, PERTURBATIONS
 from .perturb import LatencyReplay, add_yield_arguments, load_dynamics, load_latency_replay, load_noise, load_perception
@@ -61,9 +62,6 @@ from .world.scenarios import get_scenario, parse_scenarios
 from .world.town import CONTROL_PRESETS, HELD_OUT_TOWN_SEEDS_FROM, SCALES, ControlMix, generate_town
 
 VERSION = 1
-#: Who the labelling expert yields from: the true actors, the perceived tracks, or the perceived tracks with the
-#: yield held past its last conflict (``yielding.YieldHold``).
-EXPERT_SEES = ("truth", "tracks", "tracks-held")
 #: With the perceived yield cue, the kind of stop behind each frame's label (light, stop_sign, actor, or empty):
 #: a ``stop`` label for an ``actor`` has no disc in its image, so it is no function of the image alone.
 LABEL_STOP_COLUMN = "label_stop"

@@ -21,6 +21,10 @@ import math
 
 import numpy as np
 
+#: What the expert yields to (edge-collect, edge-run and the perceived bench take ``--expert-sees``): ``truth``,
+#: every actor's true state (privileged); ``tracks``, the perceived tracks; ``tracks-held``, those with the held
+#: yield (``YieldHold``).
+EXPERT_SEES = ("truth", "tracks", "tracks-held")
 HORIZON_S = 4.0
 DT_S = 0.25
 WINDOW_M = 20.0

@@ -29,6 +29,7 @@ from edgebc.runtime.cli import ArgumentParser, float_in, int_in, run_cli
 from edgebc.runtime.options import PROVIDERS, TRUST
 from edgebc.runtime.outputs import check_output_dir, check_output_file
 
+from ..drivers.yielding import EXPERT_SEES
 from ..options import ACTORS, BACKEND, LATENCY, PERTURBATIONS
 from ..perturb import (
     add_yield_arguments,
@@ -106,7 +107,7 @@ def build_parser() -> ArgumentParser:
     )
     g = ACTORS.add_to(p)
     add_yield_arguments(g)
-    g.add_argument("--expert-sees", choices=("truth", "tracks", "tracks-held"), default="truth",
+    g.add_argument("--expert-sees", choices=EXPERT_SEES, default="truth",
                    help="with --expert: yield from the true actors (default) or from the perceived tracks "
                    "(the perception upper bound a policy could reach); tracks-held also holds a yield for 1 s past "
                    "its last conflict while faster than a creep")
