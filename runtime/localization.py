@@ -60,7 +60,7 @@ far from every lane of it rather than snapping that fix onto some lane (a map of
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -75,6 +75,10 @@ GATE_CHI2_1 = 10.8
 #: the other direction (180 degrees), always any lane a junction lets it turn into.
 _HEADING_BINS = 8
 _BIN_REACH = math.radians(60.0)
+#: The map matchers: without and with the lane camera's readings (``MapMatcher.update(..., lane=...)``).
+MAP_MATCHED_METHODS = ("map-matched", "map-matched+lane")
+#: MapMatchConfig fields where infinity means "off": written None in a JSON manifest, which has no infinity.
+_INF_FIELDS = ("lane_tau_s",)
 
 
 class LocalizationError(EdgeBCError):
@@ -229,6 +233,43 @@ class MapMatchConfig:
     def fix_sigma_m(self) -> float:
         """The total error of one fix (white noise and bias), per axis."""
         return math.hypot(max(self.sigma_m, 0.02), self.bias_sigma_m)
+
+    def to_dict(self) -> dict:
+        """Every field, JSON-safe: an infinite ``lane_tau_s`` (no lane term during the ride) is written None."""
+        return {f.name: (None if isinstance(v := getattr(self, f.name), float) and math.isinf(v) else v)
+                for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, d, where: str = "map matching") -> "MapMatchConfig":
+        """The config a ``to_dict`` (a bundle manifest's ``localizer.config``, a noise file's ``map_match``) holds;
+        a field left out keeps its default. Unknown fields, wrong types and values out of range are one-line
+        LocalizationErrors naming ``where``."""
+        if not isinstance(d, dict):
+            raise LocalizationError(f"{where}: must be a table of MapMatchConfig fields, got {type(d).__name__}")
+        kinds = {f.name: f.type for f in fields(cls)}
+        if unknown := sorted(set(d) - set(kinds), key=str):
+            raise LocalizationError(f"{where}: unknown field {str(unknown[0])!r} (MapMatchConfig has "
+                                    f"{', '.join(kinds)})")
+        want = {"bool": "true or false", "int": "an integer", "float": "a finite number"}
+        out = {}
+        for k, v in d.items():
+            kind = kinds[k]
+            if kind == "bool":
+                ok = isinstance(v, bool)
+            elif kind == "int":
+                ok = isinstance(v, int) and not isinstance(v, bool)
+            else:  # an integer is a float here; infinity (None in JSON) only where it means "off"
+                if v is None and k in _INF_FIELDS:
+                    v = math.inf
+                ok = isinstance(v, (int, float)) and not isinstance(v, bool) and (
+                    math.isfinite(v) or (k in _INF_FIELDS and v == math.inf))
+            if not ok:
+                raise LocalizationError(f"{where}: {k} must be {want[kind]}, got {v!r}")
+            out[k] = float(v) if kind == "float" else v
+        try:
+            return cls(**out)
+        except LocalizationError as e:
+            raise LocalizationError(f"{where}: {str(e).removeprefix('map matching: ')}") from None
 
 
 def _wrap(a):
@@ -584,3 +625,18 @@ class MapMatcher:
                 f"{self.lanes.name}: the fix ({fix[0]:.1f}, {fix[1]:.1f}) is {d:.1f} m from the nearest of its "
                 f"{len(self.lanes.starts)} lane pieces (refused beyond {self.refuse_m:.1f} m): this map is not "
                 "where the scooter rides; load the map of this town")
+
+
+def bundle_matcher(bundle, lanes: LaneMap) -> tuple[MapMatcher, str]:
+    """The map matcher a bundle ships beside its policy, on ``lanes``, and its method (``map-matched+lane``: feed
+    it the lane camera's readings): the filter, with the settings, that drew the images the policy was trained
+    on. ``bundle``: a loaded Policy, a Bundle or its Manifest. A bundle without a ``localizer`` section (its
+    training data was not drawn under map matching) is a one-line LocalizationError."""
+    man = getattr(getattr(bundle, "bundle", bundle), "manifest", bundle)  # Policy -> Bundle -> Manifest
+    section = getattr(man, "localizer", None)
+    if section is None:
+        raise LocalizationError(f"{getattr(man, 'name', None) or 'this bundle'}: its manifest has no localizer "
+                                "section (its training data was not drawn under map matching); build a "
+                                "MapMatcher with your own MapMatchConfig")
+    return MapMatcher(lanes, section.map_match_config()), section.method
+

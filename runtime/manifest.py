@@ -22,6 +22,7 @@ from . import versioned
 from .actions import ACTIONS
 from .errors import BundleError
 from .imagespec import ImageSpecSchema
+from .localization import MAP_MATCHED_METHODS, LocalizationError, MapMatchConfig
 from .safety_config import SafetyFilterConfig
 
 FORMAT = "edgebc.bundle"
@@ -87,6 +88,25 @@ class Signer(Struct, forbid_unknown_fields=True):
     fingerprint: Hex64  # sha256 of the raw public key
 
 
+class LocalizerSection(Struct, forbid_unknown_fields=True, frozen=True):
+    """How a device localizes for this policy: the map matcher of ``edgebc.runtime.localization`` with the
+    settings the training images were drawn under (edge-export copies them from the training data's record).
+    ``noise`` names the sensor model they were set for (edge-collect's ``--noise``)."""
+
+    method: Literal[MAP_MATCHED_METHODS]
+    config: dict[str, Any]  # MapMatchConfig fields, checked (and named in an error) by MapMatchConfig.from_dict
+    noise: str | None = None
+
+    def __post_init__(self):
+        try:  # raised during msgspec.convert, a ValueError becomes a ValidationError naming the section
+            MapMatchConfig.from_dict(self.config, "config")
+        except LocalizationError as e:
+            raise ValueError(str(e)) from None
+
+    def map_match_config(self) -> MapMatchConfig:
+        return MapMatchConfig.from_dict(self.config)
+
+
 class Manifest(Struct, forbid_unknown_fields=True):
     format: str  # FORMAT and FORMAT_VERSION, checked before the schema (versioned.check_format)
     format_version: int
@@ -109,6 +129,9 @@ class Manifest(Struct, forbid_unknown_fields=True):
     signer: Signer | None = None
     #: How a device should run the bundle behind runtime.safety.SafetyFilter (optional; absent in older bundles).
     safety_filter: SafetyFilterConfig | None = None
+    #: How a device should localize for the bundle (optional; absent where the training data was not drawn
+    #: under map matching, and in older bundles).
+    localizer: LocalizerSection | None = None
 
     def artifact(self, role: str) -> Artifact | None:
         return next((a for a in self.artifacts if a.role == role), None)
