@@ -57,6 +57,7 @@ from .perturb import LatencyReplay, add_yield_arguments, load_dynamics, load_lat
 from .pool import Backend, run_tasks
 from .world.actors import TrafficDensity
 from .world.layout import TownLayout
+from .world.localization import map_match_config
 from .world.planner import plan_route
 from .world.scenarios import get_scenario, parse_scenarios
 from .world.town import CONTROL_PRESETS, HELD_OUT_TOWN_SEEDS_FROM, SCALES, ControlMix, generate_town
@@ -431,6 +432,10 @@ def collect(
             "image": "drawn from the estimated pose (what a policy sees on the road)",
             "label": "the expert's decision on the true state",
         }
+        if noise_spec is not None and noise_spec.map_matched:  # the filter that drew the images: what ships with
+            meta["perturbations"]["localizer"] = {  # a bundle trained on them (its manifest's localizer section)
+                "method": noise_spec.localizer, "noise": noise_name,
+                "config": map_match_config(noise_spec).to_dict()}
     if latency_ms or policy is not None:
         meta["latency_ms"] = float(latency_ms)
         meta["latency_source"] = latency_source

@@ -96,7 +96,11 @@ class Perturbations:
         return [f for f in (self.noise, self.dynamics) if f and Path(f).suffix.lower() in PERTURBATION_FILES]
 
 
-def _declare_perturbations(g, h: Help) -> None:
+#: ``--localizer bundle`` (edge-run): the map matcher the bundle's manifest ships, with its settings.
+FROM_BUNDLE = "bundle"
+
+
+def _declare_perturbations(g, h: Help, *, from_bundle: bool = False) -> None:
     from .world.dynamics import DYNAMICS_PRESETS
     from .world.localization import LOCALIZATION_PRESETS, LOCALIZERS
 
@@ -110,11 +114,14 @@ def _declare_perturbations(g, h: Help) -> None:
     )
     g.add_argument(
         "--localizer",
-        choices=LOCALIZERS,
+        choices=(*LOCALIZERS, FROM_BUNDLE) if from_bundle else LOCALIZERS,
         default=None,
         help=h("--localizer", "use the GNSS fixes as they come (raw), fuse them with odometry and gyro in an "
                "EKF (fused), also match them to the town's lanes with a particle filter (map-matched), or that and "
-               "the lane camera's offset from the lane centre (map-matched+lane)"),
+               "the lane camera's offset from the lane centre (map-matched+lane)" + (
+                   f"; {FROM_BUNDLE}: the map matcher the bundle's manifest ships, with its settings (the ones its "
+                   "training images were drawn under), under the noise they were set for unless --noise names "
+                   "another" if from_bundle else "")),
     )
     g.add_argument(
         "--dynamics",

@@ -30,7 +30,7 @@ from edgebc.runtime.options import PROVIDERS, TRUST
 from edgebc.runtime.outputs import check_output_dir, check_output_file
 
 from ..drivers.yielding import EXPERT_SEES
-from ..options import ACTORS, BACKEND, LATENCY, PERTURBATIONS
+from ..options import ACTORS, BACKEND, FROM_BUNDLE, LATENCY, PERTURBATIONS
 from ..perturb import (
     add_yield_arguments,
     from_suite_record,
@@ -142,7 +142,8 @@ def build_parser() -> ArgumentParser:
         default=None,
         help="episode time limit (default: scaled to route length)",
     )
-    PERTURBATIONS.add_to(p, title="perturbations (each drawn per episode from its seed; judging keeps the truth)")
+    PERTURBATIONS.add_to(p, title="perturbations (each drawn per episode from its seed; judging keeps the truth)",
+                         from_bundle=True)
     p.add_argument_group("the scooter").add_argument(
         "--scooter",
         choices=tuple(SCOOTER_PRESETS),
@@ -228,7 +229,10 @@ def _main(argv: Sequence[str] | None) -> int:
     latency_opts = (a.latency_ms, a.profile, a.measured_latency or None, a.latency_from)
     if sum(x is not None and x is not False for x in latency_opts) > 1:
         raise EvalError("choose one of --latency-ms, --profile, --measured-latency and --latency-from")
+    map_match = _bundle_localizer(a) if a.localizer == FROM_BUNDLE else None  # sets a.localizer and a.noise
     noise, noise_name = load_noise(a.noise, a.localizer)  # bad names and files fail here, before any work
+    if map_match is not None:
+        noise = dataclasses.replace(noise, map_match=map_match)
     dynamics, dynamics_name = load_dynamics(a.dynamics)
     replay = load_latency_replay(a.latency_from) if a.latency_from else None
     if a.safety_filter and a.bundle is None and not a.expert and Path(a.safety_filter, "manifest.json").is_file():
@@ -344,8 +348,9 @@ def _main(argv: Sequence[str] | None) -> int:
     used = cfg.bundle_provenance.get("providers")
     on = f", on {', '.join(used)}" if used else ""
     print(f"edge-run {name}: {len(suite)} episodes, latency {lat}, control {control_hz:g} Hz{on}, "
-          f"noise {noise_name}{f' ({noise.localizer})' if noise is not None else ''}, dynamics {dynamics_name}, "
-          f"scooter {a.scooter}"
+          f"noise {noise_name}{f' ({noise.localizer})' if noise is not None else ''}"
+          + (" with the bundle's map-matcher settings" if map_match is not None else "")
+          + f", dynamics {dynamics_name}, scooter {a.scooter}"
           + (f", safety filter ({safety_source})" if safety else ""))
     print(report.summary_terminal(results))
     tm = results["timing"]
@@ -360,6 +365,25 @@ def _main(argv: Sequence[str] | None) -> int:
         + (f"  rerun: {cfg.rerun}" if cfg.rerun else "")
     )
     return 0
+
+
+def _bundle_localizer(a) -> dict:
+    """``--localizer bundle``: the map matcher the bundle's manifest ships (its ``localizer`` section). Sets
+    ``a.localizer`` to its method and, unless --noise names one, ``a.noise`` to the sensor model it was set for;
+    returns its settings (MapMatchConfig fields)."""
+    if not a.bundle:
+        raise EvalError(f"--localizer {FROM_BUNDLE} takes the map matcher a BUNDLE ships; give one, or name a "
+                        "localizer")
+    from edgebc.runtime.manifest import read_bundle
+
+    section = read_bundle(a.bundle, verify=False).manifest.localizer  # load() checks the artifacts later
+    if section is None:
+        raise EvalError(f"{a.bundle}: its manifest has no localizer section (its training data was not drawn under "
+                        "map matching, or it was exported before edgebc recorded one); name a localizer instead")
+    a.localizer = section.method
+    if a.noise is None:
+        a.noise = section.noise or "none"
+    return dict(section.config)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

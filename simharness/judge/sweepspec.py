@@ -42,6 +42,7 @@ suite's own seed); the world has no other randomness today, so such replicates r
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import itertools
 import json
@@ -193,8 +194,10 @@ def _prepare_noise(value: str, base: Path) -> str:
 def _apply_noise(plan: EpisodePlan, value: str) -> None:
     from ..perturb import load_noise
 
-    localizer = (plan.run.get("noise_model") or {}).get("localizer")  # the fixed --localizer holds
-    spec, label = load_noise(value, localizer)
+    fixed = plan.run.get("noise_model") or {}  # the fixed --localizer holds, and the matcher's own settings
+    spec, label = load_noise(value, fixed.get("localizer"))
+    if fixed.get("map_match"):
+        spec = dataclasses.replace(spec, map_match=fixed["map_match"])
     plan.run |= {"noise": label, "noise_model": spec.to_dict()}
 
 

@@ -20,14 +20,21 @@ Odometry: wheel speed with a relative error ``odo_speed_sigma`` and a gyro with 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
-from edgebc.runtime.localization import LaneMap, LaneReading, MapMatchConfig, MapMatcher
+from edgebc.runtime.localization import (
+    MAP_MATCHED_METHODS,
+    LaneMap,
+    LaneReading,
+    LocalizationError,
+    MapMatchConfig,
+    MapMatcher,
+)
 
 #: The localizers a spec may name. ``map-matched+lane`` is ``map-matched`` with the lane camera's readings too.
-LOCALIZERS = ("raw", "fused", "map-matched", "map-matched+lane")
+LOCALIZERS = ("raw", "fused", *MAP_MATCHED_METHODS)
 #: 2 degrees of freedom, p = 0.999: a fix further than this (in Mahalanobis distance^2) from the
 #: prediction is a jump, not information.
 _GATE_CHI2 = 13.8
@@ -68,6 +75,9 @@ class LocalizationSpec:
     lane_cam_end_sigma_m: float = 0.1
     lane_cam_end_sigma_rel: float = 0.03
     lane_cam_end_scale: float = 0.02
+    #: The map matcher's own settings (MapMatchConfig fields), where they are not derived from the figures above:
+    #: a bundle's ``localizer`` section (``edge-run --localizer``), or a noise file's ``[map_match]`` table.
+    map_match: dict = field(default_factory=dict)
 
     def __post_init__(self):
         # Finite and physical: sigma_m = inf once made every pose NaN.
@@ -91,6 +101,11 @@ class LocalizationSpec:
             raise ValueError(f"between_fixes must be 'hold' or 'dead-reckon', got {self.between_fixes!r}")
         if self.localizer not in LOCALIZERS:
             raise ValueError(f"localizer must be one of {', '.join(LOCALIZERS)}, got {self.localizer!r}")
+        if self.map_match:
+            try:
+                MapMatchConfig.from_dict(self.map_match, "map_match")
+            except LocalizationError as e:  # a ValueError, so that msgspec names the field as for any other
+                raise ValueError(str(e)) from None
 
     @property
     def is_truth(self) -> bool:
@@ -226,7 +241,10 @@ LANE_CAMERA_PARTICLES = 128
 
 
 def map_match_config(spec: LocalizationSpec) -> MapMatchConfig:
-    """The particle filter set to the receiver's, the odometry's and the lane camera's datasheet figures."""
+    """The particle filter set to the receiver's, the odometry's and the lane camera's datasheet figures, unless
+    ``spec.map_match`` holds its settings."""
+    if spec.map_match:
+        return MapMatchConfig.from_dict(spec.map_match, "map_match")
     camera = {"particles": LANE_CAMERA_PARTICLES} if spec.localizer == "map-matched+lane" else {}
     return MapMatchConfig(**camera, sigma_m=spec.sigma_m, bias_sigma_m=spec.bias_sigma_m, bias_tau_s=spec.bias_tau_s,
                           heading_sigma_deg=spec.heading_sigma_deg, jump_m=spec.jump_m, fix_hz=spec.fix_hz,
