@@ -188,6 +188,14 @@ def _image_spec(ds) -> ImageSpec:
     return ImageSpec(height=int(h), width=int(w))
 
 
+def _localizer(meta: dict) -> dict:
+    """The checkpoint's ``localizer``: the map matcher that drew the dataset's images (edge-collect records it
+    under ``perturbations``), which edge-export writes into the bundle manifest, so that a device localizes as the
+    training data was localized. Nothing where the images were drawn from the true pose or another localizer."""
+    rec = (meta.get("perturbations") or {}).get("localizer") if isinstance(meta, dict) else None
+    return {"localizer": rec} if isinstance(rec, dict) else {}
+
+
 def _dataset_has_tracks(dataset) -> bool:
     """Whether a dataset folder's meta.json says its images carry the perceived-tracks layer (False if unreadable:
     loading the data reports that properly)."""
@@ -472,6 +480,7 @@ def _train(cfg: TrainConfig, dataset, out_dir, verbose: bool) -> RunResult:
             mflops=summary["mflops"],
             split=cfg.split,
             test_metrics={"accuracy": metrics["test"]["accuracy"], "weighted_f1": metrics["test"]["weighted"]["f1"]},
+            **_localizer(ds.meta),
         )
         if booster is not None:
             booster.save_model(str(tmp / XGB_HEAD))

@@ -22,7 +22,7 @@ def aggregate(parts: list[str | os.PathLike], out: str | os.PathLike, *, extra_m
     parts = [Path(p) for p in parts]
     if not parts:
         raise DatasetError("nothing to aggregate: no datasets given")
-    specs, header, rows = [], None, []
+    specs, header, rows, localizers = [], None, [], []
     episodes_before = 0
     counts: dict[str, int] = {}
     with staged_dir(out) as tmp:
@@ -31,6 +31,7 @@ def aggregate(parts: list[str | os.PathLike], out: str | os.PathLike, *, extra_m
             csv_path, files, actions, ctx = read_labels(part)
             meta = read_meta(part)
             specs.append(meta.get("image_spec"))
+            localizers.append((meta.get("perturbations") or {}).get("localizer"))
             with open(csv_path, newline="") as f:
                 reader = csv.reader(f)
                 part_header = next(reader)
@@ -69,6 +70,10 @@ def aggregate(parts: list[str | os.PathLike], out: str | os.PathLike, *, extra_m
             "source": "edge-dagger aggregate",
             "image_spec": known[0] if known else None,
             "parts": [{"dataset": str(p.resolve()), "part": k} for k, p in enumerate(parts)],
+            # the map matcher that drew the images, when every part was drawn under the same one (a bundle
+            # trained on them ships it: bc.train's _localizer)
+            **({"perturbations": {"localizer": localizers[0]}}
+               if localizers[0] is not None and all(x == localizers[0] for x in localizers) else {}),
             **(extra_meta or {}),
             "frames": len(rows),
             "class_counts": counts,

@@ -28,11 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
-from edgebc.runtime import signing
+from edgebc.runtime import signing, versioned
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.atomic import atomic_write_bytes, atomic_write_json, staged_dir
 from edgebc.runtime.errors import BundleError
-from edgebc.runtime.manifest import FORMAT, FORMAT_VERSION, MANIFEST, artifact_entry, sha256_file
+from edgebc.runtime.manifest import FORMAT, FORMAT_VERSION, MANIFEST, LocalizerSection, artifact_entry, sha256_file
 from edgebc.runtime.onnxfile import check_self_contained
 
 from . import onnx_export, quantize, stages, trees
@@ -117,6 +117,7 @@ def export_bundle(
     if ck.head not in ("mlp", "xgboost"):
         raise ExportError(f"{ck.path}: unknown head {ck.head!r} (edge-export knows mlp and xgboost)")
     hybrid = ck.head == "xgboost"
+    localizer = _localizer(ck)
     spec = ck.image_spec
     if hybrid and not ck.xgb_path.is_file():
         raise ExportError(f"{ck.path}: the checkpoint has an xgboost head but {ck.xgb_path} is missing")
@@ -198,6 +199,8 @@ def export_bundle(
             tree_head=tree_info,
             embedding_dim=int(ck.model.embedding_dim),
         )
+        if localizer is not None:
+            manifest["localizer"] = localizer
         atomic_write_json(tmp / MANIFEST, manifest)
 
         step("parity")
@@ -327,11 +330,22 @@ def record_parity_frames(bundle: Path, images: np.ndarray, n: int = PARITY_FRAME
     return artifact_entry(bundle, PARITY_FRAMES, "reference", "npz")
 
 
+def _localizer(ck) -> dict | None:
+    """The manifest's ``localizer`` section: the map matcher that drew the training images (the checkpoint's
+    record of its data), checked before any work, so a device runs the filter its policy was trained under."""
+    rec = ck.meta.get("localizer")
+    if rec is None:
+        return None
+    versioned.validate(rec, LocalizerSection, f"{ck.path}: localizer", error=ExportError,
+                       fix="re-train on a dataset from this edgebc's edge-collect")
+    return rec
+
+
 def _source(ck) -> dict:
     keep = {
         k: v
         for k, v in ck.meta.items()
-        if k not in ("format", "format_version", "classes", "model", "image_spec", "preprocessing")
+        if k not in ("format", "format_version", "classes", "model", "image_spec", "preprocessing", "localizer")
     }
     src = {"checkpoint": str(ck.path.resolve()), "sha256": sha256_file(ck.path), **keep}
     if ck.xgb_path is not None:
