@@ -107,6 +107,10 @@ class LocalizationSpec:
             except LocalizationError as e:  # a ValueError, so that msgspec names the field as for any other
                 raise ValueError(str(e)) from None
 
+    def __hash__(self) -> int:  # hashable as before map_match: a dict field would make it unhashable
+        return hash(tuple((f, tuple(sorted(v.items())) if f == "map_match" else v)
+                          for f, v in self.__dict__.items()))
+
     @property
     def is_truth(self) -> bool:
         """True when this model returns the true pose every step (the env then skips it entirely)."""

@@ -137,6 +137,7 @@ def test_a_noise_file_sets_the_filter_and_a_bad_one_is_one_line(tmp_path):
     spec, _ = load_noise(str(good), "map-matched")
     assert map_match_config(spec).particles == 64 and map_match_config(spec).sigma_m == MapMatchConfig().sigma_m
     assert map_match_config(dataclasses.replace(spec, map_match={})).sigma_m == 2.1
+    assert len({spec, dataclasses.replace(spec), dataclasses.replace(spec, map_match={})}) == 2  # still hashable
     bad = tmp_path / "bad.toml"
     bad.write_text(good.read_text().replace("64", "3"))
     from edgebc.simharness.errors import SimError
