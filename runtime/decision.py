@@ -1,6 +1,7 @@
 """``Decision``: what a policy decided for one frame, the type every driver of a policy reads.
 
-Its own module, below both the policy and the safety filter that rewrites it, so neither imports the other.
+Its own module, below the policy and what rewrites its decisions on the device (the safety filter, the stop hold),
+so none of them imports another.
 """
 from __future__ import annotations
 
@@ -19,7 +20,8 @@ class Decision:
     action_id: int
     probs: np.ndarray  # shape (4,), float32, in ACTIONS order
     latency_ms: float
-    #: True when a SafetyFilter overrode the policy's action (``probs`` stay what the policy said).
+    #: True when something beside the policy changed its action, a SafetyFilter or a StopHold (``probs`` stay what
+    #: the policy said).
     intervened: bool = False
 
     def to_dict(self) -> dict:
