@@ -1,4 +1,5 @@
-"""Who picks the action in closed loop: the expert, a loaded bundle, or either behind the runtime safety filter."""
+"""Who picks the action in closed loop: the expert, a loaded bundle, or either with its stop held
+(``edgebc.runtime.stop_hold``) and/or behind the runtime safety filter."""
 from __future__ import annotations
 
 import numpy as np
@@ -58,6 +59,8 @@ class SafetyFilteredDriver:
 
     def reset(self) -> None:
         self.filter.reset()
+        if hasattr(self.inner, "reset"):
+            self.inner.reset()
 
     def decide(self, obs: np.ndarray, env) -> tuple[int, float]:
         action, lat = self.inner.decide(obs, env)
@@ -67,12 +70,48 @@ class SafetyFilteredDriver:
     def extra(self) -> dict:
         """This episode's counts for ``EpisodeResult.extra`` (summed and reported per km by ``aggregate``)."""
         st = self.filter.stats()
-        return {"safety_interventions_n": st["interventions"], "safety_override_steps_n": st["override_frames"],
-                "safety_speed_cap_steps_n": st["speed_cap_frames"]}
+        inner = self.inner.extra() if hasattr(self.inner, "extra") else {}
+        return inner | {"safety_interventions_n": st["interventions"], "safety_override_steps_n": st["override_frames"],
+                        "safety_speed_cap_steps_n": st["speed_cap_frames"]}
+
+
+class StopHeldDriver:
+    """Any driver with its ``stop`` held by ``edgebc.runtime.stop_hold.StopHold``, fed the env's clock and true
+    speed (what a scooter's own clock and wheel odometry give it)."""
+
+    def __init__(self, inner, config: dict):
+        from edgebc.runtime.policy import Decision
+        from edgebc.runtime.stop_hold import StopHold
+
+        self.inner, self.name = inner, inner.name
+        self.hold = StopHold(None, **config)
+        self._decision, self._probs = Decision, np.zeros(len(ACTIONS), np.float32)
+
+    @property
+    def last_probs(self):
+        """The wrapped policy's probabilities of its last decision (None for the expert)."""
+        return getattr(self.inner, "last_probs", None)
+
+    def reset(self) -> None:
+        self.hold.reset()
+
+    def decide(self, obs: np.ndarray, env) -> tuple[int, float]:
+        action, lat = self.inner.decide(obs, env)
+        d = self.hold.filter(self._decision(ACTIONS[action], action, self._probs, lat), env.state.speed, env.t)
+        return d.action_id, lat
+
+    def extra(self) -> dict:
+        """This episode's counts for ``EpisodeResult.extra`` (summed and reported per km by ``aggregate``)."""
+        st = self.hold.stats()
+        return {"stop_hold_holds_n": st["holds"], "stop_hold_steps_n": st["held_frames"]}
 
 
 def make_driver(cfg: RunConfig):
+    """The run's driver: the policy (or expert), its stop held, then behind the safety filter, so the filter
+    judges the command that would reach the motor and its own stops are never held."""
     driver = _make_driver(cfg)
+    if cfg.stop_hold:
+        driver = StopHeldDriver(driver, cfg.stop_hold)
     return SafetyFilteredDriver(driver, cfg.safety_filter) if cfg.safety_filter else driver
 
 

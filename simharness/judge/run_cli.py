@@ -28,6 +28,7 @@ from typing import Sequence
 from edgebc.runtime.cli import ArgumentParser, float_in, int_in, run_cli
 from edgebc.runtime.options import PROVIDERS, TRUST
 from edgebc.runtime.outputs import check_output_dir, check_output_file
+from edgebc.runtime.stop_hold import CREEP_SPEED_MPS, HOLD_S, check_settings
 
 from ..options import ACTORS, BACKEND, LATENCY, PERTURBATIONS
 from ..perturb import (
@@ -166,6 +167,22 @@ def build_parser() -> ArgumentParser:
         default=None,
         help="the simulated sensors the filter reads (default ultrasonic: 0.2-4 m, noise, 2 %% dropouts)",
     )
+    g = p.add_argument_group("stop hold (runtime post-processor beside the policy)")
+    g.add_argument(
+        "--stop-hold",
+        nargs="?",
+        const=str(HOLD_S),
+        metavar="H",
+        help="hold the policy's stop for H s (default %(const)s) after it last said stop while the scooter is not "
+        "slower than --stop-hold-speed (edgebc.runtime.stop_hold.StopHold); composes with --safety-filter",
+    )
+    g.add_argument(
+        "--stop-hold-speed",
+        metavar="V",
+        default=None,
+        help=f"with --stop-hold: below V m/s the hold lets go (default {CREEP_SPEED_MPS:g}), so stop lines, "
+        "lights and standing walkers release it",
+    )
     g = BACKEND.add_to(p, title="execution and outputs")
     g.add_argument(
         "--out",
@@ -232,6 +249,14 @@ def _main(argv: Sequence[str] | None) -> int:
     replay = load_latency_replay(a.latency_from) if a.latency_from else None
     if a.safety_filter and a.bundle is None and not a.expert and Path(a.safety_filter, "manifest.json").is_file():
         a.bundle, a.safety_filter = a.safety_filter, ""  # `--safety-filter BUNDLE`: the flag took the bundle
+    if a.stop_hold and a.bundle is None and not a.expert and Path(a.stop_hold, "manifest.json").is_file():
+        a.bundle, a.stop_hold = a.stop_hold, str(HOLD_S)  # `--stop-hold BUNDLE`: the flag took the bundle
+    if a.stop_hold_speed is not None and a.stop_hold is None:
+        raise EvalError("--stop-hold-speed needs --stop-hold (it is the speed below which the hold lets go)")
+    stop_hold = {}
+    if a.stop_hold is not None:
+        hold_s, creep = check_settings(a.stop_hold, CREEP_SPEED_MPS if a.stop_hold_speed is None else a.stop_hold_speed)
+        stop_hold = {"hold_s": hold_s, "creep_speed_mps": creep}
     if a.range_sensors is not None and a.safety_filter is None:
         raise EvalError("--range-sensors needs --safety-filter (the sensors feed the filter)")
     if a.safety_filter:
@@ -333,6 +358,7 @@ def _main(argv: Sequence[str] | None) -> int:
         safety_filter=safety,
         safety_filter_source=safety_source,
         range_sensors=sensors,
+        stop_hold=stop_hold,
         rerun=rerunlog.check_target(a.rerun, sweep=sweep_axes is not None) if a.rerun else None,
     )
     if sweep_axes is not None:
@@ -345,6 +371,7 @@ def _main(argv: Sequence[str] | None) -> int:
     print(f"edge-run {name}: {len(suite)} episodes, latency {lat}, control {control_hz:g} Hz{on}, "
           f"noise {noise_name}{f' ({noise.localizer})' if noise is not None else ''}, dynamics {dynamics_name}, "
           f"scooter {a.scooter}"
+          + (f", stop held {stop_hold['hold_s']:g} s above {stop_hold['creep_speed_mps']:g} m/s" if stop_hold else "")
           + (f", safety filter ({safety_source})" if safety else ""))
     print(report.summary_terminal(results))
     tm = results["timing"]

@@ -61,6 +61,8 @@ class RunConfig:
     safety_filter: dict = field(default_factory=dict)  # SafetyFilterConfig fields; {} = no filter, no range sensors
     safety_filter_source: str = ""  # the file, "bundle manifest" or "defaults for this loop"
     range_sensors: dict = field(default_factory=dict)  # the RangeSensorSpec the filter reads
+    #: ``edgebc.runtime.stop_hold.StopHold`` settings (hold_s, creep_speed_mps); {} = the policy's stops as said
+    stop_hold: dict = field(default_factory=dict)
     rerun: str | None = None  # --rerun: the .rrd file every episode's steps are logged into (judge/rerunlog.py)
 
     def to_dict(self) -> dict:

@@ -1,0 +1,106 @@
+"""A stop held past the policy's last ``stop``: the yield memory a one-frame policy cannot have, kept beside it.
+
+``StopHold(policy)`` wraps any ``Policy`` (or ``filter()`` takes a Decision from any source). Each call it takes the
+scooter's speed and the frame's time: while the policy says ``stop`` it passes that on; when the policy lets go, it
+keeps answering ``stop`` for ``hold_s`` seconds after the policy last said it, as long as the scooter is not slower
+than ``creep_speed_mps``. Below that speed it lets go at once, so a scooter standing at a stop line, a red light or
+beside a walker who never crosses drives on when the policy says so.
+
+Why on the device, not in the weights: on perceived tracks the yielding decision flickers (stop, go, go, stop), a
+camera track's velocity being noise-dominated, and each ``go`` speeds the scooter on while its rider-limited brake
+needs about 0.7 s to bite. Held for 1 s above 1.5 m/s, the expert's rule on those tracks went from 88.3 % to
+95.8 % success on the 120-episode perceived suite with no walker hit; a stateless bundle trained on the held
+rule's labels could not learn the hold from one frame (83.9 % held-out accuracy, 12 episodes blocked). The
+defaults are the same figures as that rule's (``HOLD_S``, ``CREEP_SPEED_MPS``). A hold at every speed is worse:
+held at rest, the next stop renews it and the scooter stands for good.
+
+``Decision.intervened`` is True on the steps the hold changed. Plain floats, no numpy: one comparison per call.
+"""
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+from .actions import ACTIONS, Action
+from .decision import Decision
+from .errors import EdgeBCError
+
+if TYPE_CHECKING:
+    from .policy import Policy
+
+STOP = int(Action.STOP)
+#: How long a stop outlives the policy's last ``stop`` (s).
+HOLD_S = 1.0
+#: The speed (m/s) below which the hold lets go: from here the rider-limited stop takes about 1.5 m.
+CREEP_SPEED_MPS = 1.5
+#: The longest hold accepted (s): longer, a scooter would run on its memory, not on what it sees.
+MAX_HOLD_S = 10.0
+FIX = f"give the hold in seconds, 0 < H <= {MAX_HOLD_S:g}, and the creep speed in m/s, 0 <= V <= 20"
+
+
+class StopHoldError(EdgeBCError, ValueError):
+    """A stop-hold setting is not a number or out of range."""
+
+
+def check_settings(hold_s, creep_speed_mps) -> tuple[float, float]:
+    """``(hold_s, creep_speed_mps)`` as floats, or ``StopHoldError`` naming the bad one and the fix."""
+    out = []
+    for name, v, hi in (("hold", hold_s, MAX_HOLD_S), ("creep speed", creep_speed_mps, 20.0)):
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            raise StopHoldError(f"stop-hold {name} {v!r} is not a number: {FIX}") from None
+        ok = (0.0 < f <= hi) if name == "hold" else (0.0 <= f <= hi)
+        if not (math.isfinite(f) and ok):
+            raise StopHoldError(f"stop-hold {name} {v!r} is out of range: {FIX}")
+        out.append(f)
+    return out[0], out[1]
+
+
+class StopHold:
+    """Any ``Policy`` with its ``stop`` held: ``act(image, speed=..., t=...)`` returns the policy's Decision, or
+    ``stop`` with ``intervened=True`` within ``hold_s`` of its last ``stop`` while not slower than the creep speed.
+
+    Counters for reports: ``held_frames`` (steps it turned into ``stop``) and ``holds`` (stops of the policy whose
+    hold changed at least one step).
+    """
+
+    def __init__(self, policy: "Policy | None" = None, hold_s: float = HOLD_S,
+                 creep_speed_mps: float = CREEP_SPEED_MPS):
+        self.policy = policy
+        self.hold_s, self.creep_speed_mps = check_settings(hold_s, creep_speed_mps)
+        self.name = getattr(policy, "name", "policy")
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a new drive: nothing held, the counters at zero."""
+        self._last_stop_t = -math.inf
+        self._counted = False
+        self.holds = 0
+        self.held_frames = 0
+
+    def act(self, image, *, speed: float, t: float, **kw) -> Decision:
+        """The wrapped policy's decision for ``image`` at time ``t`` (s), its stop held as above."""
+        return self.filter(self.policy.act(image, **kw), speed, t)
+
+    def filter(self, decision: Decision, speed: float, t: float) -> Decision:
+        """Pass ``decision`` (from any source), made at time ``t`` (s, any monotonic clock), through the hold."""
+        if decision.action_id == STOP:
+            self._last_stop_t, self._counted = t, False
+            return decision
+        # The tolerance keeps a hold of exactly N control periods N steps long despite float sums of the clock.
+        if t - self._last_stop_t > self.hold_s + 1e-9 or speed < self.creep_speed_mps:
+            return decision
+        self.held_frames += 1
+        if not self._counted:  # one hold per stop of the policy, however many steps it holds
+            self._counted = True
+            self.holds += 1
+        return Decision(ACTIONS[STOP], STOP, decision.probs, decision.latency_ms, True)
+
+    def settings(self) -> dict:
+        """The hold's settings, as results record them."""
+        return {"hold_s": self.hold_s, "creep_speed_mps": self.creep_speed_mps}
+
+    def stats(self) -> dict:
+        """This drive's counters, as results record them."""
+        return {"holds": self.holds, "held_frames": self.held_frames}
