@@ -230,6 +230,8 @@ def _build_suite(a) -> Suite:
 
 def _main(argv: Sequence[str] | None) -> int:
     a = build_parser().parse_args(argv)
+    if a.stop_hold and a.bundle is None and not a.expert and Path(a.stop_hold, "manifest.json").is_file():
+        a.bundle, a.stop_hold = a.stop_hold, str(HOLD_S)  # `--stop-hold BUNDLE`: the flag took the bundle
     if a.expert and a.bundle:
         raise EvalError("give either BUNDLE or --expert, not both")
     if a.expert_sees != "truth" and not a.expert:
@@ -249,8 +251,6 @@ def _main(argv: Sequence[str] | None) -> int:
     replay = load_latency_replay(a.latency_from) if a.latency_from else None
     if a.safety_filter and a.bundle is None and not a.expert and Path(a.safety_filter, "manifest.json").is_file():
         a.bundle, a.safety_filter = a.safety_filter, ""  # `--safety-filter BUNDLE`: the flag took the bundle
-    if a.stop_hold and a.bundle is None and not a.expert and Path(a.stop_hold, "manifest.json").is_file():
-        a.bundle, a.stop_hold = a.stop_hold, str(HOLD_S)  # `--stop-hold BUNDLE`: the flag took the bundle
     if a.stop_hold_speed is not None and a.stop_hold is None:
         raise EvalError("--stop-hold-speed needs --stop-hold (it is the speed below which the hold lets go)")
     stop_hold = {}

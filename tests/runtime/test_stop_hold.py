@@ -1,0 +1,109 @@
+"""StopHold: a policy's stop held for H s past its last stop while the scooter is not slower than the creep speed,
+released at once below it (stop lines, lights), renewed by each new stop, counted, and refused with one clear
+message for a bad setting."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from edgebc.runtime.actions import ACTIONS, Action
+from edgebc.runtime.decision import Decision
+from edgebc.runtime.stop_hold import CREEP_SPEED_MPS, HOLD_S, StopHold, StopHoldError, check_settings
+
+F, L, S = int(Action.FORWARD), int(Action.LEFT), int(Action.STOP)
+PERIOD = 0.1  # a 10 Hz control loop
+
+
+def said(action: int) -> Decision:
+    return Decision(ACTIONS[action], action, np.full(4, 0.25, np.float32), 0.1)
+
+
+def drive(hold: StopHold, actions, speeds) -> list[Decision]:
+    """The hold's answers to a scripted sequence of policy actions, one per control period, at ``speeds``."""
+    if isinstance(speeds, (int, float)):
+        speeds = [speeds] * len(actions)
+    return [hold.filter(said(a), v, k * PERIOD) for k, (a, v) in enumerate(zip(actions, speeds))]
+
+
+def test_stop_is_held_for_the_hold_time_above_the_creep_speed_then_released():
+    hold = StopHold()
+    out = drive(hold, [S] + [F] * 15, 5.0)
+    ids = [d.action_id for d in out]
+    # said at t = 0: held on t = 0.1 .. 1.0 (10 steps), forward again from t = 1.1
+    assert ids == [S] * 11 + [F] * 5
+    assert [d.intervened for d in out] == [False] + [True] * 10 + [False] * 5
+    assert hold.stats() == {"holds": 1, "held_frames": 10}
+    assert out[3].probs is not None and out[3].latency_ms == 0.1  # the policy's own figures stay
+
+
+def test_a_turn_is_held_as_well_and_a_longer_hold_lasts_longer():
+    ids = [d.action_id for d in drive(StopHold(hold_s=1.5), [S] + [L] * 20, 5.0)]
+    assert ids == [S] * 16 + [L] * 5
+
+
+def test_below_the_creep_speed_the_hold_lets_go_so_a_stop_sign_releases_it():
+    # Standing at a stop line (speed 0), the policy says go: it goes at once, however recent its stop.
+    out = drive(StopHold(), [S, S, F, F], [0.0, 0.0, 0.0, 0.3])
+    assert [d.action_id for d in out] == [S, S, F, F]
+    # Braking through the creep speed, the hold lets go on the step the speed is below it.
+    speeds = [4.0, 3.0, 2.0, CREEP_SPEED_MPS, 1.4, 1.0]
+    ids = [d.action_id for d in drive(StopHold(), [S, F, F, F, F, F], speeds)]
+    assert ids == [S, S, S, S, F, F]
+
+
+def test_each_new_stop_renews_the_hold_and_counts_once():
+    hold = StopHold()
+    # stop, go x5, stop, go x12: the second stop at t = 0.6 holds until 1.6; each stop's hold counts once
+    ids = [d.action_id for d in drive(hold, [S] + [F] * 5 + [S] + [F] * 12, 5.0)]
+    assert ids == [S] * 17 + [F] * 2
+    assert hold.stats() == {"holds": 2, "held_frames": 15}
+    hold.reset()
+    assert hold.stats() == {"holds": 0, "held_frames": 0}
+    assert hold.filter(said(F), 5.0, 0.0).action_id == F  # nothing held after a reset
+
+
+def test_act_wraps_a_policy():
+    class Scripted:
+        name = "scripted"
+
+        def __init__(self):
+            self.actions = iter([S, F, F])
+
+        def act(self, image, **kw):
+            return said(next(self.actions))
+
+    hold = StopHold(Scripted(), hold_s=0.15)
+    img = np.zeros((64, 64), np.uint8)
+    assert [hold.act(img, speed=3.0, t=t).action_id for t in (0.0, 0.1, 0.2)] == [S, S, F]
+    assert hold.name == "scripted"
+
+
+def test_defaults_are_the_yielding_rules_held_yield():
+    from edgebc.simharness.drivers import yielding
+
+    assert (HOLD_S, CREEP_SPEED_MPS) == (yielding.HOLD_S, yielding.CREEP_SPEED)
+    assert StopHold().settings() == {"hold_s": HOLD_S, "creep_speed_mps": CREEP_SPEED_MPS}
+
+
+@pytest.mark.parametrize("hold_s, creep, want", [
+    ("abc", 1.5, "stop-hold hold 'abc' is not a number"),
+    (0, 1.5, "stop-hold hold 0 is out of range"),
+    (-1, 1.5, "out of range"),
+    (math.inf, 1.5, "out of range"),
+    (math.nan, 1.5, "out of range"),
+    (11, 1.5, "out of range"),
+    (1.0, -0.5, "stop-hold creep speed -0.5 is out of range"),
+    (1.0, None, "stop-hold creep speed None is not a number"),
+])
+def test_bad_settings_are_refused_with_the_fix(hold_s, creep, want):
+    with pytest.raises(StopHoldError, match="give the hold in seconds") as e:
+        check_settings(hold_s, creep)
+    assert want in str(e.value)
+    with pytest.raises(StopHoldError):
+        StopHold(hold_s=hold_s, creep_speed_mps=creep)
+
+
+def test_good_settings_come_back_as_floats():
+    assert check_settings("1.5", "0") == (1.5, 0.0)

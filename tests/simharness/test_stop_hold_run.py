@@ -1,0 +1,117 @@
+"""edge-run --stop-hold: the hold sits between the policy and the safety filter (the filter sees the held command,
+and its own stops are never held), results record its settings and counts, and a bad value is one line."""
+from __future__ import annotations
+
+import json
+import math
+from types import SimpleNamespace
+
+import pytest
+
+from edgebc.runtime.actions import Action
+from edgebc.runtime.safety import SafetyFilterConfig
+from edgebc.simharness.judge.drivers import SafetyFilteredDriver, StopHeldDriver, make_driver
+from edgebc.simharness.judge.evaluate import main as edge_run
+from edgebc.simharness.judge.runconfig import RunConfig
+from edgebc.simharness.judge.suite import RouteCase, Suite
+from edgebc.simharness.world.town import t_junction
+
+F, S = int(Action.FORWARD), int(Action.STOP)
+CLEAR = [math.inf] * 5
+
+
+class Scripted:
+    """A driver that says the given actions, one per step."""
+
+    name = "scripted"
+
+    def __init__(self, actions):
+        self.actions, self.last_probs = iter(actions), None
+
+    def decide(self, obs, env):
+        return next(self.actions), 0.1
+
+
+def drive(driver, steps, speed=5.0, ranges=lambda k: CLEAR):
+    env = SimpleNamespace(t=0.0, state=SimpleNamespace(speed=speed), ranges=CLEAR)
+    out = []
+    for k in range(steps):
+        env.t, env.ranges = k * 0.1, ranges(k)
+        out.append(driver.decide(None, env)[0])
+    return out
+
+
+def test_hold_inside_the_filter_holds_the_policys_stop_and_never_the_filters():
+    cfg = SafetyFilterConfig(sensor_range_m=None).to_dict()
+    cfg["beam_angles_deg"] = list(cfg["beam_angles_deg"])
+    # The policy says stop once, then forward; the filter sees an obstacle 2 m ahead on steps 20-24 only.
+    wall = lambda k: [math.inf, math.inf, 2.0, math.inf, math.inf] if 20 <= k < 25 else CLEAR  # noqa: E731
+    driver = SafetyFilteredDriver(StopHeldDriver(Scripted([S] + [F] * 49), {"hold_s": 1.0, "creep_speed_mps": 1.5}),
+                                  cfg)
+    driver.reset()
+    ids = drive(driver, 50, ranges=wall)
+    assert ids[:11] == [S] * 11 and ids[11:20] == [F] * 9  # the policy's stop, held 1 s
+    first_go = 20 + ids[20:].index(F)
+    assert all(a == S for a in ids[20:first_go]) and first_go >= 25  # the filter's stop, released by the filter
+    assert all(a == F for a in ids[first_go:])  # ... and not held on past it
+    extra = driver.extra()
+    assert extra["stop_hold_steps_n"] == 10 and extra["stop_hold_holds_n"] == 1
+    assert extra["safety_override_steps_n"] == first_go - 20
+    driver.reset()  # the filter's reset resets the hold inside it too
+    assert driver.extra()["stop_hold_steps_n"] == 0
+
+
+def test_make_driver_stacks_policy_hold_filter():
+    cfg = SafetyFilterConfig().to_dict() | {"beam_angles_deg": [0.0]}
+    d = make_driver(RunConfig(expert=True, stop_hold={"hold_s": 2.0, "creep_speed_mps": 1.0}, safety_filter=cfg))
+    assert isinstance(d, SafetyFilteredDriver) and isinstance(d.inner, StopHeldDriver)
+    assert d.inner.hold.settings() == {"hold_s": 2.0, "creep_speed_mps": 1.0}
+    assert not isinstance(make_driver(RunConfig(expert=True)), (SafetyFilteredDriver, StopHeldDriver))
+
+
+@pytest.fixture(scope="module")
+def forward_bundle(tmp_path_factory):
+    from edgebc.testing.toybundle import write_toy_bundle
+
+    return write_toy_bundle(tmp_path_factory.mktemp("fwd") / "bundle", constant="forward")
+
+
+def test_edge_run_records_the_hold_and_leaves_the_filters_stop_at_a_wall_alone(tmp_path, capsys, forward_bundle):
+    walls = ((-20.0, -1.75, 2.0, 6.0),)
+    t_junction(walls=walls).save(tmp_path / "wall.json")
+    Suite("wall", [RouteCase("wall", town_file=str(tmp_path / "wall.json"), start=(-50.0, -1.75),
+                             goal=(40.0, -1.75), seed=1)]).save(tmp_path / "suite.json")
+    common = [str(forward_bundle), "--suite", str(tmp_path / "suite.json"), "--workers", "1", "--no-plots",
+              "--latency-ms", "0", "--max-time-s", "12", "--safety-filter"]
+    assert edge_run(common + ["--out", str(tmp_path / "filter")]) == 0
+    assert edge_run(common + ["--stop-hold", "1.5", "--stop-hold-speed", "1", "--out", str(tmp_path / "both")]) == 0
+    assert "stop held 1.5 s above 1 m/s" in capsys.readouterr().out
+    alone = json.loads((tmp_path / "filter" / "results.json").read_text())
+    both = json.loads((tmp_path / "both" / "results.json").read_text())
+    assert alone["config"]["stop_hold"] == {} and "stop_hold_steps_n" not in alone["aggregate"]
+    assert both["config"]["stop_hold"] == {"hold_s": 1.5, "creep_speed_mps": 1.0}
+    # The policy never says stop, so nothing is held: the filter's stop at the wall is not the policy's.
+    assert both["aggregate"]["stop_hold_steps_n"] == 0 and both["aggregate"]["stop_hold_steps_per_km"] == 0
+    ep_a, ep_b = alone["episodes"][0], both["episodes"][0]
+    assert ep_b["safety_override_steps_n"] == ep_a["safety_override_steps_n"] > 10
+    assert ep_b["completion_pct"] == ep_a["completion_pct"] and ep_b["collisions_n"] == 0
+
+
+@pytest.mark.parametrize("argv, want", [
+    (["--stop-hold", "abc"], "stop-hold hold 'abc' is not a number"),
+    (["--stop-hold", "0"], "stop-hold hold '0' is out of range"),
+    (["--stop-hold", "1", "--stop-hold-speed", "-2"], "stop-hold creep speed '-2' is out of range"),
+    (["--stop-hold-speed", "1"], "--stop-hold-speed needs --stop-hold"),
+])
+def test_bad_stop_hold_is_one_line(capsys, tmp_path, forward_bundle, argv, want):
+    rc = edge_run([str(forward_bundle), "--routes", "1", *argv, "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "\n" not in err and want in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_stop_hold_may_take_the_bundle_like_the_safety_filter(tmp_path, capsys, forward_bundle):
+    # `edge-run --stop-hold BUNDLE`: the optional value took the bundle folder; the default hold applies.
+    rc = edge_run(["--stop-hold", str(forward_bundle), "--stop-hold-speed", "x", "--routes", "1",
+                   "--out", str(tmp_path / "out")])
+    assert rc == 2 and "stop-hold creep speed 'x' is not a number" in capsys.readouterr().err
