@@ -1,5 +1,6 @@
 """The per-scenario table of edge-run outputs, side by side: success, driving score, at-fault collisions by class,
-at fault per km, episodes at fault, near misses per km and the minimum TTC, per scenario and over all.
+at fault per km, episodes at fault, episodes blocked, steps the stop hold changed per km (``edge-run --stop-hold``),
+near misses per km and the minimum TTC, per scenario and over all.
 
     python -m bench.scenario_table OUT[=LABEL] [OUT[=LABEL] ...] --name NAME
 
@@ -26,15 +27,22 @@ def figures(res: dict) -> dict:
     for e in res["episodes"]:
         per.setdefault(e.get("scenario") or "none", []).append(e)
     per["all"] = res["episodes"]
+    held = bool(res.get("config", {}).get("stop_hold"))
     for sc, f in table.items():
+        eps = per.get(sc, [])
         f["at_fault_per_km"] = at_fault_per_km(f)
-        f["episodes_at_fault_pct"] = at_fault_share({"episodes": per.get(sc, [])})
+        f["episodes_at_fault_pct"] = at_fault_share({"episodes": eps})
+        # A stalled policy is no safe one: the episodes that stood still until the judge ended them.
+        f["episodes_blocked"] = sum(e.get("termination") == "blocked" for e in eps)
+        km = sum(e.get("distance_m", 0.0) for e in eps) / 1000.0
+        steps = sum((e.get("extra") or {}).get("stop_hold_steps_n", 0) for e in eps)
+        f["stop_hold_steps_per_km"] = round(steps / km, 2) if held and km > 0 else None
     return table
 
 
 def markdown(runs: dict[str, dict]) -> str:
     head = ["scenario", "driver", "latency", "success %", "DS", "at-fault ped / veh / static / bldg",
-            "at fault / km", "episodes at fault %", "near misses / km", "min TTC s"]
+            "at fault / km", "episodes at fault %", "blocked", "held steps / km", "near misses / km", "min TTC s"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     scenarios = list(dict.fromkeys(sc for r in runs.values() for sc in r["table"] if sc != "all")) + ["all"]
     for sc in scenarios:
@@ -44,7 +52,9 @@ def markdown(runs: dict[str, dict]) -> str:
                 continue
             lines.append("| " + " | ".join([sc, label, f"{r['latency_ms']:.1f} ms",
                                             *figure_cells(f, _fmt(f["at_fault_per_km"], ".2f"),
-                                                          _fmt(f["episodes_at_fault_pct"]))]) + " |")
+                                                          _fmt(f["episodes_at_fault_pct"]),
+                                                          str(f["episodes_blocked"]),
+                                                          _fmt(f["stop_hold_steps_per_km"]))]) + " |")
     return "\n".join(lines) + "\n"
 
 
