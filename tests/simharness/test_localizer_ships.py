@@ -167,3 +167,16 @@ def test_dagger_aggregates_keep_the_record_only_where_every_part_agrees(shipped,
     meta.pop("perturbations")
     (other / "meta.json").write_text(json.dumps(meta))
     assert _localizer(aggregate([shipped / "data", other], tmp_path / "clean")) == {}
+
+
+def test_a_noise_sweep_keeps_the_bundles_filter(shipped):
+    """``--localizer bundle --sweep noise=...``: each receiver is simulated, the filter stays the one shipped."""
+    out = shipped / "sweep"
+    assert run_main([str(shipped / "bundle"), "--routes", "1", "--town-seed", str(TOWN), "--workers", "1",
+                     "--max-time-s", "2", "--localizer", "bundle", "--sweep", "noise=consumer,urban-canyon",
+                     "--out", str(out)]) == 0
+    models = {m["noise"]: m["noise_model"] for m in (json.loads(r)["config"]["run"]
+                                                      for r in (out / "episodes.jsonl").read_text().splitlines())}
+    shipped_config = _manifest(shipped)["localizer"]["config"]
+    assert {k: m["sigma_m"] for k, m in models.items()} == {"consumer": 2.1, "urban-canyon": 5.0}
+    assert all(m["map_match"] == shipped_config and m["localizer"] == "map-matched+lane" for m in models.values())

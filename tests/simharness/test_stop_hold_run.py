@@ -115,3 +115,14 @@ def test_stop_hold_may_take_the_bundle_like_the_safety_filter(tmp_path, capsys, 
     rc = edge_run(["--stop-hold", str(forward_bundle), "--stop-hold-speed", "x", "--routes", "1",
                    "--out", str(tmp_path / "out")])
     assert rc == 2 and "stop-hold creep speed 'x' is not a number" in capsys.readouterr().err
+
+
+def test_a_sweep_carries_the_hold_into_every_combination(tmp_path, forward_bundle):
+    t_junction().save(tmp_path / "town.json")
+    Suite("t", [RouteCase("t", town_file=str(tmp_path / "town.json"), start=(-50.0, -1.75), goal=(40.0, -1.75),
+                          seed=1)]).save(tmp_path / "suite.json")
+    out = tmp_path / "sweep"
+    assert edge_run([str(forward_bundle), "--suite", str(tmp_path / "suite.json"), "--stop-hold", "2",
+                     "--sweep", "latency=0,100", "--max-time-s", "2", "--workers", "1", "--out", str(out)]) == 0
+    runs = [json.loads(r)["config"]["run"] for r in (out / "episodes.jsonl").read_text().splitlines()]
+    assert len(runs) == 2 and all(r["stop_hold"] == {"hold_s": 2.0, "creep_speed_mps": 1.5} for r in runs)
