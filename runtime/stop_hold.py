@@ -38,6 +38,13 @@ MAX_HOLD_S = 10.0
 FIX = f"give the hold in seconds, 0 < H <= {MAX_HOLD_S:g}, and the creep speed in m/s, 0 <= V <= 20"
 
 
+def still_held(t: float, last_t: float, speed: float, hold_s: float, creep_speed_mps: float) -> bool:
+    """Whether a stop last asked for at ``last_t`` still holds at ``t`` with the scooter at ``speed``: the rule
+    of this hold and of the simulator's perceived rule (``simharness.drivers.yielding.YieldHold``). The tolerance
+    keeps a hold of exactly N control periods N steps long despite float sums of the clock."""
+    return not (t - last_t > hold_s + 1e-9 or speed < creep_speed_mps)
+
+
 class StopHoldError(EdgeBCError, ValueError):
     """A stop-hold setting is not a number or out of range."""
 
@@ -88,8 +95,7 @@ class StopHold:
         if decision.action_id == STOP:
             self._last_stop_t, self._counted = t, False
             return decision
-        # The tolerance keeps a hold of exactly N control periods N steps long despite float sums of the clock.
-        if t - self._last_stop_t > self.hold_s + 1e-9 or speed < self.creep_speed_mps:
+        if not still_held(t, self._last_stop_t, speed, self.hold_s, self.creep_speed_mps):
             return decision
         self.held_frames += 1
         if not self._counted:  # one hold per stop of the policy, however many steps it holds

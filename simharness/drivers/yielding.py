@@ -21,6 +21,9 @@ import math
 
 import numpy as np
 
+from edgebc.runtime.stop_hold import CREEP_SPEED_MPS, still_held
+from edgebc.runtime.stop_hold import HOLD_S as STOP_HOLD_S
+
 #: What the expert yields to (edge-collect, edge-run and the perceived bench take ``--expert-sees``): ``truth``,
 #: every actor's true state (privileged); ``tracks``, the perceived tracks; ``tracks-held``, those with the held
 #: yield (``YieldHold``).
@@ -31,18 +34,18 @@ WINDOW_M = 20.0
 LATERAL_MARGIN_M = 0.5
 TIME_MARGIN_S = 1.0
 CLEARANCE_M = 1.0
-#: How long a yield on perceived tracks outlives its last conflicting prediction (s). A camera track's velocity
-#: is noise-dominated: on a walker standing 14 m ahead, +-2-3 m/s per axis from step to step with the camera
-#: preset, so the conflict test flickers (stop, go, go, stop, ...) and each "go" step speeds the scooter
-#: toward the walker: its rider-limited brake needs about 0.7 s to bite. Without the hold the rule on the
+#: How long a yield on perceived tracks outlives its last conflicting prediction (s, ``HOLD_S``), and the speed
+#: below which it does not (m/s, ``CREEP_SPEED``): the runtime stop hold's figures, one rule for both. A camera
+#: track's velocity is noise-dominated: on a walker standing 14 m ahead, +-2-3 m/s per axis from step to step
+#: with the camera preset, so the conflict test flickers (stop, go, go, stop, ...) and each "go" step speeds the
+#: scooter toward the walker: its rider-limited brake needs about 0.7 s to bite. Without the hold the rule on the
 #: tracks hit 3 of 20 crosswalk walkers (in the two traced it had first asked to stop 13 and 20 m out) and 12
-#: cars, 88.3 % success on the issue's 120-episode suite; with it (and ``CREEP_SPEED``) 95.8 %, no walker and
-#: 5 cars (4 red-light runners and a crossing car).
-HOLD_S = 1.0
-#: ... but not below this speed (m/s): held at rest, the next flicker would renew the hold before it ran out and
-#: the scooter would stand for good beside a walker who is not crossing (47.5 % success, 72 of 120 episodes
-#: blocked, when the hold applied at every speed). From 1.5 m/s the rider-limited stop takes about 1.5 m.
-CREEP_SPEED = 1.5
+#: cars, 88.3 % success on the issue's 120-episode suite; with it 95.8 %, no walker and 5 cars (4 red-light
+#: runners and a crossing car). Not below the creep speed: held at rest, the next flicker would renew the hold
+#: before it ran out and the scooter would stand for good beside a walker who is not crossing (47.5 % success, 72
+#: of 120 episodes blocked, when the hold applied at every speed). From 1.5 m/s the rider-limited stop takes
+#: about 1.5 m.
+HOLD_S, CREEP_SPEED = STOP_HOLD_S, CREEP_SPEED_MPS
 _T = np.arange(0.0, HORIZON_S + 1e-9, DT_S)
 
 
@@ -112,5 +115,4 @@ class YieldHold:
         if stop is not None:
             self.stop, self.t = stop, t
             return stop
-        held = t - self.t <= self.hold_s + 1e-9 and speed >= self.creep_speed
-        return self.stop if held else None
+        return self.stop if still_held(t, self.t, speed, self.hold_s, self.creep_speed) else None
