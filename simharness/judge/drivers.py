@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from edgebc.runtime.actions import ACTIONS
+from edgebc.runtime.decision import Decision
+from edgebc.runtime.stop_hold import StopHold
 
 from .runconfig import RunConfig
 
@@ -80,12 +82,9 @@ class StopHeldDriver:
     speed (what a scooter's own clock and wheel odometry give it)."""
 
     def __init__(self, inner, config: dict):
-        from edgebc.runtime.policy import Decision
-        from edgebc.runtime.stop_hold import StopHold
-
         self.inner, self.name = inner, inner.name
         self.hold = StopHold(None, **config)
-        self._decision, self._probs = Decision, np.zeros(len(ACTIONS), np.float32)
+        self._probs = np.zeros(len(ACTIONS), np.float32)  # the driver's action is what the hold reads
 
     @property
     def last_probs(self):
@@ -97,7 +96,7 @@ class StopHeldDriver:
 
     def decide(self, obs: np.ndarray, env) -> tuple[int, float]:
         action, lat = self.inner.decide(obs, env)
-        d = self.hold.filter(self._decision(ACTIONS[action], action, self._probs, lat), env.state.speed, env.t)
+        d = self.hold.filter(Decision(ACTIONS[action], action, self._probs, lat), env.state.speed, env.t)
         return d.action_id, lat
 
     def extra(self) -> dict:
