@@ -32,6 +32,12 @@ Presets (``PERCEPTION_PRESETS``):
   (monocular depth error grows with distance: ~1.3 m at 25 m), 3 detections (0.3 s at 10 Hz) to start a
   track. Occlusion is not a figure here: line of sight decides it.
 - ``degraded``: dusk or rain: 90 degrees, 15 m, 20 % misses, 0.5 m + 8 %, 5 detections to start a track.
+- ``surround``: the ``camera`` detector on cameras that see all round (three such 120 degree cameras), every other
+  figure the same. A single forward camera cannot see a car that crosses the scooter's path on a collision course:
+  on a collision course the bearing stays constant, at atan(v_car / v_scooter) for perpendicular paths, which is
+  beyond the camera's 60 degree half-angle whenever the car is more than 1.7 times faster (a red-light runner
+  at 8.6 m/s against a scooter at 1.6-2.8 m/s held 73-84 degrees until 7 m away). On the perceived suite's red-light
+  runners the expert's held rule had 4 of 20 at fault with ``camera`` and 2 with ``surround``.
 """
 from __future__ import annotations
 
@@ -97,6 +103,7 @@ PERCEPTION_PRESETS: dict[str, PerceptionSpec] = {
     "camera": PerceptionSpec(),
     "degraded": PerceptionSpec(fov_deg=90.0, range_m=15.0, miss_prob=0.2, sigma_m=0.5, sigma_rel=0.08,
                                confirm_hits=5, coast_frames=3),
+    "surround": PerceptionSpec(fov_deg=360.0),
 }
 DEFAULT_PERCEPTION = "camera"
 
