@@ -92,13 +92,15 @@ def export_bundle(
     parity_size: int = 1000,
     name: str | None = None,
     sign_key=None,
+    stop_hold: dict | None = None,
     on_step=None,
 ) -> dict:
     """Export the checkpoint ``ckpt`` (run folder or policy.pt) as a bundle folder ``out_dir``; returns the manifest.
 
     Raises ExportError (and leaves nothing at ``out_dir``) when any parity check agrees on fewer than
     ``min_agreement`` of the held-out frames. ``sign_key``: an Ed25519 private-key file (or key) that
-    signs the manifest. ``on_step(label)`` is called as each stage starts.
+    signs the manifest. ``stop_hold``: the manifest's ``stop_hold`` section (hold_s, creep_speed_mps), checked by
+    ``export.options.stop_hold_from_args``. ``on_step(label)`` is called as each stage starts.
     """
     from edgebc.bc.checkpoint import load_checkpoint
     from edgebc.bc.inference import count_params
@@ -198,6 +200,7 @@ def export_bundle(
             source=_source(ck),
             tree_head=tree_info,
             embedding_dim=int(ck.model.embedding_dim),
+            stop_hold=stop_hold,
         )
         if localizer is not None:
             manifest["localizer"] = localizer
@@ -227,7 +230,8 @@ def export_bundle(
 
 def bundle_manifest(*, name: str, kind: str, precision: str, image_spec: dict, size: tuple[int, int],
                     preprocessing: dict, model: dict, artifacts: list, quantization, source: dict,
-                    tree_head: dict | None = None, embedding_dim: int | None = None) -> dict:
+                    tree_head: dict | None = None, embedding_dim: int | None = None,
+                    stop_hold: dict | None = None) -> dict:
     """The manifest of every bundle, native or brought in, before its parity section is filled in: what it is,
     what it reads and returns, its artifacts, and where it came from (with a tree head: what the backbone feeds)."""
     manifest = {
@@ -254,6 +258,8 @@ def bundle_manifest(*, name: str, kind: str, precision: str, image_spec: dict, s
             "meaning": "backbone embedding fed to the tree head",
         }
         manifest["tree_head"] = tree_head
+    if stop_hold is not None:
+        manifest["stop_hold"] = dict(stop_hold)
     return manifest
 
 

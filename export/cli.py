@@ -13,6 +13,7 @@ from edgebc.bc.checkpoint import XGB_HEAD
 from edgebc.runtime import manifest
 from edgebc.runtime.cli import ArgumentParser, float_in, int_in, progress, run_cli
 from edgebc.runtime.outputs import OutputKind, check_output_dir
+from edgebc.runtime.stop_hold import CREEP_SPEED_MPS, HOLD_S
 from edgebc.runtime.tables import markdown_table
 
 from . import byo
@@ -73,6 +74,21 @@ def build_parser() -> ArgumentParser:
         help="sign the manifest with this Ed25519 private key (from edge-export keygen); devices that trust the "
         "public key load the bundle's compiled tree library",
     )
+    p.add_argument(
+        "--stop-hold",
+        nargs="?",
+        const=str(HOLD_S),
+        metavar="H",
+        help="write the manifest's stop_hold section: a device holds the policy's stop for H s (default %(const)s) "
+        "after it last said stop while not slower than --stop-hold-speed (edgebc.runtime.stop_hold; what "
+        "edge-run --stop-hold drives), as the bundle was judged",
+    )
+    p.add_argument(
+        "--stop-hold-speed",
+        metavar="V",
+        default=None,
+        help=f"with --stop-hold: below V m/s the hold lets go (default {CREEP_SPEED_MPS:g})",
+    )
     p.add_argument("--json", action="store_true", help="print the manifest as JSON instead of the summary table")
     byo.add_arguments(p)
     return p
@@ -106,6 +122,9 @@ def _main(argv: Sequence[str] | None) -> int:
     if argv[:1] == ["keygen"]:
         return _keygen(argv[1:])
     args = build_parser().parse_args(argv)
+    from .options import options_from_args, stop_hold_from_args
+
+    stop_hold_from_args(args)  # a bad hold fails before any work
     if byo.wants(args):
         inputs = [args.onnx, args.weights, args.xgboost, args.backbone_onnx, args.calib, args.parity, args.sign]
     elif not args.ckpt:
@@ -116,7 +135,6 @@ def _main(argv: Sequence[str] | None) -> int:
         inputs = [ckpt, xgb_head, args.calib, args.parity, args.sign]
     check_output_dir(args.out, BUNDLE_OUTPUT, inputs=inputs, force=args.force)
     from .bundle import export_bundle
-    from .options import options_from_args
 
     with progress(desc="edge-export", unit="step") as bar:
         started = []

@@ -4,6 +4,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Callable
 
+from .errors import ExportError
+
 #: Keyword arguments shared by ``export_bundle`` and the bring-your-own exports, named as edge-export's flags.
 SHARED_OPTIONS = ("int8", "calib", "calib_method", "calib_size", "parity", "parity_size", "min_agreement", "name")
 
@@ -23,6 +25,8 @@ class ExportOptions:
     name: str | None = None
     sign_key: Any = None  # an Ed25519 private-key file, or a loaded key
     compile_trees: bool = True
+    #: The manifest's ``stop_hold`` section ({"hold_s", "creep_speed_mps"}, from ``--stop-hold``); None: none.
+    stop_hold: dict | None = None
     on_step: Callable[[str], None] | None = None
 
     def step(self, label: str) -> None:
@@ -48,9 +52,27 @@ class ExportOptions:
 
 
 def options_from_args(args, on_step=None) -> ExportOptions:
-    """The export options edge-export's parsed arguments ask for (``--sign`` becomes ``sign_key``)."""
+    """The export options edge-export's parsed arguments ask for (``--sign`` becomes ``sign_key``, ``--stop-hold``
+    and ``--stop-hold-speed`` the checked ``stop_hold`` section)."""
     return ExportOptions(**{k: getattr(args, k) for k in SHARED_OPTIONS}, sign_key=args.sign,
-                         compile_trees=not args.no_compile, on_step=on_step)
+                         compile_trees=not args.no_compile, stop_hold=stop_hold_from_args(args), on_step=on_step)
+
+
+def stop_hold_from_args(args) -> dict | None:
+    """The manifest's ``stop_hold`` section from ``--stop-hold [H]`` and ``--stop-hold-speed V``, checked; None
+    without ``--stop-hold``. A bad value is an ExportError naming it."""
+    from edgebc.runtime.stop_hold import CREEP_SPEED_MPS, StopHoldError, check_settings
+
+    hold, speed = getattr(args, "stop_hold", None), getattr(args, "stop_hold_speed", None)
+    if hold is None:
+        if speed is not None:
+            raise ExportError("--stop-hold-speed needs --stop-hold (it is the speed below which the hold lets go)")
+        return None
+    try:
+        hold_s, creep = check_settings(hold, CREEP_SPEED_MPS if speed is None else speed)
+    except StopHoldError as e:
+        raise ExportError(str(e)) from None
+    return {"hold_s": hold_s, "creep_speed_mps": creep}
 
 
 def shared_options(args) -> dict:

@@ -24,6 +24,7 @@ from .errors import BundleError
 from .imagespec import ImageSpecSchema
 from .localization import MAP_MATCHED_METHODS, LocalizationError, MapMatchConfig
 from .safety_config import SafetyFilterConfig
+from .stop_hold_config import StopHoldConfig
 
 FORMAT = "edgebc.bundle"
 FORMAT_VERSION = 1
@@ -132,6 +133,8 @@ class Manifest(Struct, forbid_unknown_fields=True):
     #: How a device should localize for the bundle (optional; absent where the training data was not drawn
     #: under map matching, and in older bundles).
     localizer: LocalizerSection | None = None
+    #: How a device should hold the policy's stops beside it (optional; absent: the policy's stops as it says them).
+    stop_hold: StopHoldConfig | None = None
 
     def artifact(self, role: str) -> Artifact | None:
         return next((a for a in self.artifacts if a.role == role), None)

@@ -15,6 +15,9 @@ defaults are the same figures as that rule's (``HOLD_S``, ``CREEP_SPEED_MPS``). 
 held at rest, the next stop renews it and the scooter stands for good.
 
 ``Decision.intervened`` is True on the steps the hold changed. Plain floats, no numpy: one comparison per call.
+
+A bundle exported with ``edge-export --stop-hold`` names its hold in the manifest's ``stop_hold`` section, and
+``bundle_stop_hold(policy)`` builds it, so a device runs the hold the bundle was judged with.
 """
 from __future__ import annotations
 
@@ -23,45 +26,26 @@ from typing import TYPE_CHECKING
 
 from .actions import ACTIONS, Action
 from .decision import Decision
-from .errors import EdgeBCError
+from .stop_hold_config import (  # noqa: F401 (the hold's settings, re-exported where users look for them)
+    CREEP_SPEED_MPS,
+    FIX,
+    HOLD_S,
+    MAX_CREEP_SPEED_MPS,
+    MAX_HOLD_S,
+    StopHoldConfig,
+    StopHoldError,
+    check_settings,
+)
 
 if TYPE_CHECKING:
     from .policy import Policy
 
 STOP = int(Action.STOP)
-#: How long a stop outlives the policy's last ``stop`` (s).
-HOLD_S = 1.0
-#: The speed (m/s) below which the hold lets go: from here the rider-limited stop takes about 1.5 m.
-CREEP_SPEED_MPS = 1.5
-#: The longest hold accepted (s): longer, a scooter would run on its memory, not on what it sees.
-MAX_HOLD_S = 10.0
-FIX = f"give the hold in seconds, 0 < H <= {MAX_HOLD_S:g}, and the creep speed in m/s, 0 <= V <= 20"
-
-
 def still_held(t: float, last_t: float, speed: float, hold_s: float, creep_speed_mps: float) -> bool:
     """Whether a stop last asked for at ``last_t`` still holds at ``t`` with the scooter at ``speed``: the rule
     of this hold and of the simulator's perceived rule (``simharness.drivers.yielding.YieldHold``). The tolerance
     keeps a hold of exactly N control periods N steps long despite float sums of the clock."""
     return not (t - last_t > hold_s + 1e-9 or speed < creep_speed_mps)
-
-
-class StopHoldError(EdgeBCError, ValueError):
-    """A stop-hold setting is not a number or out of range."""
-
-
-def check_settings(hold_s, creep_speed_mps) -> tuple[float, float]:
-    """``(hold_s, creep_speed_mps)`` as floats, or ``StopHoldError`` naming the bad one and the fix."""
-    out = []
-    for name, v, hi in (("hold", hold_s, MAX_HOLD_S), ("creep speed", creep_speed_mps, 20.0)):
-        try:
-            f = float(v)
-        except (TypeError, ValueError):
-            raise StopHoldError(f"stop-hold {name} {v!r} is not a number: {FIX}") from None
-        ok = (0.0 < f <= hi) if name == "hold" else (0.0 <= f <= hi)
-        if not (math.isfinite(f) and ok):
-            raise StopHoldError(f"stop-hold {name} {v!r} is out of range: {FIX}")
-        out.append(f)
-    return out[0], out[1]
 
 
 class StopHold:
@@ -110,3 +94,10 @@ class StopHold:
     def stats(self) -> dict:
         """This drive's counters, as results record them."""
         return {"holds": self.holds, "held_frames": self.held_frames}
+
+
+def bundle_stop_hold(policy: "Policy") -> StopHold | None:
+    """The hold ``policy``'s bundle manifest names (its ``stop_hold`` section) around ``policy``; None when the
+    bundle has none (its stops are meant as the policy says them)."""
+    sec = policy.bundle.manifest.stop_hold
+    return None if sec is None else StopHold(policy, sec.hold_s, sec.creep_speed_mps)

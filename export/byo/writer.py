@@ -71,6 +71,7 @@ def write_bundle(model, out_dir, *, spec, source, reference, model_facts, calib_
             source=source,
             tree_head=tree_info,
             embedding_dim=tree_info["num_feature"] if tree_info is not None else None,
+            stop_hold=options.stop_hold,
         )
         atomic_write_json(tmp / MANIFEST, manifest)
         step("parity")

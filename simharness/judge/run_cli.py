@@ -173,10 +173,11 @@ def build_parser() -> ArgumentParser:
     g.add_argument(
         "--stop-hold",
         nargs="?",
-        const=str(HOLD_S),
+        const=FROM_MANIFEST,
         metavar="H",
-        help="hold the policy's stop for H s (default %(const)s) after it last said stop while the scooter is not "
-        "slower than --stop-hold-speed (edgebc.runtime.stop_hold.StopHold); composes with --safety-filter",
+        help="hold the policy's stop for H s after it last said stop while the scooter is not slower than "
+        "--stop-hold-speed (edgebc.runtime.stop_hold.StopHold); without H: the bundle manifest's stop_hold "
+        f"section (edge-export --stop-hold), else {HOLD_S:g} s; composes with --safety-filter",
     )
     g.add_argument(
         "--stop-hold-speed",
@@ -230,10 +231,32 @@ def _build_suite(a) -> Suite:
     )
 
 
+#: ``--stop-hold`` given without H: the bundle manifest's hold, else the defaults.
+FROM_MANIFEST = ""
+
+
+def _stop_hold(a, policy) -> tuple[dict, str]:
+    """(StopHold settings, where they came from) for ``--stop-hold [H] [--stop-hold-speed V]``; ({}, "") without
+    it. Without H the bundle manifest's ``stop_hold`` section holds, else HOLD_S; V replaces its creep speed."""
+    if a.stop_hold is None:
+        return {}, ""
+    section = policy.bundle.manifest.stop_hold if policy is not None else None
+    if a.stop_hold != FROM_MANIFEST:
+        hold_s, creep, source = a.stop_hold, CREEP_SPEED_MPS, "--stop-hold"
+    elif section is not None:
+        hold_s, creep, source = section.hold_s, section.creep_speed_mps, "bundle manifest"
+    else:
+        hold_s, creep, source = HOLD_S, CREEP_SPEED_MPS, "defaults"
+    if a.stop_hold_speed is not None:
+        creep = a.stop_hold_speed
+    hold_s, creep = check_settings(hold_s, creep)
+    return {"hold_s": hold_s, "creep_speed_mps": creep}, source
+
+
 def _main(argv: Sequence[str] | None) -> int:
     a = build_parser().parse_args(argv)
     if a.stop_hold and a.bundle is None and not a.expert and Path(a.stop_hold, "manifest.json").is_file():
-        a.bundle, a.stop_hold = a.stop_hold, str(HOLD_S)  # `--stop-hold BUNDLE`: the flag took the bundle
+        a.bundle, a.stop_hold = a.stop_hold, FROM_MANIFEST  # `--stop-hold BUNDLE`: the flag took the bundle
     if a.expert and a.bundle:
         raise EvalError("give either BUNDLE or --expert, not both")
     if a.expert_sees != "truth" and not a.expert:
@@ -258,10 +281,9 @@ def _main(argv: Sequence[str] | None) -> int:
         a.bundle, a.safety_filter = a.safety_filter, ""  # `--safety-filter BUNDLE`: the flag took the bundle
     if a.stop_hold_speed is not None and a.stop_hold is None:
         raise EvalError("--stop-hold-speed needs --stop-hold (it is the speed below which the hold lets go)")
-    stop_hold = {}
-    if a.stop_hold is not None:
-        hold_s, creep = check_settings(a.stop_hold, CREEP_SPEED_MPS if a.stop_hold_speed is None else a.stop_hold_speed)
-        stop_hold = {"hold_s": hold_s, "creep_speed_mps": creep}
+    if a.stop_hold is not None:  # bad values fail here, before any work
+        check_settings(HOLD_S if a.stop_hold == FROM_MANIFEST else a.stop_hold,
+                       CREEP_SPEED_MPS if a.stop_hold_speed is None else a.stop_hold_speed)
     if a.range_sensors is not None and a.safety_filter is None:
         raise EvalError("--range-sensors needs --safety-filter (the sensors feed the filter)")
     if a.safety_filter:
@@ -335,6 +357,7 @@ def _main(argv: Sequence[str] | None) -> int:
         latency, source = 0.0, "none (expert)"
 
     safety, safety_source, sensors = _safety_filter(a, safety_file, policy, control_hz, float(latency))
+    stop_hold, stop_hold_source = _stop_hold(a, policy)
     cfg = RunConfig(
         bundle=str(Path(a.bundle).resolve()) if a.bundle else None,
         expert=a.expert,
@@ -364,6 +387,7 @@ def _main(argv: Sequence[str] | None) -> int:
         safety_filter_source=safety_source,
         range_sensors=sensors,
         stop_hold=stop_hold,
+        stop_hold_source=stop_hold_source,
         rerun=rerunlog.check_target(a.rerun, sweep=sweep_axes is not None) if a.rerun else None,
     )
     if sweep_axes is not None:
@@ -377,7 +401,8 @@ def _main(argv: Sequence[str] | None) -> int:
           f"noise {noise_name}{f' ({noise.localizer})' if noise is not None else ''}"
           + (" with the bundle's map-matcher settings" if map_match is not None else "")
           + f", dynamics {dynamics_name}, scooter {a.scooter}"
-          + (f", stop held {stop_hold['hold_s']:g} s above {stop_hold['creep_speed_mps']:g} m/s" if stop_hold else "")
+          + (f", stop held {stop_hold['hold_s']:g} s above {stop_hold['creep_speed_mps']:g} m/s ({stop_hold_source})"
+             if stop_hold else "")
           + (f", safety filter ({safety_source})" if safety else ""))
     print(report.summary_terminal(results))
     tm = results["timing"]

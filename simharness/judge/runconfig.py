@@ -63,6 +63,7 @@ class RunConfig:
     range_sensors: dict = field(default_factory=dict)  # the RangeSensorSpec the filter reads
     #: ``edgebc.runtime.stop_hold.StopHold`` settings (hold_s, creep_speed_mps); {} = the policy's stops as said
     stop_hold: dict = field(default_factory=dict)
+    stop_hold_source: str = ""  # "--stop-hold", "bundle manifest" or "defaults"
     rerun: str | None = None  # --rerun: the .rrd file every episode's steps are logged into (judge/rerunlog.py)
 
     def to_dict(self) -> dict:

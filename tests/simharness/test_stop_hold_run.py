@@ -126,3 +126,46 @@ def test_a_sweep_carries_the_hold_into_every_combination(tmp_path, forward_bundl
                      "--sweep", "latency=0,100", "--max-time-s", "2", "--workers", "1", "--out", str(out)]) == 0
     runs = [json.loads(r)["config"]["run"] for r in (out / "episodes.jsonl").read_text().splitlines()]
     assert len(runs) == 2 and all(r["stop_hold"] == {"hold_s": 2.0, "creep_speed_mps": 1.5} for r in runs)
+
+
+def _with_manifest_hold(bundle, dst, section):
+    """A copy of the unsigned ``bundle`` whose manifest names ``section`` as its stop hold."""
+    import shutil
+
+    shutil.copytree(bundle, dst)
+    m = json.loads((dst / "manifest.json").read_text())
+    m["stop_hold"] = section
+    (dst / "manifest.json").write_text(json.dumps(m))
+    return dst
+
+
+def test_stop_hold_without_a_value_is_the_bundles_then_the_defaults(tmp_path, capsys, forward_bundle):
+    t_junction().save(tmp_path / "town.json")
+    Suite("t", [RouteCase("t", town_file=str(tmp_path / "town.json"), start=(-50.0, -1.75), goal=(40.0, -1.75),
+                          seed=1)]).save(tmp_path / "suite.json")
+    held = _with_manifest_hold(forward_bundle, tmp_path / "held", {"hold_s": 2.5, "creep_speed_mps": 0.5})
+    common = ["--suite", str(tmp_path / "suite.json"), "--max-time-s", "1", "--workers", "1", "--no-plots"]
+    cases = {  # out: (argv, the hold driven, where it came from)
+        "manifest": ([str(held), "--stop-hold"], {"hold_s": 2.5, "creep_speed_mps": 0.5}, "bundle manifest"),
+        "speed": ([str(held), "--stop-hold", "--stop-hold-speed", "1"], {"hold_s": 2.5, "creep_speed_mps": 1.0},
+                  "bundle manifest"),
+        "given": ([str(held), "--stop-hold", "3"], {"hold_s": 3.0, "creep_speed_mps": 1.5}, "--stop-hold"),
+        "defaults": ([str(forward_bundle), "--stop-hold"], {"hold_s": 1.0, "creep_speed_mps": 1.5}, "defaults"),
+        "off": ([str(held)], {}, ""),
+    }
+    for out, (argv, want, source) in cases.items():
+        assert edge_run(argv + common + ["--out", str(tmp_path / out)]) == 0, out
+        cfg = json.loads((tmp_path / out / "results.json").read_text())["config"]
+        assert (cfg["stop_hold"], cfg["stop_hold_source"]) == (want, source), out
+    assert "stop held 2.5 s above 0.5 m/s (bundle manifest)" in capsys.readouterr().out
+
+
+def test_a_manifest_with_a_bad_stop_hold_is_refused_in_one_line(tmp_path, forward_bundle):
+    from edgebc.runtime import BundleError, load
+
+    for bad, field in (({"hold_s": 0}, "hold_s"), ({"creep_speed_mps": -1}, "creep_speed_mps"),
+                       ({"hold": 1}, "hold")):
+        b = _with_manifest_hold(forward_bundle, tmp_path / f"b_{field}", bad)
+        with pytest.raises(BundleError) as e:
+            load(b)
+        assert "stop_hold" in str(e.value) and field in str(e.value) and "\n" not in str(e.value)

@@ -1,0 +1,52 @@
+"""The stop hold's settings: its defaults and bounds, their check, and the manifest section that ships them.
+
+Its own module, so the manifest schema can hold the section without importing the hold, which wraps a ``Policy``
+(``edgebc.runtime.stop_hold``).
+"""
+from __future__ import annotations
+
+import math
+from typing import Annotated
+
+from msgspec import Meta, Struct
+
+from .errors import EdgeBCError
+
+#: How long a stop outlives the policy's last ``stop`` (s).
+HOLD_S = 1.0
+#: The speed (m/s) below which the hold lets go: from here the rider-limited stop takes about 1.5 m.
+CREEP_SPEED_MPS = 1.5
+#: The longest hold accepted (s): longer, a scooter would run on its memory, not on what it sees.
+MAX_HOLD_S = 10.0
+#: The highest creep speed accepted (m/s): above it the hold would never hold.
+MAX_CREEP_SPEED_MPS = 20.0
+FIX = (f"give the hold in seconds, 0 < H <= {MAX_HOLD_S:g}, and the creep speed in m/s, "
+       f"0 <= V <= {MAX_CREEP_SPEED_MPS:g}")
+
+
+
+class StopHoldConfig(Struct, forbid_unknown_fields=True, frozen=True):
+    """The bundle manifest's ``stop_hold`` section: how a device holds this policy's stops
+    (``edgebc.runtime.stop_hold.StopHold``), the hold it was judged with, written by ``edge-export --stop-hold``."""
+
+    hold_s: Annotated[float, Meta(gt=0, le=MAX_HOLD_S)] = HOLD_S
+    creep_speed_mps: Annotated[float, Meta(ge=0, le=MAX_CREEP_SPEED_MPS)] = CREEP_SPEED_MPS
+
+
+class StopHoldError(EdgeBCError, ValueError):
+    """A stop-hold setting is not a number or out of range."""
+
+
+def check_settings(hold_s, creep_speed_mps) -> tuple[float, float]:
+    """``(hold_s, creep_speed_mps)`` as floats, or ``StopHoldError`` naming the bad one and the fix."""
+    out = []
+    for name, v, hi in (("hold", hold_s, MAX_HOLD_S), ("creep speed", creep_speed_mps, MAX_CREEP_SPEED_MPS)):
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            raise StopHoldError(f"stop-hold {name} {v!r} is not a number: {FIX}") from None
+        ok = (0.0 < f <= hi) if name == "hold" else (0.0 <= f <= hi)
+        if not (math.isfinite(f) and ok):
+            raise StopHoldError(f"stop-hold {name} {v!r} is out of range: {FIX}")
+        out.append(f)
+    return out[0], out[1]
