@@ -45,7 +45,7 @@ from ..world.scooter import SCOOTER_PRESETS, scooter_preset
 from ..world.sensors import RANGE_SENSOR_PRESETS
 from . import report, rerunlog, runsweep
 from .drivers import median_latency_ms
-from .runconfig import RESULTS_OUTPUT, EvalError, RunConfig, _safety_filter
+from .runconfig import RESULTS_OUTPUT, EvalError, RunConfig, _safety_filter, stop_hold_for
 from .runner import evaluate
 from .suite import (
     DEFAULT_EVAL_CONTROLS,
@@ -240,13 +240,12 @@ def _stop_hold(a, policy) -> tuple[dict, str]:
     it. Without H the bundle manifest's ``stop_hold`` section holds, else HOLD_S; V replaces its creep speed."""
     if a.stop_hold is None:
         return {}, ""
-    section = policy.bundle.manifest.stop_hold if policy is not None else None
     if a.stop_hold != FROM_MANIFEST:
         hold_s, creep, source = a.stop_hold, CREEP_SPEED_MPS, "--stop-hold"
-    elif section is not None:
-        hold_s, creep, source = section.hold_s, section.creep_speed_mps, "bundle manifest"
     else:
-        hold_s, creep, source = HOLD_S, CREEP_SPEED_MPS, "defaults"
+        found = stop_hold_for(policy)
+        hold_s, creep = found["stop_hold"]["hold_s"], found["stop_hold"]["creep_speed_mps"]
+        source = found["stop_hold_source"]
     if a.stop_hold_speed is not None:
         creep = a.stop_hold_speed
     hold_s, creep = check_settings(hold_s, creep)

@@ -99,3 +99,16 @@ def safety_for_loop(policy, control_hz: float, latency_ms: float) -> dict:
     config, source, sensors = _safety_filter(SimpleNamespace(safety_filter="", range_sensors=None), None, policy,
                                              float(control_hz), float(latency_ms))
     return {"safety_filter": config, "safety_filter_source": source, "range_sensors": sensors}
+
+
+def stop_hold_for(policy) -> dict:
+    """The RunConfig fields of the hold ``edge-run --stop-hold`` (no H) runs for this policy: its bundle manifest's
+    ``stop_hold`` section, else the defaults (an expert, ``policy`` None, has no manifest)."""
+    from edgebc.runtime.stop_hold import CREEP_SPEED_MPS, HOLD_S
+
+    section = policy.bundle.manifest.stop_hold if policy is not None else None
+    if section is None:
+        return {"stop_hold": {"hold_s": HOLD_S, "creep_speed_mps": CREEP_SPEED_MPS}, "stop_hold_source": "defaults"}
+    return {"stop_hold": {"hold_s": section.hold_s, "creep_speed_mps": section.creep_speed_mps},
+            "stop_hold_source": "bundle manifest"}
+

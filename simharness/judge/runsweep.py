@@ -69,6 +69,9 @@ def axes_from_args(a: argparse.Namespace) -> dict[str, list]:
     if "safety_filter" in axes and (a.safety_filter is not None or a.range_sensors is not None):
         raise SweepError("--sweep safety_filter runs the filter edge-run --safety-filter would (the bundle's, or "
                          "the defaults for each loop): drop --safety-filter/--range-sensors")
+    if "stop_hold" in axes and (a.stop_hold is not None or a.stop_hold_speed is not None):
+        raise SweepError("--sweep stop_hold runs the hold edge-run --stop-hold would (the bundle's, or the "
+                         "defaults): drop --stop-hold/--stop-hold-speed")
     if a.localizer is not None and "noise" in axes and "localizer" in axes:
         raise SweepError("--localizer fixes what --sweep localizer varies: drop one")
     return prepare_axes(axes, Path("."), "edge-run", flag="--sweep")

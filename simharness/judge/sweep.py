@@ -42,12 +42,13 @@ from ..options import BACKEND
 from ..pool import Backend, run_tasks
 from .drivers import make_driver, median_latency_ms
 from .episode import env_kwargs, run_episode
-from .runconfig import RunConfig, safety_for_loop
+from .runconfig import RunConfig, safety_for_loop, stop_hold_for
 from .suite import RouteCase, make_env
 from .sweepspec import (
     AXES,
     MEASURED,
     SAFETY_ON,
+    STOP_HOLD_ON,
     PolicyRef,
     Sweep,
     SweepError,
@@ -121,6 +122,8 @@ def expand(sweep: Sweep, measured: dict[str, float] | None = None) -> tuple[list
                                                                            measured)
                     if run.get("safety_filter") == SAFETY_ON:
                         run |= safety_for_loop(policies.get(p.label), run["control_hz"], run["latency_ms"])
+                    if run.get("stop_hold") == STOP_HOLD_ON:
+                        run |= stop_hold_for(policies.get(p.label))
                     if case.town_file:
                         layouts.setdefault(case.town_file, _file_digest(case.town_file))
                     config = {

@@ -286,6 +286,22 @@ def _register_safety_filter_axis() -> None:
 
 _register_safety_filter_axis()
 
+#: A ``stop_hold`` setting resolved per policy when the sweep expands: the hold ``edge-run --stop-hold`` (no H)
+#: would run, the bundle manifest's ``stop_hold`` section or the defaults.
+STOP_HOLD_ON = "on"
+
+
+def _apply_stop_hold(plan: EpisodePlan, value: str) -> None:
+    if value == "on":
+        plan.run["stop_hold"] = STOP_HOLD_ON
+    else:
+        plan.run |= {"stop_hold": {}, "stop_hold_source": ""}
+
+
+register_axis(Axis("stop_hold", Literal["off", "on"], _apply_stop_hold,
+                   "hold the policy's stops beside it: the bundle manifest's hold, else the defaults "
+                   "(edge-run --stop-hold)"))
+
 
 # ---- the schema ------------------------------------------------------------------------------
 

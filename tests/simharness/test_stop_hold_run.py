@@ -169,3 +169,21 @@ def test_a_manifest_with_a_bad_stop_hold_is_refused_in_one_line(tmp_path, forwar
         with pytest.raises(BundleError) as e:
             load(b)
         assert "stop_hold" in str(e.value) and field in str(e.value) and "\n" not in str(e.value)
+
+
+def test_a_stop_hold_axis_sweeps_the_bundles_hold_against_none(tmp_path, forward_bundle, capsys):
+    t_junction().save(tmp_path / "town.json")
+    Suite("t", [RouteCase("t", town_file=str(tmp_path / "town.json"), start=(-50.0, -1.75), goal=(40.0, -1.75),
+                          seed=1)]).save(tmp_path / "suite.json")
+    held = _with_manifest_hold(forward_bundle, tmp_path / "held", {"hold_s": 2.5, "creep_speed_mps": 0.5})
+    common = ["--suite", str(tmp_path / "suite.json"), "--max-time-s", "1", "--workers", "1"]
+    want = {"off": ({}, ""), "on": ({"hold_s": 2.5, "creep_speed_mps": 0.5}, "bundle manifest")}
+    assert edge_run([str(held), *common, "--sweep", "stop_hold=off,on", "--out", str(tmp_path / "s")]) == 0
+    rows = [json.loads(r) for r in (tmp_path / "s" / "episodes.jsonl").read_text().splitlines()]
+    got = {r["axes"]["stop_hold"]: (r["config"]["run"]["stop_hold"], r["config"]["run"]["stop_hold_source"])
+           for r in rows}
+    assert got == want
+    # The axis says which hold: a fixed one beside it is a contradiction, refused in one line.
+    assert edge_run([str(held), *common, "--sweep", "stop_hold=off,on", "--stop-hold", "2",
+                     "--out", str(tmp_path / "s2")]) == 2
+    assert "--sweep stop_hold runs the hold edge-run --stop-hold would" in capsys.readouterr().err
