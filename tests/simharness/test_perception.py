@@ -69,6 +69,14 @@ def test_a_wall_hides_a_walker_and_the_camera_sees_only_its_field_of_view():
         assert behind.id not in env.perception.visible_ids  # behind the camera
         assert far.id not in env.perception.visible_ids  # 30 m: beyond its 25 m
         assert env.perception.rays_cast == 0  # neither was a candidate, so no ray was cast
+    with DrivingEnv(t_junction(), traffic=HAND, yield_cue="perceived", perception="surround") as env:
+        env.reset(seed=0, options={"route": SIDE_ROUTE})
+        behind = env.traffic.add_pedestrian(np.array([[1.75, 10.0], [1.75, 10.1]]), 0.0, active=False)
+        side = env.traffic.add_pedestrian(np.array([[-8.0, 15.0], [-8.0, 15.1]]), 0.0, active=False)
+        far = env.traffic.add_pedestrian(np.array([[1.75, 45.0], [1.75, 45.1]]), 0.0, active=False)
+        env.step(Action.STOP)
+        # the camera's detector all round: behind and beside, but no further than its 25 m
+        assert {behind.id, side.id} <= env.perception.visible_ids and far.id not in env.perception.visible_ids
 
 
 class _FakeTraffic:
