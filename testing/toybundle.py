@@ -16,6 +16,20 @@ from edgebc.runtime.imagespec import ImageSpec
 from edgebc.runtime.manifest import FORMAT, FORMAT_VERSION, artifact_entry
 
 
+def with_manifest_section(src: str | Path, dst: str | Path, key: str, section) -> Path:
+    """A copy of the unsigned bundle ``src`` at ``dst`` whose manifest has ``section`` under ``key`` (a shipped
+    safety filter or stop hold, well formed or not, for the readers' tests)."""
+    import json
+    import shutil
+
+    dst = Path(dst)
+    shutil.copytree(src, dst)
+    m = json.loads((dst / "manifest.json").read_text())
+    m[key] = section
+    (dst / "manifest.json").write_text(json.dumps(m))
+    return dst
+
+
 def toy_weights(h: int = 64, w: int = 64) -> tuple[np.ndarray, np.ndarray]:
     wmat = np.zeros((h * w, len(ACTIONS)), dtype=np.float32)
     cols = np.tile(np.arange(w), h)

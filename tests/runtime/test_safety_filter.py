@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 
 import numpy as np
 import pytest
@@ -18,6 +17,7 @@ from edgebc.runtime.safety import (
     config_file_text,
     load_config,
 )
+from edgebc.testing.toybundle import with_manifest_section
 
 INF = math.inf
 CLEAR = [INF] * 5
@@ -204,11 +204,7 @@ def test_missing_config_file_is_one_line(tmp_path):
 
 
 def _with_section(src, dst, section):
-    shutil.copytree(src, dst)
-    m = json.loads((dst / "manifest.json").read_text())
-    m["safety_filter"] = section
-    (dst / "manifest.json").write_text(json.dumps(m))
-    return dst
+    return with_manifest_section(src, dst, "safety_filter", section)
 
 
 def test_manifest_section_round_trip_and_old_manifests_load(tmp_path, forward_bundle, forward_policy):

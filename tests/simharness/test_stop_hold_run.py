@@ -15,6 +15,7 @@ from edgebc.simharness.judge.evaluate import main as edge_run
 from edgebc.simharness.judge.runconfig import RunConfig
 from edgebc.simharness.judge.suite import RouteCase, Suite
 from edgebc.simharness.world.town import t_junction
+from edgebc.testing.toybundle import with_manifest_section
 
 F, S = int(Action.FORWARD), int(Action.STOP)
 CLEAR = [math.inf] * 5
@@ -118,9 +119,7 @@ def test_stop_hold_may_take_the_bundle_like_the_safety_filter(tmp_path, capsys, 
 
 
 def test_a_sweep_carries_the_hold_into_every_combination(tmp_path, forward_bundle):
-    t_junction().save(tmp_path / "town.json")
-    Suite("t", [RouteCase("t", town_file=str(tmp_path / "town.json"), start=(-50.0, -1.75), goal=(40.0, -1.75),
-                          seed=1)]).save(tmp_path / "suite.json")
+    _one_route_suite(tmp_path)
     out = tmp_path / "sweep"
     assert edge_run([str(forward_bundle), "--suite", str(tmp_path / "suite.json"), "--stop-hold", "2",
                      "--sweep", "latency=0,100", "--max-time-s", "2", "--workers", "1", "--out", str(out)]) == 0
@@ -129,20 +128,19 @@ def test_a_sweep_carries_the_hold_into_every_combination(tmp_path, forward_bundl
 
 
 def _with_manifest_hold(bundle, dst, section):
-    """A copy of the unsigned ``bundle`` whose manifest names ``section`` as its stop hold."""
-    import shutil
-
-    shutil.copytree(bundle, dst)
-    m = json.loads((dst / "manifest.json").read_text())
-    m["stop_hold"] = section
-    (dst / "manifest.json").write_text(json.dumps(m))
-    return dst
+    return with_manifest_section(bundle, dst, "stop_hold", section)
 
 
-def test_stop_hold_without_a_value_is_the_bundles_then_the_defaults(tmp_path, capsys, forward_bundle):
+def _one_route_suite(tmp_path):
+    """A one-route suite on the T-junction town: the suite file's path."""
     t_junction().save(tmp_path / "town.json")
     Suite("t", [RouteCase("t", town_file=str(tmp_path / "town.json"), start=(-50.0, -1.75), goal=(40.0, -1.75),
                           seed=1)]).save(tmp_path / "suite.json")
+    return tmp_path / "suite.json"
+
+
+def test_stop_hold_without_a_value_is_the_bundles_then_the_defaults(tmp_path, capsys, forward_bundle):
+    _one_route_suite(tmp_path)
     held = _with_manifest_hold(forward_bundle, tmp_path / "held", {"hold_s": 2.5, "creep_speed_mps": 0.5})
     common = ["--suite", str(tmp_path / "suite.json"), "--max-time-s", "1", "--workers", "1", "--no-plots"]
     cases = {  # out: (argv, the hold driven, where it came from)
@@ -172,9 +170,7 @@ def test_a_manifest_with_a_bad_stop_hold_is_refused_in_one_line(tmp_path, forwar
 
 
 def test_a_stop_hold_axis_sweeps_the_bundles_hold_against_none(tmp_path, forward_bundle, capsys):
-    t_junction().save(tmp_path / "town.json")
-    Suite("t", [RouteCase("t", town_file=str(tmp_path / "town.json"), start=(-50.0, -1.75), goal=(40.0, -1.75),
-                          seed=1)]).save(tmp_path / "suite.json")
+    _one_route_suite(tmp_path)
     held = _with_manifest_hold(forward_bundle, tmp_path / "held", {"hold_s": 2.5, "creep_speed_mps": 0.5})
     common = ["--suite", str(tmp_path / "suite.json"), "--max-time-s", "1", "--workers", "1"]
     want = {"off": ({}, ""), "on": ({"hold_s": 2.5, "creep_speed_mps": 0.5}, "bundle manifest")}
