@@ -24,7 +24,6 @@ FIX = (f"give the hold in seconds, 0 < H <= {MAX_HOLD_S:g}, and the creep speed 
        f"0 <= V <= {MAX_CREEP_SPEED_MPS:g}")
 
 
-
 class StopHoldConfig(Struct, forbid_unknown_fields=True, frozen=True):
     """The bundle manifest's ``stop_hold`` section: how a device holds this policy's stops
     (``edgebc.runtime.stop_hold.StopHold``), the hold it was judged with, written by ``edge-export --stop-hold``."""
