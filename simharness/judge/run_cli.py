@@ -236,20 +236,19 @@ FROM_MANIFEST = ""
 
 
 def _stop_hold(a, policy) -> tuple[dict, str]:
-    """(StopHold settings, where they came from) for ``--stop-hold [H] [--stop-hold-speed V]``; ({}, "") without
-    it. Without H the bundle manifest's ``stop_hold`` section holds, else HOLD_S; V replaces its creep speed."""
+    """(StopHold settings, where they came from) for ``--stop-hold [H] [--stop-hold-speed V]``, already checked
+    into floats by ``_main``; ({}, "") without it. Without H the bundle manifest's ``stop_hold`` section holds
+    (checked by its schema), else HOLD_S; V replaces its creep speed."""
     if a.stop_hold is None:
         return {}, ""
     if a.stop_hold != FROM_MANIFEST:
-        hold_s, creep, source = a.stop_hold, CREEP_SPEED_MPS, "--stop-hold"
+        settings, source = {"hold_s": a.stop_hold, "creep_speed_mps": CREEP_SPEED_MPS}, "--stop-hold"
     else:
         found = stop_hold_for(policy)
-        hold_s, creep = found["stop_hold"]["hold_s"], found["stop_hold"]["creep_speed_mps"]
-        source = found["stop_hold_source"]
+        settings, source = found["stop_hold"], found["stop_hold_source"]
     if a.stop_hold_speed is not None:
-        creep = a.stop_hold_speed
-    hold_s, creep = check_settings(hold_s, creep)
-    return {"hold_s": hold_s, "creep_speed_mps": creep}, source
+        settings = settings | {"creep_speed_mps": a.stop_hold_speed}
+    return settings, source
 
 
 def _main(argv: Sequence[str] | None) -> int:
@@ -280,9 +279,11 @@ def _main(argv: Sequence[str] | None) -> int:
         a.bundle, a.safety_filter = a.safety_filter, ""  # `--safety-filter BUNDLE`: the flag took the bundle
     if a.stop_hold_speed is not None and a.stop_hold is None:
         raise EvalError("--stop-hold-speed needs --stop-hold (it is the speed below which the hold lets go)")
-    if a.stop_hold is not None:  # bad values fail here, before any work
-        check_settings(HOLD_S if a.stop_hold == FROM_MANIFEST else a.stop_hold,
-                       CREEP_SPEED_MPS if a.stop_hold_speed is None else a.stop_hold_speed)
+    if a.stop_hold is not None:  # bad values fail here, before any work; from here on they are floats
+        hold_s, creep = check_settings(HOLD_S if a.stop_hold == FROM_MANIFEST else a.stop_hold,
+                                       CREEP_SPEED_MPS if a.stop_hold_speed is None else a.stop_hold_speed)
+        a.stop_hold = a.stop_hold if a.stop_hold == FROM_MANIFEST else hold_s
+        a.stop_hold_speed = None if a.stop_hold_speed is None else creep
     if a.range_sensors is not None and a.safety_filter is None:
         raise EvalError("--range-sensors needs --safety-filter (the sensors feed the filter)")
     if a.safety_filter:

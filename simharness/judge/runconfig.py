@@ -111,4 +111,3 @@ def stop_hold_for(policy) -> dict:
         return {"stop_hold": {"hold_s": HOLD_S, "creep_speed_mps": CREEP_SPEED_MPS}, "stop_hold_source": "defaults"}
     return {"stop_hold": {"hold_s": section.hold_s, "creep_speed_mps": section.creep_speed_mps},
             "stop_hold_source": "bundle manifest"}
-
