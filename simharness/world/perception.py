@@ -36,8 +36,9 @@ Presets (``PERCEPTION_PRESETS``):
   figure the same. A single forward camera cannot see a car that crosses the scooter's path on a collision course:
   on a collision course the bearing stays constant, at atan(v_car / v_scooter) for perpendicular paths, which is
   beyond the camera's 60 degree half-angle whenever the car is more than 1.7 times faster (a red-light runner
-  at 8.6 m/s against a scooter at 1.6-2.8 m/s held 73-84 degrees until 7 m away). On the perceived suite's red-light
-  runners the expert's held rule had 4 of 20 at fault with ``camera`` and 2 with ``surround``.
+  at 8.6 m/s against a scooter at 1.6-2.8 m/s held 77 degrees far out and 61-65 degrees 9-11 m away, and came into
+  view 7 m away). On the perceived suite's red-light runners the expert's held rule had 4 of 20 at fault with
+  ``camera`` and 2 with ``surround``.
 """
 from __future__ import annotations
 
