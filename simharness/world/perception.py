@@ -9,13 +9,21 @@ actor is *detected* unless it is missed (probability ``miss_prob``); a detection
 Gaussian noise of ``sigma_m + sigma_rel * distance`` per axis (monocular range error grows with range).
 
 Tracks (one per actor id: association is taken as solved) follow an alpha-beta filter (``alpha``, ``beta``) at
-the control rate. (Steady-state Kalman gains for this noise, Kalata's tracking index, smooth a walker's speed
-but lag its start: the expert's rule on such tracks hit 4-8 of 20 crossing walkers, against 3 with these. A
-two-point start, the velocity of the first two fixes, is 15 m/s of noise at 1 m and 10 Hz.) A car's track
-keeps its velocity along its heading (the detector's box gives it; cars do not move sideways). A track is
-reported once it has ``confirm_hits`` detections (track start-up delay) and dropped after ``coast_frames``
-frames without one, during which it coasts on its velocity. A spec with no
-noise reports the true position and velocity of every confirmed track.
+the control rate, the presets' ``tracker``. (Steady-state Kalman gains for this noise, Kalata's tracking index,
+smooth a walker's speed but lag its start: the expert's rule on such tracks hit 4-8 of 20 crossing walkers,
+against 3 with these. A two-point start, the velocity of the first two fixes, is 15 m/s of noise at 1 m and
+10 Hz.) A car's track keeps its velocity along its heading (the detector's box gives it; cars do not move
+sideways). A track is reported once it has ``confirm_hits`` detections (track start-up delay) and dropped after
+``coast_frames`` frames without one, during which it coasts on its velocity. A spec with no noise reports the
+true position and velocity of every confirmed track.
+
+``tracker = "imm"`` (a file's choice) is an interacting multiple model filter that weighs "standing" against "moving
+at a near-constant velocity" (``world.tracking``: ``accel_sigma`` for walkers, ``car_accel_sigma`` for cars,
+``start_prob``, ``stop_prob``). It reports a standing walker at ~0.2 m/s where the alpha-beta filter reports
+1.7-2.4 m/s of noise, but it sees a walker set off ~1 s late, and on the ``camera`` detector that costs more than
+the noise: the expert's held rule on its tracks hit 7 of 20 timed crossing walkers (0 with alpha-beta) and fell
+from 95.8 % to 82.5 % success on the 120-episode perceived suite. The noise is conservative: it makes the rule
+yield to every walker near the path, including the one about to step out.
 
 The noise and the misses come from the episode's own generator with a fixed number of draws per frame (one
 pair of normals and one uniform per actor of the episode, seen or not), so a run repeats exactly whatever
@@ -47,12 +55,14 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from . import tracking
 from .vehicles import CAR_HEIGHT
 from .walkers import PED_HEIGHT
 
 #: Where the camera sits on the scooter: ahead of the deck centre (m).
 SENSOR_AHEAD_M = 0.3
 _HEIGHT = {"pedestrian": PED_HEIGHT, "vehicle": CAR_HEIGHT}
+TRACKERS = ("alpha_beta", "imm")
 
 
 @dataclass(frozen=True)
@@ -70,8 +80,13 @@ class PerceptionSpec:
     sigma_rel: float = 0.04
     confirm_hits: int = 3
     coast_frames: int = 3
-    alpha: float = 0.5
+    tracker: str = "alpha_beta"  # or "imm" (world.tracking)
+    alpha: float = 0.5  # alpha_beta's gains
     beta: float = 0.2
+    accel_sigma: float = 2.0  # imm: a walker's white-noise acceleration (m/s^2)
+    car_accel_sigma: float = 3.0  # imm: a car's
+    start_prob: float = 0.05  # imm: the chance per frame that a standing actor sets off
+    stop_prob: float = 0.01  # imm: that a moving one stops
 
     def __post_init__(self):
         if not 0 < self.fov_deg <= 360:
@@ -86,6 +101,11 @@ class PerceptionSpec:
             raise ValueError(f"miss_prob must be in [0, 1), got {self.miss_prob}")
         if self.rays < 1 or self.confirm_hits < 1 or self.coast_frames < 0:
             raise ValueError("rays and confirm_hits must be >= 1 and coast_frames >= 0")
+        if self.tracker not in TRACKERS:
+            raise ValueError(f"tracker must be one of {', '.join(TRACKERS)}, got {self.tracker!r}")
+        if not (self.accel_sigma > 0 and self.car_accel_sigma > 0 and 0 < self.start_prob < 1
+                and 0 < self.stop_prob < 1):
+            raise ValueError("need accel_sigma, car_accel_sigma > 0 and start_prob, stop_prob in (0, 1)")
         if not (0 < self.alpha <= 1 and 0 <= self.beta <= 2):
             raise ValueError(f"need 0 < alpha <= 1 and 0 <= beta <= 2, got {self.alpha}, {self.beta}")
 
@@ -124,6 +144,7 @@ class Track:
     width: float = 0.7
     hits: int = 1
     missed: int = 0
+    imm: tuple | None = None  # the imm tracker's (x (2, 4), P (2, 4, 4), mu (2,)): world.tracking
 
     def corners(self, t_ahead: float = 0.0) -> np.ndarray:
         """The footprint's four world-frame corners, ``t_ahead`` seconds along its velocity."""
@@ -145,6 +166,7 @@ class Perception:
         self.visible_ids: set[int] = set()  # in line of sight this step (before misses)
         self.detections: dict[int, tuple[float, float]] = {}  # this step's noisy positions, by actor id
         self.rays_cast = 0  # this step's
+        self._imm_dt, self._imm_cache = None, None
 
     def reset(self, rng: np.random.Generator) -> None:
         self.rng = rng
@@ -205,6 +227,20 @@ class Perception:
             sig = s.sigma_m + s.sigma_rel * math.hypot(a["x"] - x, a["y"] - y)
             detected[aid] = (a, a["x"] + sig * noise[aid, 0], a["y"] + sig * noise[aid, 1])
         self.detections = {k: (v[1], v[2]) for k, v in detected.items()}
+        if s.tracker == "imm":
+            self._imm_step(detected, x, y, dt)
+        else:
+            self._alpha_beta_step(detected, dt)
+        if s.exact:
+            for aid, (a, zx, zy) in detected.items():
+                tr = self.tracks[aid]
+                tr.x, tr.y, tr.vx, tr.vy = zx, zy, a["vx"], a["vy"]
+        self.reported = [self.tracks[k] for k in sorted(self.tracks) if self.tracks[k].hits >= s.confirm_hits]
+        return self.reported
+
+    def _alpha_beta_step(self, detected: dict, dt: float) -> None:
+        """Predict every track on its velocity, correct the detected ones by the alpha-beta gains."""
+        s = self.spec
         for tid in list(self.tracks):
             tr = self.tracks[tid]
             tr.x += tr.vx * dt
@@ -230,11 +266,51 @@ class Perception:
                     c, si = math.cos(ayaw), math.sin(ayaw)
                     along = tr.vx * c + tr.vy * si
                     tr.vx, tr.vy = along * c, along * si
-            if s.exact:
-                tr.x, tr.y = zx, zy
-                tr.vx, tr.vy = a["vx"], a["vy"]
-        self.reported = [self.tracks[k] for k in sorted(self.tracks) if self.tracks[k].hits >= s.confirm_hits]
-        return self.reported
+
+    def _imm_step(self, detected: dict, x: float, y: float, dt: float) -> None:
+        """Predict every track, update the detected ones, drop those that coasted too long: all tracks at once."""
+        s = self.spec
+        F, Q = self._imm_matrices(dt)
+        M = tracking.switch_matrix(s.start_prob, s.stop_prob)
+        old = list(self.tracks.values())
+        if old:
+            xp, Pp, cbar = tracking.predict(np.stack([t.imm[0] for t in old]), np.stack([t.imm[1] for t in old]),
+                                            np.stack([t.imm[2] for t in old]), F, np.stack([Q[t.kind] for t in old]), M)
+            hit = np.array([t.id in detected for t in old])
+            mu = cbar.copy()  # a frame without a detection only predicts
+            if hit.any():
+                z = np.array([detected[t.id][1:] for t in old if t.id in detected])
+                r = (s.sigma_m + s.sigma_rel * np.hypot(z[:, 0] - x, z[:, 1] - y)) ** 2 + 1e-9
+                xp[hit], Pp[hit], mu[hit] = tracking.update(xp[hit], Pp[hit], cbar[hit], z, r)
+            for k, t in enumerate(old):
+                if t.kind == "vehicle" and hit[k]:  # a car moves along its heading (the detector's box gives it)
+                    u = np.array([np.cos(detected[t.id][0]["yaw"]), np.sin(detected[t.id][0]["yaw"])])
+                    xp[k, :, 2:] = np.outer(xp[k, :, 2:] @ u, u)
+            est = tracking.combine(xp, mu)
+            for k, t in enumerate(old):
+                t.imm = (xp[k], Pp[k], mu[k])
+                t.x, t.y, t.vx, t.vy = (float(v) for v in est[k])
+                if hit[k]:
+                    t.hits += 1
+                    t.missed = 0
+                    t.yaw = detected[t.id][0]["yaw"]
+                else:
+                    t.missed += 1
+                    if t.missed > s.coast_frames:
+                        del self.tracks[t.id]
+        for aid, (a, zx, zy) in detected.items():
+            if aid not in self.tracks:
+                r = (s.sigma_m + s.sigma_rel * float(np.hypot(zx - x, zy - y))) ** 2 + 1e-9
+                self.tracks[aid] = Track(aid, a["kind"], zx, zy, yaw=a["yaw"], length=a["length"], width=a["width"],
+                                         imm=tracking.new_state(zx, zy, r, tracking.INIT_SPEED[a["kind"]]))
+
+    def _imm_matrices(self, dt: float):
+        """(F, {kind: Q}) for this step's dt, cached."""
+        if self._imm_dt != dt:
+            F, qp = tracking.model_matrices(dt, self.spec.accel_sigma)
+            _, qc = tracking.model_matrices(dt, self.spec.car_accel_sigma)
+            self._imm_cache, self._imm_dt = (F, {"pedestrian": qp, "vehicle": qc}), dt
+        return self._imm_cache
 
     def circles(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The reported tracks as circles for the yielding rule, as ``Traffic.circles`` gives the true actors."""
