@@ -61,12 +61,12 @@ def options_from_args(args, on_step=None) -> ExportOptions:
 def stop_hold_from_args(args) -> dict | None:
     """The manifest's ``stop_hold`` section from ``--stop-hold [H]`` and ``--stop-hold-speed V``, checked; None
     without ``--stop-hold``. A bad value is an ExportError naming it."""
-    from edgebc.runtime.stop_hold import CREEP_SPEED_MPS, StopHoldError, check_settings
+    from edgebc.runtime.stop_hold_config import CREEP_SPEED_MPS, SPEED_NEEDS_HOLD, StopHoldError, check_settings
 
     hold, speed = getattr(args, "stop_hold", None), getattr(args, "stop_hold_speed", None)
     if hold is None:
         if speed is not None:
-            raise ExportError("--stop-hold-speed needs --stop-hold (it is the speed below which the hold lets go)")
+            raise ExportError(SPEED_NEEDS_HOLD)
         return None
     try:
         hold_s, creep = check_settings(hold, CREEP_SPEED_MPS if speed is None else speed)

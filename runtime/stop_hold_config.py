@@ -20,6 +20,8 @@ CREEP_SPEED_MPS = 1.5
 MAX_HOLD_S = 10.0
 #: The highest creep speed accepted (m/s): above it the hold would never hold.
 MAX_CREEP_SPEED_MPS = 20.0
+#: edge-export's and edge-run's error for ``--stop-hold-speed`` given alone.
+SPEED_NEEDS_HOLD = "--stop-hold-speed needs --stop-hold (it is the speed below which the hold lets go)"
 FIX = (f"give the hold in seconds, 0 < H <= {MAX_HOLD_S:g}, and the creep speed in m/s, "
        f"0 <= V <= {MAX_CREEP_SPEED_MPS:g}")
 

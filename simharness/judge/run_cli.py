@@ -28,7 +28,7 @@ from typing import Sequence
 from edgebc.runtime.cli import ArgumentParser, float_in, int_in, run_cli
 from edgebc.runtime.options import PROVIDERS, TRUST
 from edgebc.runtime.outputs import check_output_dir, check_output_file
-from edgebc.runtime.stop_hold import CREEP_SPEED_MPS, HOLD_S, check_settings
+from edgebc.runtime.stop_hold_config import CREEP_SPEED_MPS, HOLD_S, SPEED_NEEDS_HOLD, check_settings
 
 from ..drivers.yielding import EXPERT_SEES
 from ..options import ACTORS, BACKEND, FROM_BUNDLE, LATENCY, PERTURBATIONS
@@ -278,7 +278,7 @@ def _main(argv: Sequence[str] | None) -> int:
     if a.safety_filter and a.bundle is None and not a.expert and Path(a.safety_filter, "manifest.json").is_file():
         a.bundle, a.safety_filter = a.safety_filter, ""  # `--safety-filter BUNDLE`: the flag took the bundle
     if a.stop_hold_speed is not None and a.stop_hold is None:
-        raise EvalError("--stop-hold-speed needs --stop-hold (it is the speed below which the hold lets go)")
+        raise EvalError(SPEED_NEEDS_HOLD)
     if a.stop_hold is not None:  # bad values fail here, before any work; from here on they are floats
         hold_s, creep = check_settings(HOLD_S if a.stop_hold == FROM_MANIFEST else a.stop_hold,
                                        CREEP_SPEED_MPS if a.stop_hold_speed is None else a.stop_hold_speed)
