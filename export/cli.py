@@ -13,7 +13,7 @@ from edgebc.bc.checkpoint import XGB_HEAD
 from edgebc.runtime import manifest
 from edgebc.runtime.cli import ArgumentParser, float_in, int_in, progress, run_cli
 from edgebc.runtime.outputs import OutputKind, check_output_dir
-from edgebc.runtime.stop_hold import CREEP_SPEED_MPS, HOLD_S
+from edgebc.runtime.stop_hold import CREEP_SPEED_MPS, HOLD_S, STANDOFF_S, SURE_STOP
 from edgebc.runtime.tables import markdown_table
 
 from . import byo
@@ -88,6 +88,15 @@ def build_parser() -> ArgumentParser:
         metavar="V",
         default=None,
         help=f"with --stop-hold: below V m/s the hold lets go (default {CREEP_SPEED_MPS:g})",
+    )
+    p.add_argument(
+        "--stop-hold-standoff",
+        nargs="?",
+        const=str(STANDOFF_S),
+        metavar="S",
+        help="with --stop-hold: the hold's standoff release, so a wait ends: after S s (default %(const)s) stood "
+        f"below the creep speed under the policy's stops, a stop with p(stop) < {SURE_STOP:g} lets the scooter "
+        "edge on (edge-run --stop-hold-standoff)",
     )
     p.add_argument("--json", action="store_true", help="print the manifest as JSON instead of the summary table")
     byo.add_arguments(p)

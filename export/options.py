@@ -25,7 +25,8 @@ class ExportOptions:
     name: str | None = None
     sign_key: Any = None  # an Ed25519 private-key file, or a loaded key
     compile_trees: bool = True
-    #: The manifest's ``stop_hold`` section ({"hold_s", "creep_speed_mps"}, from ``--stop-hold``); None: none.
+    #: The manifest's ``stop_hold`` section ({"hold_s", "creep_speed_mps"[, "standoff_s", "sure_stop"]}, from
+    #: ``--stop-hold``); None: none.
     stop_hold: dict | None = None
     on_step: Callable[[str], None] | None = None
 
@@ -61,18 +62,30 @@ def options_from_args(args, on_step=None) -> ExportOptions:
 def stop_hold_from_args(args) -> dict | None:
     """The manifest's ``stop_hold`` section from ``--stop-hold [H]`` and ``--stop-hold-speed V``, checked; None
     without ``--stop-hold``. A bad value is an ExportError naming it."""
-    from edgebc.runtime.stop_hold_config import CREEP_SPEED_MPS, SPEED_NEEDS_HOLD, StopHoldError, check_settings
+    from edgebc.runtime.stop_hold_config import (
+        CREEP_SPEED_MPS,
+        SPEED_NEEDS_HOLD,
+        STANDOFF_NEEDS_HOLD,
+        SURE_STOP,
+        StopHoldError,
+        check_settings,
+        check_standoff,
+    )
 
     hold, speed = getattr(args, "stop_hold", None), getattr(args, "stop_hold_speed", None)
+    standoff = getattr(args, "stop_hold_standoff", None)
     if hold is None:
-        if speed is not None:
-            raise ExportError(SPEED_NEEDS_HOLD)
+        if speed is not None or standoff is not None:
+            raise ExportError(SPEED_NEEDS_HOLD if speed is not None else STANDOFF_NEEDS_HOLD)
         return None
     try:
         hold_s, creep = check_settings(hold, CREEP_SPEED_MPS if speed is None else speed)
+        section = {"hold_s": hold_s, "creep_speed_mps": creep}
+        if standoff is not None:
+            section |= dict(zip(("standoff_s", "sure_stop"), check_standoff(standoff, SURE_STOP)))
     except StopHoldError as e:
         raise ExportError(str(e)) from None
-    return {"hold_s": hold_s, "creep_speed_mps": creep}
+    return section
 
 
 def shared_options(args) -> dict:

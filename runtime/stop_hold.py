@@ -14,6 +14,17 @@ rule's labels could not learn the hold from one frame (83.9 % held-out accuracy,
 defaults are the same figures as that rule's (``HOLD_S``, ``CREEP_SPEED_MPS``). A hold at every speed is worse:
 held at rest, the next stop renews it and the scooter stands for good.
 
+**A wait must always end: the standoff release** (``standoff_s``, off unless given). A one-frame policy trained on
+a flickering teacher stops where its teacher stopped only some of the time: beside a standing walker whose camera
+track jitters, or at a junction where a car waits for the scooter while the scooter waits for the car's noisy
+track. The teacher's stops there came and went, so it edged on; the policy's argmax says ``stop`` every frame, and
+the scooter stands for good. On the perceived suite its ``p(stop)`` on those stalled steps was 0.56-0.97 (median
+0.76) against 1.0 on nine in ten of the steps where the privileged expert also stopped. So once the scooter has
+stood below the creep speed under the policy's stops for ``standoff_s``, a stop with ``p(stop) < sure_stop`` becomes
+the policy's likeliest other action for that step: the scooter edges on, never faster than the creep speed (above
+it the stop stands and the hold holds it), until the policy is sure or the way clears. A sure stop (a red light's
+disc, a walker in front) is never released; the safety filter, after the hold, still judges every release.
+
 ``Decision.intervened`` is True on the steps the hold changed. Plain floats, no numpy: one comparison per call.
 
 A bundle exported with ``edge-export --stop-hold`` names its hold in the manifest's ``stop_hold`` section, and
@@ -32,9 +43,12 @@ from .stop_hold_config import (  # noqa: F401 (the hold's settings, re-exported 
     HOLD_S,
     MAX_CREEP_SPEED_MPS,
     MAX_HOLD_S,
+    STANDOFF_S,
+    SURE_STOP,
     StopHoldConfig,
     StopHoldError,
     check_settings,
+    check_standoff,
 )
 
 if TYPE_CHECKING:
@@ -52,14 +66,17 @@ class StopHold:
     """Any ``Policy`` with its ``stop`` held: ``act(image, speed=..., t=...)`` returns the policy's Decision, or
     ``stop`` with ``intervened=True`` within ``hold_s`` of its last ``stop`` while not slower than the creep speed.
 
-    Counters for reports: ``held_frames`` (steps it turned into ``stop``) and ``holds`` (stops of the policy whose
-    hold changed at least one step).
+    Counters for reports: ``held_frames`` (steps it turned into ``stop``), ``holds`` (stops of the policy whose
+    hold changed at least one step) and ``released_frames`` (stops the standoff release let go).
     """
 
     def __init__(self, policy: "Policy | None" = None, hold_s: float = HOLD_S,
-                 creep_speed_mps: float = CREEP_SPEED_MPS):
+                 creep_speed_mps: float = CREEP_SPEED_MPS, standoff_s: float | None = None,
+                 sure_stop: float = SURE_STOP):
         self.policy = policy
         self.hold_s, self.creep_speed_mps = check_settings(hold_s, creep_speed_mps)
+        self.standoff_s, self.sure_stop = (None, SURE_STOP) if standoff_s is None else check_standoff(standoff_s,
+                                                                                                      sure_stop)
         self.name = getattr(policy, "name", "policy")
         self.reset()
 
@@ -67,8 +84,10 @@ class StopHold:
         """Start a new drive: nothing held, the counters at zero."""
         self._last_stop_t = -math.inf
         self._counted = False
+        self._slow_since = math.inf  # when the present run of the policy's stops below the creep speed began
         self.holds = 0
         self.held_frames = 0
+        self.released_frames = 0
 
     def act(self, image, *, speed: float, t: float, **kw) -> Decision:
         """The wrapped policy's decision for ``image`` at time ``t`` (s), its stop held as above."""
@@ -77,8 +96,17 @@ class StopHold:
     def filter(self, decision: Decision, speed: float, t: float) -> Decision:
         """Pass ``decision`` (from any source), made at time ``t`` (s, any monotonic clock), through the hold."""
         if decision.action_id == STOP:
+            if speed >= self.creep_speed_mps:
+                self._slow_since = math.inf
+            elif self._slow_since == math.inf:
+                self._slow_since = t
+            if self._released(decision, t):
+                go = max((i for i in range(len(ACTIONS)) if i != STOP), key=lambda i: float(decision.probs[i]))
+                self.released_frames += 1
+                return Decision(ACTIONS[go], go, decision.probs, decision.latency_ms, True)
             self._last_stop_t, self._counted = t, False
             return decision
+        self._slow_since = math.inf
         if not still_held(t, self._last_stop_t, speed, self.hold_s, self.creep_speed_mps):
             return decision
         self.held_frames += 1
@@ -87,17 +115,26 @@ class StopHold:
             self.holds += 1
         return Decision(ACTIONS[STOP], STOP, decision.probs, decision.latency_ms, True)
 
+    def _released(self, decision: Decision, t: float) -> bool:
+        """Whether the standoff release lets this stop go: on, stood long enough, and the policy unsure."""
+        return (self.standoff_s is not None and t - self._slow_since >= self.standoff_s - 1e-9
+                and float(decision.probs[STOP]) < self.sure_stop)
+
     def settings(self) -> dict:
-        """The hold's settings, as results record them."""
-        return {"hold_s": self.hold_s, "creep_speed_mps": self.creep_speed_mps}
+        """The hold's settings, as results record them (the standoff's only when it is on)."""
+        out = {"hold_s": self.hold_s, "creep_speed_mps": self.creep_speed_mps}
+        if self.standoff_s is not None:
+            out |= {"standoff_s": self.standoff_s, "sure_stop": self.sure_stop}
+        return out
 
     def stats(self) -> dict:
-        """This drive's counters, as results record them."""
-        return {"holds": self.holds, "held_frames": self.held_frames}
+        """This drive's counters, as results record them (the standoff's only when it is on)."""
+        out = {"holds": self.holds, "held_frames": self.held_frames}
+        return out if self.standoff_s is None else out | {"released_frames": self.released_frames}
 
 
 def bundle_stop_hold(policy: "Policy") -> StopHold | None:
     """The hold ``policy``'s bundle manifest names (its ``stop_hold`` section) around ``policy``; None when the
     bundle has none (its stops are meant as the policy says them)."""
     sec = policy.bundle.manifest.stop_hold
-    return None if sec is None else StopHold(policy, sec.hold_s, sec.creep_speed_mps)
+    return None if sec is None else StopHold(policy, sec.hold_s, sec.creep_speed_mps, sec.standoff_s, sec.sure_stop)

@@ -20,8 +20,17 @@ CREEP_SPEED_MPS = 1.5
 MAX_HOLD_S = 10.0
 #: The highest creep speed accepted (m/s): above it the hold would never hold.
 MAX_CREEP_SPEED_MPS = 20.0
+#: With a standoff release: how long (s) the scooter stands below the creep speed under the policy's stops before a
+#: stop it is unsure of lets it edge on.
+STANDOFF_S = 3.0
+MAX_STANDOFF_S = 60.0
+#: A stop this sure (the policy's probability of ``stop``) is never released: a red light's disc, a walker in front.
+SURE_STOP = 0.99
+STANDOFF_FIX = (f"give the standoff wait in seconds, 0 < S <= {MAX_STANDOFF_S:g}, and the sure-stop probability, "
+                "0 < P <= 1")
 #: edge-export's and edge-run's error for ``--stop-hold-speed`` given alone.
 SPEED_NEEDS_HOLD = "--stop-hold-speed needs --stop-hold (it is the speed below which the hold lets go)"
+STANDOFF_NEEDS_HOLD = "--stop-hold-standoff needs --stop-hold (the release is part of the hold)"
 FIX = (f"give the hold in seconds, 0 < H <= {MAX_HOLD_S:g}, and the creep speed in m/s, "
        f"0 <= V <= {MAX_CREEP_SPEED_MPS:g}")
 
@@ -32,6 +41,9 @@ class StopHoldConfig(Struct, forbid_unknown_fields=True, frozen=True):
 
     hold_s: Annotated[float, Meta(gt=0, le=MAX_HOLD_S)] = HOLD_S
     creep_speed_mps: Annotated[float, Meta(ge=0, le=MAX_CREEP_SPEED_MPS)] = CREEP_SPEED_MPS
+    #: The standoff release's wait (``edge-export --stop-hold-standoff``); None (a manifest written before it): off.
+    standoff_s: Annotated[float, Meta(gt=0, le=MAX_STANDOFF_S)] | None = None
+    sure_stop: Annotated[float, Meta(gt=0, le=1)] = SURE_STOP
 
 
 class StopHoldError(EdgeBCError, ValueError):
@@ -49,5 +61,19 @@ def check_settings(hold_s, creep_speed_mps) -> tuple[float, float]:
         ok = (0.0 < f <= hi) if name == "hold" else (0.0 <= f <= hi)
         if not (math.isfinite(f) and ok):
             raise StopHoldError(f"stop-hold {name} {v!r} is out of range: {FIX}")
+        out.append(f)
+    return out[0], out[1]
+
+
+def check_standoff(standoff_s, sure_stop=SURE_STOP) -> tuple[float, float]:
+    """``(standoff_s, sure_stop)`` as floats, or ``StopHoldError`` naming the bad one and the fix."""
+    out = []
+    for name, v, hi in (("standoff wait", standoff_s, MAX_STANDOFF_S), ("sure stop", sure_stop, 1.0)):
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            raise StopHoldError(f"stop-hold {name} {v!r} is not a number: {STANDOFF_FIX}") from None
+        if not (math.isfinite(f) and 0.0 < f <= hi):
+            raise StopHoldError(f"stop-hold {name} {v!r} is out of range: {STANDOFF_FIX}")
         out.append(f)
     return out[0], out[1]

@@ -41,9 +41,11 @@ def toy_weights(h: int = 64, w: int = 64) -> tuple[np.ndarray, np.ndarray]:
     return wmat, bias
 
 
-def write_toy_bundle(out: str | Path, h: int = 64, w: int = 64, *, constant: str | None = None) -> Path:
+def write_toy_bundle(out: str | Path, h: int = 64, w: int = 64, *, constant: str | None = None,
+                     margin: float = 10.0) -> Path:
     """The toy bundle; with ``constant`` (an action name) one that gives that action whatever it sees: a policy
-    that drives into walls, for the safety filter's tests and measurements."""
+    that drives into walls, for the safety filter's tests and measurements. ``margin``: that action's logit above
+    the others' (10: p = 0.9999; 2: p = 0.71, an unsure policy)."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -51,7 +53,7 @@ def write_toy_bundle(out: str | Path, h: int = 64, w: int = 64, *, constant: str
     out.mkdir(parents=True, exist_ok=True)
     wmat, bias = toy_weights(h, w)
     if constant is not None:
-        wmat, bias = np.zeros_like(wmat), np.eye(len(ACTIONS), dtype=np.float32)[ACTIONS.index(constant)] * 10.0
+        wmat, bias = np.zeros_like(wmat), np.eye(len(ACTIONS), dtype=np.float32)[ACTIONS.index(constant)] * margin
     graph = helper.make_graph(
         [helper.make_node("Flatten", ["image"], ["flat"], axis=1),
          helper.make_node("MatMul", ["flat", "W"], ["mm"]),

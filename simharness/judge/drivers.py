@@ -84,7 +84,7 @@ class StopHeldDriver:
     def __init__(self, inner, config: dict):
         self.inner, self.name = inner, inner.name
         self.hold = StopHold(None, **config)
-        self._probs = np.zeros(len(ACTIONS), np.float32)  # the driver's action is what the hold reads
+        self._probs = np.zeros(len(ACTIONS), np.float32)  # an expert's action is all the hold reads
 
     @property
     def last_probs(self):
@@ -96,13 +96,16 @@ class StopHeldDriver:
 
     def decide(self, obs: np.ndarray, env) -> tuple[int, float]:
         action, lat = self.inner.decide(obs, env)
-        d = self.hold.filter(Decision(ACTIONS[action], action, self._probs, lat), env.state.speed, env.t)
+        probs = self.last_probs  # the standoff release reads the policy's confidence (none: the expert)
+        d = self.hold.filter(Decision(ACTIONS[action], action, self._probs if probs is None else probs, lat),
+                             env.state.speed, env.t)
         return d.action_id, lat
 
     def extra(self) -> dict:
         """This episode's counts for ``EpisodeResult.extra`` (summed and reported per km by ``aggregate``)."""
         st = self.hold.stats()
-        return {"stop_hold_holds_n": st["holds"], "stop_hold_steps_n": st["held_frames"]}
+        out = {"stop_hold_holds_n": st["holds"], "stop_hold_steps_n": st["held_frames"]}
+        return out if "released_frames" not in st else out | {"stop_hold_released_steps_n": st["released_frames"]}
 
 
 def make_driver(cfg: RunConfig):

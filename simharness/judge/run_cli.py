@@ -28,7 +28,16 @@ from typing import Sequence
 from edgebc.runtime.cli import ArgumentParser, float_in, int_in, run_cli
 from edgebc.runtime.options import PROVIDERS, TRUST
 from edgebc.runtime.outputs import check_output_dir, check_output_file
-from edgebc.runtime.stop_hold_config import CREEP_SPEED_MPS, HOLD_S, SPEED_NEEDS_HOLD, check_settings
+from edgebc.runtime.stop_hold_config import (
+    CREEP_SPEED_MPS,
+    HOLD_S,
+    SPEED_NEEDS_HOLD,
+    STANDOFF_NEEDS_HOLD,
+    STANDOFF_S,
+    SURE_STOP,
+    check_settings,
+    check_standoff,
+)
 
 from ..drivers.yielding import EXPERT_SEES
 from ..options import ACTORS, BACKEND, FROM_BUNDLE, LATENCY, PERTURBATIONS
@@ -186,6 +195,15 @@ def build_parser() -> ArgumentParser:
         help=f"with --stop-hold: below V m/s the hold lets go (default {CREEP_SPEED_MPS:g}), so stop lines, "
         "lights and standing walkers release it",
     )
+    g.add_argument(
+        "--stop-hold-standoff",
+        nargs="?",
+        const=str(STANDOFF_S),
+        metavar="S",
+        help="with --stop-hold: a wait must end. After S s (default %(const)s) stood below the creep speed under the "
+        f"policy's stops, a stop with p(stop) < {SURE_STOP:g} lets the scooter edge on (a sure stop, a red light's "
+        "disc, never); without it, the bundle manifest's (edge-export --stop-hold-standoff), if any",
+    )
     g = BACKEND.add_to(p, title="execution and outputs")
     g.add_argument(
         "--out",
@@ -248,6 +266,8 @@ def _stop_hold(a, policy) -> tuple[dict, str]:
         settings, source = found["stop_hold"], found["stop_hold_source"]
     if a.stop_hold_speed is not None:
         settings = settings | {"creep_speed_mps": a.stop_hold_speed}
+    if a.stop_hold_standoff is not None:
+        settings = settings | {"standoff_s": a.stop_hold_standoff, "sure_stop": settings.get("sure_stop", SURE_STOP)}
     return settings, source
 
 
@@ -279,6 +299,12 @@ def _main(argv: Sequence[str] | None) -> int:
         a.bundle, a.safety_filter = a.safety_filter, ""  # `--safety-filter BUNDLE`: the flag took the bundle
     if a.stop_hold_speed is not None and a.stop_hold is None:
         raise EvalError(SPEED_NEEDS_HOLD)
+    if a.stop_hold_standoff is not None:
+        if a.stop_hold is None:
+            raise EvalError(STANDOFF_NEEDS_HOLD)
+        if a.expert:
+            raise EvalError("--stop-hold-standoff reads the policy's confidence in its stop; the expert has none")
+        a.stop_hold_standoff = check_standoff(a.stop_hold_standoff)[0]
     if a.stop_hold is not None:  # bad values fail here, before any work; from here on they are floats
         hold_s, creep = check_settings(HOLD_S if a.stop_hold == FROM_MANIFEST else a.stop_hold,
                                        CREEP_SPEED_MPS if a.stop_hold_speed is None else a.stop_hold_speed)

@@ -61,7 +61,8 @@ class RunConfig:
     safety_filter: dict = field(default_factory=dict)  # SafetyFilterConfig fields; {} = no filter, no range sensors
     safety_filter_source: str = ""  # the file, "bundle manifest" or "defaults for this loop"
     range_sensors: dict = field(default_factory=dict)  # the RangeSensorSpec the filter reads
-    #: ``edgebc.runtime.stop_hold.StopHold`` settings (hold_s, creep_speed_mps); {} = the policy's stops as said
+    #: ``edgebc.runtime.stop_hold.StopHold`` settings (hold_s, creep_speed_mps[, standoff_s, sure_stop]); {} = the
+    #: policy's stops as said
     stop_hold: dict = field(default_factory=dict)
     stop_hold_source: str = ""  # "--stop-hold", "bundle manifest" or "defaults"
     rerun: str | None = None  # --rerun: the .rrd file every episode's steps are logged into (judge/rerunlog.py)
@@ -109,5 +110,7 @@ def stop_hold_for(policy) -> dict:
     section = policy.bundle.manifest.stop_hold if policy is not None else None
     if section is None:
         return {"stop_hold": {"hold_s": HOLD_S, "creep_speed_mps": CREEP_SPEED_MPS}, "stop_hold_source": "defaults"}
-    return {"stop_hold": {"hold_s": section.hold_s, "creep_speed_mps": section.creep_speed_mps},
-            "stop_hold_source": "bundle manifest"}
+    hold = {"hold_s": section.hold_s, "creep_speed_mps": section.creep_speed_mps}
+    if section.standoff_s is not None:
+        hold |= {"standoff_s": section.standoff_s, "sure_stop": section.sure_stop}
+    return {"stop_hold": hold, "stop_hold_source": "bundle manifest"}

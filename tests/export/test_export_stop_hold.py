@@ -30,6 +30,19 @@ def test_the_exported_hold_ships_and_holds_on_the_device(tiny_runs, tiny_data, t
     assert hold.act(image, speed=1.0, t=2.1).action_id == said.action_id
 
 
+def test_the_standoff_release_ships_in_the_manifest_and_reads_the_policy_s_confidence(tiny_runs, tiny_data, tmp_path):
+    out = tmp_path / "b"
+    assert export_main([str(tiny_runs["mlp"]), "--out", str(out), "--parity", str(tiny_data["held"]),
+                        "--stop-hold", "--stop-hold-standoff", "2.5"]) == 0
+    section = json.loads((out / "manifest.json").read_text())["stop_hold"]
+    assert section == {"hold_s": 1.0, "creep_speed_mps": 1.5, "standoff_s": 2.5, "sure_stop": 0.99}
+    hold = bundle_stop_hold(load(out))
+    assert hold.settings() == section
+    probs = np.array([0.1, 0.05, 0.05, 0.8], np.float32)  # an unsure stop, forward the likeliest other action
+    said = [hold.filter(Decision("stop", int(Action.STOP), probs, 0.0), 0.0, 0.1 * k).action_id for k in range(30)]
+    assert said[:25] == [int(Action.STOP)] * 25 and said[25:] == [int(Action.FORWARD)] * 5
+
+
 def test_a_bundle_exported_without_it_has_no_hold(tiny_runs, tiny_data, tmp_path):
     out = tmp_path / "b"
     assert export_main([str(tiny_runs["mlp"]), "--out", str(out), "--parity", str(tiny_data["held"])]) == 0
@@ -41,6 +54,8 @@ def test_a_bundle_exported_without_it_has_no_hold(tiny_runs, tiny_data, tmp_path
     (["--stop-hold", "0"], "stop-hold hold '0' is out of range"),
     (["--stop-hold", "1", "--stop-hold-speed", "fast"], "stop-hold creep speed 'fast' is not a number"),
     (["--stop-hold-speed", "1"], "--stop-hold-speed needs --stop-hold"),
+    (["--stop-hold-standoff"], "--stop-hold-standoff needs --stop-hold"),
+    (["--stop-hold", "--stop-hold-standoff", "0"], "stop-hold standoff wait '0' is out of range"),
 ])
 def test_a_bad_hold_is_one_line_and_writes_nothing(tiny_runs, tmp_path, capsys, argv, want):
     assert export_main([str(tiny_runs["mlp"]), "--out", str(tmp_path / "b"), *argv]) == 2

@@ -107,3 +107,48 @@ def test_bad_settings_are_refused_with_the_fix(hold_s, creep, want):
 
 def test_good_settings_come_back_as_floats():
     assert check_settings("1.5", "0") == (1.5, 0.0)
+
+
+def unsure(p_stop: float, go: int = F) -> Decision:
+    """A stop said with probability ``p_stop``; ``go`` the likeliest other action."""
+    probs = np.full(4, (1 - p_stop) / 4, np.float32)
+    probs[S], probs[go] = p_stop, probs[go] + (1 - p_stop) / 2
+    return Decision(ACTIONS[S], S, probs, 0.1)
+
+
+def test_the_standoff_release_lets_an_unsure_stop_go_once_the_scooter_has_stood_long_enough():
+    hold = StopHold(standoff_s=2.0)
+    out = [hold.filter(unsure(0.8, go=L), 0.0, k * PERIOD) for k in range(30)]
+    # 2 s of stops at a standstill stand; from then each unsure stop becomes the likeliest other action (left here)
+    assert [d.action_id for d in out[:20]] == [S] * 20
+    assert [d.action_id for d in out[20:]] == [L] * 10 and all(d.intervened for d in out[20:])
+    assert hold.stats()["released_frames"] == 10 and hold.settings()["standoff_s"] == 2.0
+
+
+def test_a_sure_stop_is_never_released_and_moving_starts_the_wait_again():
+    hold = StopHold(standoff_s=2.0)
+    sure = [hold.filter(unsure(0.995), 0.0, k * PERIOD) for k in range(40)]
+    assert {d.action_id for d in sure} == {S}  # a red light's disc: stands as long as it says so
+    hold = StopHold(standoff_s=2.0)
+    # stood 1.5 s, then rolled at the creep speed for a step (a stop above it is held, and the wait restarts)
+    speeds = [0.0] * 15 + [CREEP_SPEED_MPS] + [0.0] * 24
+    out = [hold.filter(unsure(0.8), v, k * PERIOD) for k, v in enumerate(speeds)]
+    first = next(k for k, d in enumerate(out) if d.action_id != S)
+    assert first == 16 + 20  # 2 s after the wait restarted, not 2 s after the first stop
+    # without a release (the default) the same stops stand for good
+    plain = StopHold()
+    assert {plain.filter(unsure(0.8), 0.0, k * PERIOD).action_id for k in range(100)} == {S}
+    assert "standoff_s" not in plain.settings() and "released_frames" not in plain.stats()
+
+
+@pytest.mark.parametrize("standoff, sure, want", [
+    (0, 0.99, "stop-hold standoff wait 0 is out of range"),
+    (61, 0.99, "out of range"),
+    ("x", 0.99, "is not a number"),
+    (3, 0, "stop-hold sure stop 0 is out of range"),
+    (3, 1.01, "out of range"),
+])
+def test_bad_standoff_settings_are_refused_with_the_fix(standoff, sure, want):
+    with pytest.raises(StopHoldError, match="give the standoff wait in seconds") as e:
+        StopHold(standoff_s=standoff, sure_stop=sure)
+    assert want in str(e.value)

@@ -98,7 +98,30 @@ def test_edge_run_records_the_hold_and_leaves_the_filters_stop_at_a_wall_alone(t
     assert ep_b["completion_pct"] == ep_a["completion_pct"] and ep_b["collisions_n"] == 0
 
 
+def test_a_standoff_release_ends_the_wait_of_an_unsure_stop_and_never_of_a_sure_one(tmp_path):
+    from edgebc.testing.toybundle import write_toy_bundle
+
+    suite = _one_route_suite(tmp_path)
+    moved = {}
+    for name, margin, extra in (("unsure", 2.0, ["--stop-hold-standoff", "1"]), ("unsure-plain", 2.0, []),
+                                ("sure", 10.0, ["--stop-hold-standoff", "1"])):
+        bundle = write_toy_bundle(tmp_path / f"b-{margin}", constant="stop", margin=margin)  # p(stop) 0.71 or 1
+        out = tmp_path / name
+        assert edge_run([str(bundle), "--suite", str(suite), "--workers", "1", "--no-plots", "--latency-ms", "0",
+                         "--max-time-s", "8", "--stop-hold", *extra, "--out", str(out)]) == 0
+        res = json.loads((out / "results.json").read_text())
+        moved[name] = res["episodes"][0]["distance_m"]
+        if extra:
+            assert res["config"]["stop_hold"] == {"hold_s": 1.0, "creep_speed_mps": 1.5, "standoff_s": 1.0,
+                                                  "sure_stop": 0.99}
+    assert moved["unsure-plain"] < 0.5 and moved["sure"] < 0.5  # the stop stands for good
+    assert moved["unsure"] > 3.0, moved  # released after 1 s, it edges on below the creep speed
+    assert json.loads((tmp_path / "unsure" / "results.json").read_text())["aggregate"]["stop_hold_released_steps_n"] > 0
+
+
 @pytest.mark.parametrize("argv, want", [
+    (["--stop-hold-standoff"], "--stop-hold-standoff needs --stop-hold"),
+    (["--stop-hold", "--stop-hold-standoff", "-1"], "stop-hold standoff wait '-1' is out of range"),
     (["--stop-hold", "abc"], "stop-hold hold 'abc' is not a number"),
     (["--stop-hold", "0"], "stop-hold hold '0' is out of range"),
     (["--stop-hold", "1", "--stop-hold-speed", "-2"], "stop-hold creep speed '-2' is out of range"),
@@ -183,3 +206,9 @@ def test_a_stop_hold_axis_sweeps_the_bundles_hold_against_none(tmp_path, forward
     assert edge_run([str(held), *common, "--sweep", "stop_hold=off,on", "--stop-hold", "2",
                      "--out", str(tmp_path / "s2")]) == 2
     assert "--sweep stop_hold runs the hold edge-run --stop-hold would" in capsys.readouterr().err
+
+
+def test_the_expert_has_no_confidence_for_a_standoff_release(tmp_path, capsys):
+    rc = edge_run(["--expert", "--routes", "1", "--stop-hold", "--stop-hold-standoff", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "\n" not in err and "the expert has none" in err
