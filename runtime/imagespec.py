@@ -150,6 +150,13 @@ class ImageSpec:
             raise ValueError(describe_validation_error(e, root="image_spec")) from None
 
 
+def without_tracks(image: np.ndarray) -> np.ndarray:
+    """A copy of a path image with its perceived-tracks layer erased (every pixel in TRACK_RANGE to BACKGROUND): the
+    frame as it would be with no actor about. The path and the stop disc stay."""
+    lo, hi = TRACK_RANGE
+    return np.where((image >= lo) & (image <= hi), BACKGROUND, image).astype(image.dtype, copy=False)
+
+
 def rgb_to_gray(image: np.ndarray) -> np.ndarray:
     """H x W x 3 uint8 RGB -> H x W gray, bit-exact with OpenCV's COLOR_RGB2GRAY (its 15-bit fixed-point weights).
 

@@ -20,12 +20,18 @@ track jitters, or at a junction where a car waits for the scooter while the scoo
 track. The teacher's stops there came and went, so it edged on; the policy's argmax says ``stop`` every frame, and
 the scooter stands for good. On the perceived suite its ``p(stop)`` on those stalled steps was 0.56-0.97 (median
 0.76) against 1.0 on nine in ten of the steps where the privileged expert also stopped. So once the scooter has
-stood below the creep speed under the policy's stops for ``standoff_s``, a stop with ``p(stop) < sure_stop`` becomes
-the policy's likeliest other action for that step: the scooter edges on, never faster than the creep speed (above
-it the stop stands and the hold holds it), until the policy is sure or the way clears. A sure stop (a red light's
-disc, a walker in front) is never released; the safety filter, after the hold, still judges every release.
+stood below the creep speed under the policy's stops for ``standoff_s``, a stop with ``p(stop) < sure_stop`` is
+asked again of the same frame with its tracks layer erased (``imagespec.without_tracks``: the path and the stop
+disc stay), and that answer is the step's: the scooter edges on along its path, never faster than the creep speed
+(above it the stop stands and the hold holds it), until the policy is sure or the way clears. A sure stop (a red
+light's disc, a walker in front) is never released, nor one the policy keeps with the actors erased (a stop line),
+and the safety filter, after the hold, still judges every release. (Releasing to the likeliest action other than
+``stop`` instead steered at random: beside a 0.93 stop the others' 0.01-0.07 flipped left and right step by step,
+and 2 of 120 surround episodes left their route.) The release needs the frame: ``act()`` has it, and ``filter()``
+takes ``clear=``, a callable that returns the policy's decision on the frame without its tracks.
 
-``Decision.intervened`` is True on the steps the hold changed. Plain floats, no numpy: one comparison per call.
+``Decision.intervened`` is True on the steps the hold changed. Plain floats: one comparison per call, and a second
+inference only on a step the standoff release considers.
 
 A bundle exported with ``edge-export --stop-hold`` names its hold in the manifest's ``stop_hold`` section, and
 ``bundle_stop_hold(policy)`` builds it, so a device runs the hold the bundle was judged with.
@@ -33,10 +39,13 @@ A bundle exported with ``edge-export --stop-hold`` names its hold in the manifes
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
+
+import numpy as np
 
 from .actions import ACTIONS, Action
 from .decision import Decision
+from .imagespec import without_tracks
 from .stop_hold_config import (  # noqa: F401 (the hold's settings, re-exported where users look for them)
     CREEP_SPEED_MPS,
     FIX,
@@ -91,19 +100,26 @@ class StopHold:
 
     def act(self, image, *, speed: float, t: float, **kw) -> Decision:
         """The wrapped policy's decision for ``image`` at time ``t`` (s), its stop held as above."""
-        return self.filter(self.policy.act(image, **kw), speed, t)
+        clear = None
+        if self.standoff_s is not None and self.policy.spec.tracks:
+            clear = lambda: self.policy.act(without_tracks(np.asarray(image)), **kw)  # noqa: E731
+        return self.filter(self.policy.act(image, **kw), speed, t, clear=clear)
 
-    def filter(self, decision: Decision, speed: float, t: float) -> Decision:
-        """Pass ``decision`` (from any source), made at time ``t`` (s, any monotonic clock), through the hold."""
+    def filter(self, decision: Decision, speed: float, t: float, *,
+               clear: "Callable[[], Decision] | None" = None) -> Decision:
+        """Pass ``decision`` (from any source), made at time ``t`` (s, any monotonic clock), through the hold;
+        ``clear``: the policy's decision on the same frame without its tracks layer, for the standoff release
+        (without it nothing is released)."""
         if decision.action_id == STOP:
             if speed >= self.creep_speed_mps:
                 self._slow_since = math.inf
             elif self._slow_since == math.inf:
                 self._slow_since = t
-            if self._released(decision, t):
-                go = max((i for i in range(len(ACTIONS)) if i != STOP), key=lambda i: float(decision.probs[i]))
-                self.released_frames += 1
-                return Decision(ACTIONS[go], go, decision.probs, decision.latency_ms, True)
+            if clear is not None and self._released(decision, t):
+                go = clear().action_id
+                if go != STOP:
+                    self.released_frames += 1
+                    return Decision(ACTIONS[go], go, decision.probs, decision.latency_ms, True)
             self._last_stop_t, self._counted = t, False
             return decision
         self._slow_since = math.inf

@@ -38,9 +38,11 @@ def test_the_standoff_release_ships_in_the_manifest_and_reads_the_policy_s_confi
     assert section == {"hold_s": 1.0, "creep_speed_mps": 1.5, "standoff_s": 2.5, "sure_stop": 0.99}
     hold = bundle_stop_hold(load(out))
     assert hold.settings() == section
-    probs = np.array([0.1, 0.05, 0.05, 0.8], np.float32)  # an unsure stop, forward the likeliest other action
-    said = [hold.filter(Decision("stop", int(Action.STOP), probs, 0.0), 0.0, 0.1 * k).action_id for k in range(30)]
-    assert said[:25] == [int(Action.STOP)] * 25 and said[25:] == [int(Action.FORWARD)] * 5
+    probs = np.array([0.1, 0.05, 0.05, 0.8], np.float32)  # an unsure stop
+    clear = lambda: Decision("left", int(Action.LEFT), probs, 0.0)  # noqa: E731 (the frame without its tracks)
+    said = [hold.filter(Decision("stop", int(Action.STOP), probs, 0.0), 0.0, 0.1 * k, clear=clear).action_id
+            for k in range(30)]
+    assert said[:25] == [int(Action.STOP)] * 25 and said[25:] == [int(Action.LEFT)] * 5
 
 
 def test_a_bundle_exported_without_it_has_no_hold(tiny_runs, tiny_data, tmp_path):

@@ -4,6 +4,7 @@ message for a bad setting."""
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -116,29 +117,59 @@ def unsure(p_stop: float, go: int = F) -> Decision:
     return Decision(ACTIONS[S], S, probs, 0.1)
 
 
-def test_the_standoff_release_lets_an_unsure_stop_go_once_the_scooter_has_stood_long_enough():
+def test_the_standoff_release_asks_the_frame_without_its_tracks_once_the_scooter_has_stood_long_enough():
     hold = StopHold(standoff_s=2.0)
-    out = [hold.filter(unsure(0.8, go=L), 0.0, k * PERIOD) for k in range(30)]
-    # 2 s of stops at a standstill stand; from then each unsure stop becomes the likeliest other action (left here)
+    asked = []
+    clear = lambda: asked.append(1) or said(L)  # noqa: E731 (with the actors erased the policy would turn left)
+    out = [hold.filter(unsure(0.8), 0.0, k * PERIOD, clear=clear) for k in range(30)]
+    # 2 s of stops at a standstill stand; from then each unsure stop becomes what the clear frame says
     assert [d.action_id for d in out[:20]] == [S] * 20
     assert [d.action_id for d in out[20:]] == [L] * 10 and all(d.intervened for d in out[20:])
+    assert len(asked) == 10  # the second inference runs only on the steps the release considers
     assert hold.stats()["released_frames"] == 10 and hold.settings()["standoff_s"] == 2.0
 
 
-def test_a_sure_stop_is_never_released_and_moving_starts_the_wait_again():
+def test_a_sure_stop_a_stop_kept_without_the_actors_and_a_frame_not_given_are_never_released():
+    go = lambda: said(F)  # noqa: E731
     hold = StopHold(standoff_s=2.0)
-    sure = [hold.filter(unsure(0.995), 0.0, k * PERIOD) for k in range(40)]
+    sure = [hold.filter(unsure(0.995), 0.0, k * PERIOD, clear=go) for k in range(40)]
     assert {d.action_id for d in sure} == {S}  # a red light's disc: stands as long as it says so
+    hold = StopHold(standoff_s=2.0)
+    line = [hold.filter(unsure(0.8), 0.0, k * PERIOD, clear=lambda: said(S)) for k in range(40)]
+    assert {d.action_id for d in line} == {S} and hold.stats()["released_frames"] == 0  # a stop line, no actor
+    hold = StopHold(standoff_s=2.0)
+    assert {hold.filter(unsure(0.8), 0.0, k * PERIOD).action_id for k in range(40)} == {S}  # no frame to ask
+
+
+def test_moving_starts_the_wait_again_and_without_a_release_an_unsure_stop_stands():
+    go = lambda: said(F)  # noqa: E731
     hold = StopHold(standoff_s=2.0)
     # stood 1.5 s, then rolled at the creep speed for a step (a stop above it is held, and the wait restarts)
     speeds = [0.0] * 15 + [CREEP_SPEED_MPS] + [0.0] * 24
-    out = [hold.filter(unsure(0.8), v, k * PERIOD) for k, v in enumerate(speeds)]
+    out = [hold.filter(unsure(0.8), v, k * PERIOD, clear=go) for k, v in enumerate(speeds)]
     first = next(k for k, d in enumerate(out) if d.action_id != S)
     assert first == 16 + 20  # 2 s after the wait restarted, not 2 s after the first stop
-    # without a release (the default) the same stops stand for good
-    plain = StopHold()
-    assert {plain.filter(unsure(0.8), 0.0, k * PERIOD).action_id for k in range(100)} == {S}
+    plain = StopHold()  # the default: no release
+    assert {plain.filter(unsure(0.8), 0.0, k * PERIOD, clear=go).action_id for k in range(100)} == {S}
     assert "standoff_s" not in plain.settings() and "released_frames" not in plain.stats()
+
+
+def test_act_releases_by_asking_the_policy_about_the_frame_with_its_tracks_erased():
+    from edgebc.runtime.imagespec import TRACK_VALUE, without_tracks
+
+    class Policy:  # stops while a track is drawn, unsure; goes on the clear frame
+        spec = SimpleNamespace(tracks=True)
+        name = "p"
+
+        def act(self, image):
+            return unsure(0.8) if (image == TRACK_VALUE).any() else said(F)
+
+    frame = np.zeros((8, 8), np.uint8)
+    frame[2, 2], frame[5, :] = TRACK_VALUE, 255
+    assert (without_tracks(frame)[5] == 255).all() and not (without_tracks(frame) == TRACK_VALUE).any()
+    hold = StopHold(Policy(), standoff_s=1.0)
+    out = [hold.act(frame, speed=0.0, t=k * PERIOD).action_id for k in range(15)]
+    assert out[:10] == [S] * 10 and out[10:] == [F] * 5
 
 
 @pytest.mark.parametrize("standoff, sure, want", [

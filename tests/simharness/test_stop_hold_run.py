@@ -98,25 +98,51 @@ def test_edge_run_records_the_hold_and_leaves_the_filters_stop_at_a_wall_alone(t
     assert ep_b["completion_pct"] == ep_a["completion_pct"] and ep_b["collisions_n"] == 0
 
 
-def test_a_standoff_release_ends_the_wait_of_an_unsure_stop_and_never_of_a_sure_one(tmp_path):
+def test_the_driver_releases_an_unsure_stop_on_what_the_policy_says_of_the_frame_without_tracks():
+    import numpy as np
+
+    from edgebc.runtime.decision import Decision
+    from edgebc.runtime.imagespec import TRACK_VALUE
+
+    class Policy:  # unsure of its stop while a track is drawn; forward on the clear frame
+        spec = SimpleNamespace(tracks=True)
+
+        def act(self, image):
+            p = np.array([0.1, 0.05, 0.05, 0.8] if (image == TRACK_VALUE).any() else [0.9, 0, 0, 0.1], np.float32)
+            return Decision("x", int(p.argmax()), p, 0.1)
+
+    class Inner:
+        name, policy = "policy", Policy()
+
+        def decide(self, obs, env):
+            d = self.policy.act(obs)
+            self.last_probs = d.probs
+            return d.action_id, 0.1
+
+    frame = np.zeros((8, 8), np.uint8)
+    frame[3, 3] = TRACK_VALUE
+    env = SimpleNamespace(t=0.0, state=SimpleNamespace(speed=0.0))
+    driver = StopHeldDriver(Inner(), {"hold_s": 1.0, "creep_speed_mps": 1.5, "standoff_s": 1.0})
+    ids = []
+    for k in range(15):
+        env.t = 0.1 * k
+        ids.append(driver.decide(frame, env)[0])
+    assert ids[:10] == [S] * 10 and ids[10:] == [F] * 5
+    assert driver.extra()["stop_hold_released_steps_n"] == 5
+
+
+def test_edge_run_records_the_standoff_release_and_a_bundle_without_tracks_is_never_released(tmp_path):
     from edgebc.testing.toybundle import write_toy_bundle
 
     suite = _one_route_suite(tmp_path)
-    moved = {}
-    for name, margin, extra in (("unsure", 2.0, ["--stop-hold-standoff", "1"]), ("unsure-plain", 2.0, []),
-                                ("sure", 10.0, ["--stop-hold-standoff", "1"])):
-        bundle = write_toy_bundle(tmp_path / f"b-{margin}", constant="stop", margin=margin)  # p(stop) 0.71 or 1
-        out = tmp_path / name
-        assert edge_run([str(bundle), "--suite", str(suite), "--workers", "1", "--no-plots", "--latency-ms", "0",
-                         "--max-time-s", "8", "--stop-hold", *extra, "--out", str(out)]) == 0
-        res = json.loads((out / "results.json").read_text())
-        moved[name] = res["episodes"][0]["distance_m"]
-        if extra:
-            assert res["config"]["stop_hold"] == {"hold_s": 1.0, "creep_speed_mps": 1.5, "standoff_s": 1.0,
-                                                  "sure_stop": 0.99}
-    assert moved["unsure-plain"] < 0.5 and moved["sure"] < 0.5  # the stop stands for good
-    assert moved["unsure"] > 3.0, moved  # released after 1 s, it edges on below the creep speed
-    assert json.loads((tmp_path / "unsure" / "results.json").read_text())["aggregate"]["stop_hold_released_steps_n"] > 0
+    bundle = write_toy_bundle(tmp_path / "b", constant="stop", margin=2.0)  # p(stop) 0.71, no tracks layer
+    out = tmp_path / "run"
+    assert edge_run([str(bundle), "--suite", str(suite), "--workers", "1", "--no-plots", "--latency-ms", "0",
+                     "--max-time-s", "6", "--stop-hold", "--stop-hold-standoff", "1", "--out", str(out)]) == 0
+    res = json.loads(out.joinpath("results.json").read_text())
+    assert res["config"]["stop_hold"] == {"hold_s": 1.0, "creep_speed_mps": 1.5, "standoff_s": 1.0, "sure_stop": 0.99}
+    # nothing to erase, so nothing to ask: the unsure stop stands (the release is for perceived actors)
+    assert res["episodes"][0]["distance_m"] < 0.5 and res["aggregate"]["stop_hold_released_steps_n"] == 0
 
 
 @pytest.mark.parametrize("argv, want", [
