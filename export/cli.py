@@ -95,8 +95,8 @@ def build_parser() -> ArgumentParser:
         const=str(STANDOFF_S),
         metavar="S",
         help="with --stop-hold: the hold's standoff release, so a wait ends: after S s (default %(const)s) stood "
-        f"below the creep speed under the policy's stops, a stop with p(stop) < {SURE_STOP:g} lets the scooter "
-        "edge on (edge-run --stop-hold-standoff)",
+        f"below the creep speed, a stop with p(stop) < {SURE_STOP:g} is asked again of the frame with its tracks "
+        "erased, and the scooter edges on as that answer says (edge-run --stop-hold-standoff)",
     )
     p.add_argument("--json", action="store_true", help="print the manifest as JSON instead of the summary table")
     byo.add_arguments(p)

@@ -200,9 +200,10 @@ def build_parser() -> ArgumentParser:
         nargs="?",
         const=str(STANDOFF_S),
         metavar="S",
-        help="with --stop-hold: a wait must end. After S s (default %(const)s) stood below the creep speed under the "
-        f"policy's stops, a stop with p(stop) < {SURE_STOP:g} lets the scooter edge on (a sure stop, a red light's "
-        "disc, never); without it, the bundle manifest's (edge-export --stop-hold-standoff), if any",
+        help="with --stop-hold: a wait must end. After S s (default %(const)s) stood below the creep speed, a stop "
+        f"with p(stop) < {SURE_STOP:g} is asked again of the frame with its tracks erased, and the scooter edges on "
+        "as that answer says (a sure stop, a red light's disc, never); without it, the bundle manifest's "
+        "(edge-export --stop-hold-standoff), if any",
     )
     g = BACKEND.add_to(p, title="execution and outputs")
     g.add_argument(
