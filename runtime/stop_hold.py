@@ -20,8 +20,7 @@ track jitters, or at a junction where a car waits for the scooter while the scoo
 track. The teacher's stops there came and went, so it edged on; the policy's argmax says ``stop`` every frame, and
 the scooter stands for good. On the perceived suite its ``p(stop)`` on those stalled steps was 0.56-0.97 (median
 0.76) against 1.0 on nine in ten of the steps where the privileged expert also stopped. So once the scooter has
-stood for ``standoff_s`` (below the creep speed, and not rolling on at ``STANDING_MPS`` or faster under a ``go``:
-a policy that says ``go`` one frame in five at a standstill has not got going), a stop with ``p(stop) < sure_stop`` is
+stood below the creep speed under the policy's stops for ``standoff_s``, a stop with ``p(stop) < sure_stop`` is
 asked again of the same frame with its tracks layer erased (``imagespec.without_tracks``: the path and the stop
 disc stay), and that answer is the step's: the scooter edges on along its path, never faster than the creep speed
 (above it the stop stands and the hold holds it), until the policy is sure or the way clears. A sure stop (a red
@@ -53,7 +52,6 @@ from .stop_hold_config import (  # noqa: F401 (the hold's settings, re-exported 
     HOLD_S,
     MAX_CREEP_SPEED_MPS,
     MAX_HOLD_S,
-    STANDING_MPS,
     STANDOFF_S,
     SURE_STOP,
     StopHoldConfig,
@@ -95,7 +93,7 @@ class StopHold:
         """Start a new drive: nothing held, the counters at zero."""
         self._last_stop_t = -math.inf
         self._counted = False
-        self._slow_since = math.inf  # since when the scooter has stood (see filter)
+        self._slow_since = math.inf  # when the present run of the policy's stops below the creep speed began
         self.holds = 0
         self.held_frames = 0
         self.released_frames = 0
@@ -112,12 +110,11 @@ class StopHold:
         """Pass ``decision`` (from any source), made at time ``t`` (s, any monotonic clock), through the hold;
         ``clear``: the policy's decision on the same frame without its tracks layer, for the standoff release
         (without it nothing is released)."""
-        # the standoff's clock: how long the scooter has stood, a go that does not get it rolling included
-        if speed >= self.creep_speed_mps or (decision.action_id != STOP and speed >= STANDING_MPS):
-            self._slow_since = math.inf
-        elif self._slow_since == math.inf:
-            self._slow_since = t
         if decision.action_id == STOP:
+            if speed >= self.creep_speed_mps:
+                self._slow_since = math.inf
+            elif self._slow_since == math.inf:
+                self._slow_since = t
             if clear is not None and self._released(decision, t):
                 go = clear().action_id
                 if go != STOP:
@@ -125,6 +122,7 @@ class StopHold:
                     return Decision(ACTIONS[go], go, decision.probs, decision.latency_ms, True)
             self._last_stop_t, self._counted = t, False
             return decision
+        self._slow_since = math.inf
         if not still_held(t, self._last_stop_t, speed, self.hold_s, self.creep_speed_mps):
             return decision
         self.held_frames += 1

@@ -23,9 +23,6 @@ MAX_CREEP_SPEED_MPS = 20.0
 #: With a standoff release: how long (s) the scooter stands below the creep speed under the policy's stops before a
 #: stop it is unsure of lets it edge on.
 STANDOFF_S = 3.0
-#: A ``go`` at this speed or faster has got the scooter rolling and ends a standoff's wait (m/s); a ``go`` slower
-#: than this (one frame of the policy's flicker at a standstill) does not.
-STANDING_MPS = 0.3
 MAX_STANDOFF_S = 60.0
 #: A stop this sure (the policy's probability of ``stop``) is never released: a red light's disc, a walker in front.
 SURE_STOP = 0.99

@@ -11,7 +11,7 @@ import pytest
 
 from edgebc.runtime.actions import ACTIONS, Action
 from edgebc.runtime.decision import Decision
-from edgebc.runtime.stop_hold import CREEP_SPEED_MPS, HOLD_S, STANDING_MPS, StopHold, StopHoldError, check_settings
+from edgebc.runtime.stop_hold import CREEP_SPEED_MPS, HOLD_S, StopHold, StopHoldError, check_settings
 
 F, L, S = int(Action.FORWARD), int(Action.LEFT), int(Action.STOP)
 PERIOD = 0.1  # a 10 Hz control loop
@@ -152,19 +152,6 @@ def test_moving_starts_the_wait_again_and_without_a_release_an_unsure_stop_stand
     plain = StopHold()  # the default: no release
     assert {plain.filter(unsure(0.8), 0.0, k * PERIOD, clear=go).action_id for k in range(100)} == {S}
     assert "standoff_s" not in plain.settings() and "released_frames" not in plain.stats()
-
-
-def test_a_go_that_does_not_get_the_scooter_rolling_does_not_restart_the_wait():
-    go = lambda: said(F)  # noqa: E731
-    # a policy that says go one frame in five at a standstill (its flicker): the scooter stands all along
-    flicker = [said(F) if k % 5 == 4 else unsure(0.8) for k in range(40)]
-    hold = StopHold(standoff_s=2.0)
-    out = [hold.filter(d, 0.0, k * PERIOD, clear=go) for k, d in enumerate(flicker)]
-    assert [d.intervened for d in out].index(True) == 20  # 2 s after it began to stand, the flicker's go's aside
-    hold = StopHold(standoff_s=2.0)
-    speeds = [0.0] * 15 + [STANDING_MPS] + [0.0] * 24  # one go at walking pace: it got going, the wait restarts
-    out = [hold.filter(said(F) if k == 15 else unsure(0.8), v, k * PERIOD, clear=go) for k, v in enumerate(speeds)]
-    assert [d.intervened for d in out].index(True) == 16 + 20
 
 
 def test_act_releases_by_asking_the_policy_about_the_frame_with_its_tracks_erased():
