@@ -20,14 +20,19 @@ track jitters, or at a junction where a car waits for the scooter while the scoo
 track. The teacher's stops there came and went, so it edged on; the policy's argmax says ``stop`` every frame, and
 the scooter stands for good. On the perceived suite its ``p(stop)`` on those stalled steps was 0.56-0.97 (median
 0.76) against 1.0 on nine in ten of the steps where the privileged expert also stopped. So once the scooter has
-stood below the creep speed under the policy's stops for ``standoff_s``, a stop with ``p(stop) < sure_stop`` is
+stood below the creep speed under an unbroken run of the policy's stops for ``standoff_s`` (a ``go`` of the policy's
+own restarts the wait), a stop with ``p(stop) < sure_stop`` is
 asked again of the same frame with its tracks layer erased (``imagespec.without_tracks``: the path and the stop
 disc stay), and that answer is the step's: the scooter edges on along its path, never faster than the creep speed
 (above it the stop stands and the hold holds it), until the policy is sure or the way clears. A sure stop (a red
 light's disc, a walker in front) is never released, nor one the policy keeps with the actors erased (a stop line),
 and the safety filter, after the hold, still judges every release. (Releasing to the likeliest action other than
 ``stop`` instead steered at random: beside a 0.93 stop the others' 0.01-0.07 flipped left and right step by step,
-and 2 of 120 surround episodes left their route.) The release needs the frame: ``act()`` has it, and ``filter()``
+and 2 of 120 surround episodes left their route. A clock of standing time, that a ``go`` under 0.3 m/s did not
+restart, released into real conflicts: 3 cars at fault against 1.) With a 3 s wait, behind the safety filter on the
+120-episode perceived suite, the surround bundle went from 91.7 to 95.8 % success (9 stalls to 4, still 1 car at
+fault) and the camera bundle from 92.5 to 93.3 % (2 stalls to 0); ``bench/results/perceived_standoff.md``. The
+release needs the frame: ``act()`` has it, and ``filter()``
 takes ``clear=``, a callable that returns the policy's decision on the frame without its tracks.
 
 ``Decision.intervened`` is True on the steps the hold changed. Plain floats: one comparison per call, and a second
