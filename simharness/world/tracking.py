@@ -32,9 +32,10 @@ to step out included; it is what the stalls of a policy trained on it cost.
 
 All tracks of a step are filtered at once as arrays (``K`` tracks × 2 models × 4 states ``x, y, vx, vy``). The
 algebra is filterpy's ``IMMEstimator`` over two ``KalmanFilter`` (Joseph-form update), which the tests check it
-against; filterpy runs one track per Python object, ~0.3 ms a track per step, and this runs every track of a step
-in ~0.1 ms. One difference: a frame without a detection only predicts, and the model probabilities become their
-prediction (``mu @ M``), where filterpy keeps the last posterior.
+against. filterpy runs one track per Python object: 0.17 ms a track per step on this host, where this takes
+0.06 ms for 1 track, 0.08 ms for 8 and 0.16 ms for 30 (predict and update, measured once on a quiet host). One
+difference: a frame without a detection only predicts, and the model probabilities become their prediction
+(``mu @ M``), where filterpy keeps the last posterior.
 """
 from __future__ import annotations
 
