@@ -105,10 +105,14 @@ class StopHold:
 
     def act(self, image, *, speed: float, t: float, **kw) -> Decision:
         """The wrapped policy's decision for ``image`` at time ``t`` (s), its stop held as above."""
-        clear = None
-        if self.standoff_s is not None and self.policy.spec.tracks:
-            clear = lambda: self.policy.act(without_tracks(np.asarray(image)), **kw)  # noqa: E731
-        return self.filter(self.policy.act(image, **kw), speed, t, clear=clear)
+        return self.filter(self.policy.act(image, **kw), speed, t, clear=self.clear_frame(self.policy, image, **kw))
+
+    def clear_frame(self, policy: "Policy", image, **kw) -> "Callable[[], Decision] | None":
+        """``filter``'s ``clear=`` for ``image``: ``policy``'s decision on it with the tracks layer erased, asked
+        only when called; None when the release is off or the policy's image has no tracks layer."""
+        if self.standoff_s is None or not policy.spec.tracks:
+            return None
+        return lambda: policy.act(without_tracks(np.asarray(image)), **kw)
 
     def filter(self, decision: Decision, speed: float, t: float, *,
                clear: "Callable[[], Decision] | None" = None) -> Decision:
@@ -143,10 +147,7 @@ class StopHold:
 
     def settings(self) -> dict:
         """The hold's settings, as results record them (the standoff's only when it is on)."""
-        out = {"hold_s": self.hold_s, "creep_speed_mps": self.creep_speed_mps}
-        if self.standoff_s is not None:
-            out |= {"standoff_s": self.standoff_s, "sure_stop": self.sure_stop}
-        return out
+        return StopHoldConfig(self.hold_s, self.creep_speed_mps, self.standoff_s, self.sure_stop).settings()
 
     def stats(self) -> dict:
         """This drive's counters, as results record them (the standoff's only when it is on)."""
@@ -158,4 +159,4 @@ def bundle_stop_hold(policy: "Policy") -> StopHold | None:
     """The hold ``policy``'s bundle manifest names (its ``stop_hold`` section) around ``policy``; None when the
     bundle has none (its stops are meant as the policy says them)."""
     sec = policy.bundle.manifest.stop_hold
-    return None if sec is None else StopHold(policy, sec.hold_s, sec.creep_speed_mps, sec.standoff_s, sec.sure_stop)
+    return None if sec is None else StopHold(policy, **sec.settings())

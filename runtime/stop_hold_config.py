@@ -45,35 +45,36 @@ class StopHoldConfig(Struct, forbid_unknown_fields=True, frozen=True):
     standoff_s: Annotated[float, Meta(gt=0, le=MAX_STANDOFF_S)] | None = None
     sure_stop: Annotated[float, Meta(gt=0, le=1)] = SURE_STOP
 
+    def settings(self) -> dict:
+        """The ``StopHold`` keyword arguments, as results record them: the standoff's only when it is on."""
+        out = {"hold_s": self.hold_s, "creep_speed_mps": self.creep_speed_mps}
+        if self.standoff_s is not None:
+            out |= {"standoff_s": self.standoff_s, "sure_stop": self.sure_stop}
+        return out
+
 
 class StopHoldError(EdgeBCError, ValueError):
     """A stop-hold setting is not a number or out of range."""
 
 
+def _checked(name: str, v, hi: float, zero_ok: bool, fix: str) -> float:
+    """``v`` as a float in (0, hi] (``[0, hi]`` with ``zero_ok``), or ``StopHoldError`` naming it and the fix."""
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise StopHoldError(f"stop-hold {name} {v!r} is not a number: {fix}") from None
+    if not (math.isfinite(f) and (0.0 <= f if zero_ok else 0.0 < f) and f <= hi):
+        raise StopHoldError(f"stop-hold {name} {v!r} is out of range: {fix}")
+    return f
+
+
 def check_settings(hold_s, creep_speed_mps) -> tuple[float, float]:
     """``(hold_s, creep_speed_mps)`` as floats, or ``StopHoldError`` naming the bad one and the fix."""
-    out = []
-    for name, v, hi in (("hold", hold_s, MAX_HOLD_S), ("creep speed", creep_speed_mps, MAX_CREEP_SPEED_MPS)):
-        try:
-            f = float(v)
-        except (TypeError, ValueError):
-            raise StopHoldError(f"stop-hold {name} {v!r} is not a number: {FIX}") from None
-        ok = (0.0 < f <= hi) if name == "hold" else (0.0 <= f <= hi)
-        if not (math.isfinite(f) and ok):
-            raise StopHoldError(f"stop-hold {name} {v!r} is out of range: {FIX}")
-        out.append(f)
-    return out[0], out[1]
+    return (_checked("hold", hold_s, MAX_HOLD_S, False, FIX),
+            _checked("creep speed", creep_speed_mps, MAX_CREEP_SPEED_MPS, True, FIX))
 
 
 def check_standoff(standoff_s, sure_stop=SURE_STOP) -> tuple[float, float]:
     """``(standoff_s, sure_stop)`` as floats, or ``StopHoldError`` naming the bad one and the fix."""
-    out = []
-    for name, v, hi in (("standoff wait", standoff_s, MAX_STANDOFF_S), ("sure stop", sure_stop, 1.0)):
-        try:
-            f = float(v)
-        except (TypeError, ValueError):
-            raise StopHoldError(f"stop-hold {name} {v!r} is not a number: {STANDOFF_FIX}") from None
-        if not (math.isfinite(f) and 0.0 < f <= hi):
-            raise StopHoldError(f"stop-hold {name} {v!r} is out of range: {STANDOFF_FIX}")
-        out.append(f)
-    return out[0], out[1]
+    return (_checked("standoff wait", standoff_s, MAX_STANDOFF_S, False, STANDOFF_FIX),
+            _checked("sure stop", sure_stop, 1.0, False, STANDOFF_FIX))

@@ -6,7 +6,6 @@ import numpy as np
 
 from edgebc.runtime.actions import ACTIONS
 from edgebc.runtime.decision import Decision
-from edgebc.runtime.imagespec import without_tracks
 from edgebc.runtime.stop_hold import StopHold
 
 from .runconfig import RunConfig
@@ -99,9 +98,7 @@ class StopHeldDriver:
         action, lat = self.inner.decide(obs, env)
         probs = self.last_probs  # the standoff release reads the policy's confidence (none: the expert)
         policy = getattr(self.inner, "policy", None)
-        clear = None
-        if policy is not None and policy.spec.tracks and self.hold.standoff_s is not None:
-            clear = lambda: policy.act(without_tracks(obs))  # noqa: E731 (the frame with no actor drawn)
+        clear = None if policy is None else self.hold.clear_frame(policy, obs)
         d = self.hold.filter(Decision(ACTIONS[action], action, self._probs if probs is None else probs, lat),
                              env.state.speed, env.t, clear=clear)
         return d.action_id, lat

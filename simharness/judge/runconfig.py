@@ -105,12 +105,9 @@ def safety_for_loop(policy, control_hz: float, latency_ms: float) -> dict:
 def stop_hold_for(policy) -> dict:
     """The RunConfig fields of the hold ``edge-run --stop-hold`` (no H) runs for this policy: its bundle manifest's
     ``stop_hold`` section, else the defaults (an expert, ``policy`` None, has no manifest)."""
-    from edgebc.runtime.stop_hold import CREEP_SPEED_MPS, HOLD_S
+    from edgebc.runtime.stop_hold import StopHoldConfig
 
     section = policy.bundle.manifest.stop_hold if policy is not None else None
     if section is None:
-        return {"stop_hold": {"hold_s": HOLD_S, "creep_speed_mps": CREEP_SPEED_MPS}, "stop_hold_source": "defaults"}
-    hold = {"hold_s": section.hold_s, "creep_speed_mps": section.creep_speed_mps}
-    if section.standoff_s is not None:
-        hold |= {"standoff_s": section.standoff_s, "sure_stop": section.sure_stop}
-    return {"stop_hold": hold, "stop_hold_source": "bundle manifest"}
+        return {"stop_hold": StopHoldConfig().settings(), "stop_hold_source": "defaults"}
+    return {"stop_hold": section.settings(), "stop_hold_source": "bundle manifest"}
