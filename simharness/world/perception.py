@@ -109,6 +109,10 @@ class PerceptionSpec:
         if not (0 < self.alpha <= 1 and 0 <= self.beta <= 2):
             raise ValueError(f"need 0 < alpha <= 1 and 0 <= beta <= 2, got {self.alpha}, {self.beta}")
 
+    def sigma_at(self, distance):
+        """The detector's position noise (m, 1 sigma per axis) at ``distance`` m (a float or an array)."""
+        return self.sigma_m + self.sigma_rel * distance
+
     @property
     def exact(self) -> bool:
         """No position noise: tracks report the true state."""
@@ -224,7 +228,7 @@ class Perception:
             aid = a["id"]
             if lost[aid]:
                 continue
-            sig = s.sigma_m + s.sigma_rel * math.hypot(a["x"] - x, a["y"] - y)
+            sig = s.sigma_at(math.hypot(a["x"] - x, a["y"] - y))
             detected[aid] = (a, a["x"] + sig * noise[aid, 0], a["y"] + sig * noise[aid, 1])
         self.detections = {k: (v[1], v[2]) for k, v in detected.items()}
         if s.tracker == "imm":
@@ -280,7 +284,7 @@ class Perception:
             mu = cbar.copy()  # a frame without a detection only predicts
             if hit.any():
                 z = np.array([detected[t.id][1:] for t in old if t.id in detected])
-                r = (s.sigma_m + s.sigma_rel * np.hypot(z[:, 0] - x, z[:, 1] - y)) ** 2 + 1e-9
+                r = self._variance(z[:, 0], z[:, 1], x, y)
                 xp[hit], Pp[hit], mu[hit] = tracking.update(xp[hit], Pp[hit], cbar[hit], z, r)
             for k, t in enumerate(old):
                 if t.kind == "vehicle" and hit[k]:  # a car moves along its heading (the detector's box gives it)
@@ -300,9 +304,14 @@ class Perception:
                         del self.tracks[t.id]
         for aid, (a, zx, zy) in detected.items():
             if aid not in self.tracks:
-                r = (s.sigma_m + s.sigma_rel * float(np.hypot(zx - x, zy - y))) ** 2 + 1e-9
+                r = float(self._variance(zx, zy, x, y))
                 self.tracks[aid] = Track(aid, a["kind"], zx, zy, yaw=a["yaw"], length=a["length"], width=a["width"],
                                          imm=tracking.new_state(zx, zy, r, tracking.INIT_SPEED[a["kind"]]))
+
+    def _variance(self, zx, zy, x: float, y: float):
+        """The imm tracker's measurement variance per axis for detections at (zx, zy) from the scooter at (x, y):
+        the detector's noise at the detection's own range (floats or arrays)."""
+        return self.spec.sigma_at(np.hypot(zx - x, zy - y)) ** 2 + 1e-9
 
     def _imm_matrices(self, dt: float):
         """(F, {kind: Q}) for this step's dt, cached."""
