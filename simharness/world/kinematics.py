@@ -45,15 +45,29 @@ def leader_accel(cars: np.ndarray, samples: np.ndarray, sample_s: np.ndarray, n_
     out = np.full(nc, np.inf)
     if nc == 0 or len(obstacles) == 0:
         return out
-    # the one distance query, squared (cheap), to find the few pairs near enough to lead; only those get the
-    # scalar code's hypot, so every pair that leads is measured exactly as there
-    dx = obstacles[None, :, None, 0] - samples[:, None, :, 0]  # cars x obstacles x K
-    dy = obstacles[None, :, None, 1] - samples[:, None, :, 1]
-    near = ((dx * dx + dy * dy).min(axis=2) < 2.6**2) & ~skip & (n_samples[:, None] >= 2)
-    ci, oi = np.nonzero(near)
+    # the one distance query, in two passes: each car's path box (grown by the 2.6 m reach) against every
+    # obstacle (cars x obstacles), then the squared distance to every sample only for the pairs inside a box
+    # (a few dozen of ~500 in busy traffic; the full cars x obstacles x samples array cost half this function).
+    # Only pairs near enough to lead get the scalar code's hypot, so every pair that leads is measured exactly
+    # as there.
+    valid = np.arange(samples.shape[1])[None, :] < n_samples[:, None]  # a car without samples: an empty box
+    sx, sy = samples[:, :, 0], samples[:, :, 1]
+    lo_x = sx.min(axis=1, initial=np.inf, where=valid)[:, None] - 2.7  # 2.7: 2.6 and a margin for rounding
+    hi_x = sx.max(axis=1, initial=-np.inf, where=valid)[:, None] + 2.7
+    lo_y = sy.min(axis=1, initial=np.inf, where=valid)[:, None] - 2.7
+    hi_y = sy.max(axis=1, initial=-np.inf, where=valid)[:, None] + 2.7
+    ox, oy = obstacles[None, :, 0], obstacles[None, :, 1]
+    box = (ox > lo_x) & (ox < hi_x) & (oy > lo_y) & (oy < hi_y) & (n_samples >= 2)[:, None] & ~skip
+    ci, oi = np.nonzero(box)
     if len(ci) == 0:
         return out
-    d = np.hypot(dx[ci, oi], dy[ci, oi])  # pairs x K
+    dx = obstacles[oi, None, 0] - samples[ci, :, 0]  # pairs x K
+    dy = obstacles[oi, None, 1] - samples[ci, :, 1]
+    near = (dx * dx + dy * dy).min(axis=1) < 2.6**2
+    ci, oi, dx, dy = ci[near], oi[near], dx[near], dy[near]
+    if len(ci) == 0:
+        return out
+    d = np.hypot(dx, dy)  # pairs x K
     j = d.argmin(axis=1)
     dmin = d[np.arange(len(ci)), j]
     along = sample_s[ci, j] - cars[ci, 0]

@@ -106,3 +106,55 @@ def test_bodies_are_where_the_actors_are_within_the_coarse_radius_and_never_far_
                     assert off < COARSE_EVERY * 0.1 * 15.0, a  # a few steps of a car's travel at most
                     lagged += off > 2e-3
         assert lagged  # the coarse rate is in force for far actors
+
+
+def test_the_leader_search_finds_every_leader_the_pair_by_pair_loop_finds_down_to_the_last_bit():
+    # random car paths and road users, many of them right at the 2.5-2.6 m reach, against the plain loop over
+    # every (car, obstacle) pair: the box pre-filter of ``leader_accel`` must never drop a pair that leads
+    from edgebc.simharness.world.kinematics import leader_accel, pad_samples
+
+    rng = np.random.default_rng(3)
+    for trial in range(40):
+        nc, no = int(rng.integers(1, 8)), int(rng.integers(1, 25))
+        parts, rows, idm = [], [], []
+        for _ in range(nc):
+            k = int(rng.integers(0, 22))  # 0 and 1 samples: a car with no path ahead never follows
+            heading = rng.uniform(-np.pi, np.pi) + np.cumsum(rng.normal(0, 0.1, k))
+            pts = rng.uniform(-30, 30, 2) + np.cumsum(2.0 * np.stack([np.cos(heading), np.sin(heading)], 1), 0)
+            s0 = rng.uniform(0, 50)
+            parts.append((pts.reshape(-1, 2), s0 + 2.0 * np.arange(k)))
+            rows.append((s0 + rng.uniform(0, 2), rng.uniform(0, 12), 2.25))
+            idm.append(IDMParams.draw(rng, rng.uniform(5, 14)).row())
+        q, qs, n = pad_samples(parts)
+        rows, idm = np.array(rows), np.array(idm)
+        obs = np.zeros((no, 6))
+        for i in range(no):  # half of them placed 2.3-2.7 m off a random sample of a random car's path
+            c = int(rng.integers(nc))
+            if n[c] and rng.uniform() < 0.5:
+                a = rng.uniform(-np.pi, np.pi)
+                obs[i, :2] = q[c, int(rng.integers(n[c]))] + rng.uniform(2.3, 2.7) * np.array([np.cos(a), np.sin(a)])
+            else:
+                obs[i, :2] = rng.uniform(-40, 40, 2)
+            yaw = rng.uniform(-np.pi, np.pi)
+            obs[i, 2:] = (rng.uniform(0, 10), np.cos(yaw), np.sin(yaw), rng.uniform(0.35, 2.25))
+        lateral = rng.choice([1.3, 1.5, 1.9, 2.6], no)
+        skip = rng.uniform(size=(nc, no)) < 0.1
+        got = leader_accel(rows, q, qs, n, obs, lateral, skip, idm)
+        want = np.full(nc, np.inf)
+        for c in range(nc):
+            pts, ss = parts[c]
+            if len(ss) < 2:
+                continue
+            for i in range(no):
+                if skip[c, i]:
+                    continue
+                d = [float(np.hypot(obs[i, 0] - x, obs[i, 1] - y)) for x, y in pts]
+                j = int(np.argmin(d))
+                along = ss[j] - rows[c, 0]
+                if d[j] >= 2.5 or d[j] > lateral[i] or along <= 0.3:
+                    continue
+                ii = min(j + 1, len(ss) - 1)
+                tx, ty = pts[ii] - pts[max(ii - 1, 0)]
+                v_lead = max(0.0, obs[i, 2] * (obs[i, 3] * tx + obs[i, 4] * ty) / (float(np.hypot(tx, ty)) or 1.0))
+                want[c] = min(want[c], IDMParams(*idm[c]).follow(rows[c, 1], along - rows[c, 2] - obs[i, 5], v_lead))
+        np.testing.assert_array_equal(got, want, err_msg=f"trial {trial}")
