@@ -169,6 +169,8 @@ class DrivingEnv(gym.Env):
         lines = self.net.stop_lines
         self._stop_line_xy = np.array([[ln.x, ln.y] for ln in lines]).reshape(-1, 2)
         self._stop_line_dir = np.array([[math.cos(ln.heading), math.sin(ln.heading)] for ln in lines]).reshape(-1, 2)
+        self._stop_line_cols = (self._stop_line_xy[:, 0].copy(), self._stop_line_xy[:, 1].copy(),
+                                self._stop_line_dir[:, 0].copy(), self._stop_line_dir[:, 1].copy())
         self._stop_line_half_width = np.array([ln.half_width for ln in lines])
         self.route: Route | None = None
         self.state: DrivingState | None = None
@@ -390,11 +392,9 @@ class DrivingEnv(gym.Env):
 
     def _stop_line_long(self, x: float, y: float, yaw: float) -> tuple[np.ndarray, np.ndarray]:
         f = self.scooter_spec.deck_length / 2
-        p = np.array([x + f * math.cos(yaw), y + f * math.sin(yaw)])
-        d = p - self._stop_line_xy
-        long = np.einsum("ij,ij->i", d, self._stop_line_dir)
-        lat = d[:, 0] * -self._stop_line_dir[:, 1] + d[:, 1] * self._stop_line_dir[:, 0]
-        return long, lat
+        lx, ly, ux, uy = self._stop_line_cols  # columns: the same arithmetic as on (N, 2) arrays, fewer calls
+        dx, dy = (x + f * math.cos(yaw)) - lx, (y + f * math.sin(yaw)) - ly
+        return dx * ux + dy * uy, dx * -uy + dy * ux
 
     def _stop_line_events(self, x, y, yaw, speed) -> tuple[list[dict], list[dict]]:
         """Infractions at controlled stop lines this step, and every crossing of one (an approach driven

@@ -103,10 +103,11 @@ class Route:
         return self.waypoints[-1]
 
     def point_at(self, s: np.ndarray | float) -> np.ndarray:
-        s = np.clip(s, 0.0, self.length_m)
-        return np.stack(
-            [np.interp(s, self.s, self.waypoints[:, 0]), np.interp(s, self.s, self.waypoints[:, 1])], axis=-1
-        )
+        s = np.minimum(np.maximum(s, 0.0), self.length_m)  # np.clip and np.stack: dearer than the interpolation
+        out = np.empty(np.shape(s) + (2,))
+        out[..., 0] = np.interp(s, self.s, self.waypoints[:, 0])
+        out[..., 1] = np.interp(s, self.s, self.waypoints[:, 1])
+        return out
 
     def heading_at(self, s: float) -> float:
         a, b = self.point_at(max(0.0, s - 0.5)), self.point_at(min(self.length_m, s + 0.5))

@@ -63,20 +63,29 @@ class PathRenderer:
     def to_ego(self, x: float, y: float, yaw: float, pts: np.ndarray) -> np.ndarray:
         """World points -> ego frame (forward, left) of a scooter at (x, y, yaw)."""
         c, s = math.cos(yaw), math.sin(yaw)
-        d = np.asarray(pts, dtype=float) - (x, y)
-        return np.stack([d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c], axis=1)
+        pts = np.asarray(pts, dtype=float)
+        dx, dy = pts[:, 0] - x, pts[:, 1] - y
+        out = np.empty((len(pts), 2))  # filled column by column: np.stack cost more than the arithmetic
+        out[:, 0] = dx * c + dy * s
+        out[:, 1] = -dx * s + dy * c
+        return out
 
     def project(self, ego: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixel (u, v) of ego-frame ground points and, for the camera, their depth (bev: depth = 1)."""
         X, Y = ego[:, 0], ego[:, 1]
+        uv = np.empty((len(ego), 2))
         if self.spec.view == "bev":
-            return np.stack([self.cx - Y * self.ppm, self.v0 - X * self.ppm], axis=1), np.ones(len(ego))
+            uv[:, 0] = self.cx - Y * self.ppm
+            uv[:, 1] = self.v0 - X * self.ppm
+            return uv, np.ones(len(ego))
         X = X - self.cam.forward_m
         h = self.cam.height_m
         z = X * self._c + h * self._s
         yd = -X * self._s + h * self._c
         zs = np.maximum(z, 1e-6)
-        return np.stack([self.cx - self.f * Y / zs, self.cy + self.f * yd / zs], axis=1), z
+        uv[:, 0] = self.cx - self.f * Y / zs
+        uv[:, 1] = self.cy + self.f * yd / zs
+        return uv, z
 
     def render(self, x: float, y: float, yaw: float, waypoints: np.ndarray, stop_xy=None) -> np.ndarray:
         img = self.render_path(x, y, yaw, waypoints)
@@ -106,8 +115,9 @@ class PathRenderer:
             ego = _clip_near(ego, self._near_x)
         if len(ego) >= 2:
             uv, _ = self.project(ego)
-            pts = np.round(uv * _ONE).astype(np.int64)
-            pts = np.clip(pts, -(1 << 20), 1 << 20).astype(np.int32)  # cv2 clips lines to the frame itself
+            pts = np.rint(uv * _ONE).astype(np.int64)
+            # cv2 clips lines to the frame itself (minimum/maximum: np.clip's wrapper cost more than the clip)
+            pts = np.minimum(np.maximum(pts, -(1 << 20)), 1 << 20).astype(np.int32)
             cv2.polylines(img, [pts], False, PATH_VALUE, self.thickness, cv2.LINE_8, _SHIFT)
         return img
 

@@ -214,6 +214,12 @@ class RoadNetwork:
         self._ra, self._rb, self._rhw = np.concatenate(a), np.concatenate(b), np.concatenate(hw)
         self._junction_xy = np.array([[nodes[n].x, nodes[n].y] for n in nodes if deg[n] >= 2]).reshape(-1, 2)
         self._junction_r = np.array([self.node_radius[n] * math.sqrt(2) for n in nodes if deg[n] >= 2])
+        # ... as plain columns, with what depends on the pieces alone worked out once, not per query (on_road
+        # runs every control step): the same arithmetic, term for term, as the einsum form
+        ab = self._rb - self._ra
+        self._on_road = (self._ra[:, 0].copy(), self._ra[:, 1].copy(), ab[:, 0].copy(), ab[:, 1].copy(),
+                         np.maximum(ab[:, 0] * ab[:, 0] + ab[:, 1] * ab[:, 1], 1e-12))
+        self._jx, self._jy = self._junction_xy[:, 0].copy(), self._junction_xy[:, 1].copy()
         lanes_a = [s.points[:-1] for s in self.lanes]
         self._la = np.concatenate(lanes_a)
         self._lb = np.concatenate([s.points[1:] for s in self.lanes])
@@ -248,13 +254,11 @@ class RoadNetwork:
 
     def on_road(self, x: float, y: float) -> bool:
         """True when (x, y) lies on a road's carriageway or inside a junction area (sidewalks are off-road)."""
-        p = np.array([x, y])
-        if len(self._junction_r) and np.any(np.hypot(*(self._junction_xy - p).T) <= self._junction_r):
+        if len(self._junction_r) and (np.hypot(self._jx - x, self._jy - y) <= self._junction_r).any():
             return True
-        ab = self._rb - self._ra
-        t = np.clip(np.einsum("ij,ij->i", p - self._ra, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0, 1)
-        d = np.hypot(*(self._ra + t[:, None] * ab - p).T)
-        return bool(np.any(d <= self._rhw))
+        ax, ay, abx, aby, ab2 = self._on_road
+        t = np.minimum(np.maximum(((x - ax) * abx + (y - ay) * aby) / ab2, 0.0), 1.0)
+        return bool((np.hypot(ax + t * abx - x, ay + t * aby - y) <= self._rhw).any())
 
     def nearest_lane(self, x: float, y: float, heading: float | None = None) -> tuple[Segment, float, float]:
         """(lane, arc length along it, distance) of the lane nearest (x, y); with ``heading``, lanes
