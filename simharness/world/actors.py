@@ -22,7 +22,7 @@ from ..errors import SimError
 from .kinematics import idm_free, leader_accel, pad_samples
 from .layout import Obstacle
 from .roads import RoadNetwork
-from .vehicles import LEADER_LATERAL_M, LOOKAHEAD_M, IDMParams, LanePath, Vehicle
+from .vehicles import LEADER_LATERAL_M, LOOKAHEAD_M, IDMParams, LanePath, Vehicle, pose_on
 from .walkers import IN_THE_WAY_AHEAD_M, IN_THE_WAY_SIDE_M, PED_HEIGHT, PED_RADIUS, Pedestrian, Sidewalks
 
 #: Actors this close to the scooter (m), at the start or the end of a control step, are moved every physics
@@ -136,6 +136,8 @@ class Traffic:
         self.world, self.net, self.lights, self.rng = world, net, lights, rng
         self.p, self.c = world.p, world.client
         self.actors: list = []
+        self._cars: list = []  # the vehicles of ``actors`` and its pedestrians, each in id order
+        self._peds: list = []
         self.body_of: dict[int, int] = {}
         self.actor_of_body: dict[int, int] = {}
         self.claims: dict[int, int] = {}
@@ -181,6 +183,7 @@ class Traffic:
         self.body_of[actor.id] = body
         self.actor_of_body[body] = actor.id
         self.actors.append(actor)
+        (self._cars if actor.kind == "vehicle" else self._peds).append(actor)
         self.poses = np.vstack([self.poses, np.zeros((1, 3))])
         self._stale = np.append(self._stale, False)
         self.put(actor, actor.pose())
@@ -265,8 +268,8 @@ class Traffic:
         self.touched, self.contact_speed = set(), {}
         n = len(self.actors)
         pose0 = self.poses[:n].copy()
-        cars = [a for a in self.actors if a.kind == "vehicle" and not a.hidden]
-        peds = [a for a in self.actors if a.kind == "pedestrian" and not a.hidden]
+        cars = [a for a in self._cars if not a.hidden]
+        peds = [a for a in self._peds if not a.hidden]
         ci = np.array([a.id for a in cars], int)
         pi = np.array([a.id for a in peds], int)
         nc, np2 = len(cars), 2 * len(peds)
@@ -329,7 +332,8 @@ class Traffic:
         if not cars:
             return
         for a in cars:
-            a.path.extend_to(a.s + LOOKAHEAD_M + 10)
+            if a.path.length < a.s + LOOKAHEAD_M + 10:  # (the test inline: a call per car per step cost more)
+                a.path.extend_to(a.s + LOOKAHEAD_M + 10)
         nc = len(cars)
         rows = np.array([(a.s, a.v, a.length / 2) for a in cars], float)
         idm = np.array([a.idm.row() for a in cars], float)
@@ -364,15 +368,16 @@ class Traffic:
 
     def _advance(self, dt: float) -> None:
         """Move every actor along its path by its speed (cars under their acceleration) over ``dt``."""
-        cars = [a for a in self.actors if a.kind == "vehicle"]
+        cars = self._cars
         if cars:
             s = np.array([a.s for a in cars], float)
             v = np.array([a.v for a in cars], float)
             acc = np.array([a.accel for a in cars], float)
             still = np.array([a.hidden or not a.active for a in cars], bool)
             v1 = v + acc * dt
-            with np.errstate(divide="ignore", invalid="ignore"):
-                stop_ds = np.where(acc < 0, v * v / (2 * -acc), 0.0)  # stops within the step: to rest, not back
+            braking = acc < 0
+            # a car that stops within the step comes to rest, not back (np.errstate cost more than this step)
+            stop_ds = np.where(braking, v * v / (2 * np.where(braking, -acc, 1.0)), 0.0)
             ds = np.where(v1 < 0.0, stop_ds, (v + v1) / 2 * dt)
             s1 = np.where(still, s, s + ds)
             v1 = np.where(still | (v1 < 0.0), 0.0, v1)
@@ -381,7 +386,7 @@ class Traffic:
                 if not a.hidden and a.active and a.end_s is not None and a.s >= a.end_s:
                     a.hidden = True
                     a.v = 0.0
-        peds = [a for a in self.actors if a.kind == "pedestrian"]
+        peds = self._peds
         if peds:
             s = np.array([a.s for a in peds], float)
             v = np.array([a.v for a in peds], float)
@@ -393,7 +398,8 @@ class Traffic:
         """(x, y, yaw) rows of actors ``ids`` at their arc length now. Scalar ``pose_on`` per actor: a bank of all
         polylines searched at once measured 282 us a step against 129 us for this at 30 actors (481 vs 426 at
         122): a bisect per actor is cheaper than the two dozen numpy calls that replace it."""
-        return np.array([self.actors[i].pose() for i in ids.tolist()], float).reshape(-1, 3)
+        actors = self.actors
+        return np.array([pose_on(*actors[i].pose_lists(), actors[i].s) for i in ids.tolist()], float).reshape(-1, 3)
 
     def substep(self, k: int) -> None:
         if not self._near:

@@ -50,6 +50,7 @@ Presets (``PERCEPTION_PRESETS``):
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass
 
@@ -159,6 +160,13 @@ class Track:
                          for dx, dy in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw))])
 
 
+@functools.lru_cache(maxsize=8)
+def _ray_offsets(rays: int) -> tuple[float, ...]:
+    """Where a target's rays aim across it, as fractions of its half width (np.linspace each frame cost more
+    than the rays' geometry)."""
+    return tuple(np.linspace(-0.8, 0.8, rays).tolist()) if rays > 1 else (0.0,)
+
+
 class Perception:
     """``spec``'s detector and tracker on one episode: ``reset(rng)``, then ``update`` once per control step."""
 
@@ -194,7 +202,7 @@ class Perception:
         if not len(cand) or not s.occlusion:
             return [shown[i] for i in cand]
         frm, to = [], []
-        offs = np.linspace(-0.8, 0.8, s.rays) if s.rays > 1 else np.zeros(1)
+        offs = _ray_offsets(s.rays)
         for i in cand:
             a = shown[i]
             ux, uy = d[i] / max(dist[i], 1e-6)
