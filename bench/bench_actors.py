@@ -3,8 +3,11 @@ renderer and 20 walkers + 10 cars (the ``busy`` density) in a generated small to
 camera perception model and its tracks layer, against the same routes without actors, measured alternately
 so host load hits all alike. Also the expert's endings.
 
-``--before REV`` also runs the code of git revision REV (exported to a temporary folder) on the same
-routes, route by route in turn with this tree's code, so a change is measured on the same host load.
+``--before REV`` also runs the code of git revision REV on the same routes. That revision is exported to a
+temporary folder as the package ``edgebc_before`` and imported beside this tree's ``edgebc`` in the same
+process; the two step their envs in turn, one control step each, so both meet the same host load within
+milliseconds. (Alternating whole routes in subprocesses measured ±10 % between identical trees on this
+shared host: its speed drifts over seconds.) The two must drive the same steps; the run stops if not.
 Also edge-collect's labelled frames/s (one worker) without and with the actors.
 
     python -m bench.bench_actors [--quick] [--before REV]
@@ -29,49 +32,59 @@ REPO = Path(__file__).resolve().parent.parent
 PACKAGES = ("runtime", "export", "simharness", "serve", "bc")
 
 
-def drive(env, k: int) -> tuple[int, float, float, str, int, int]:
-    """(steps, wall s, CPU s, termination, actors, at-fault collisions) of route ``k`` driven by the expert.
-    CPU s is this process's own time: on a shared host it says what the code costs, wall s what it got."""
-    obs, info = env.reset(seed=k, options={"route_index": k})
-    steps, faults = 0, 0
-    t0, c0 = time.perf_counter(), time.process_time()
-    while True:
-        obs, _, term, trunc, info = env.step(info["expert_action"])
-        steps += 1
-        faults += sum(1 for e in info["events"] if e["kind"] == "collision" and e.get("at_fault", True))
-        if term or trunc:
-            break
-    return steps, time.perf_counter() - t0, time.process_time() - c0, info["termination"], len(info["actors"]), faults
+def _envs(pkg: str, traffic: str) -> dict:
+    """The three runs' envs (``none``, ``traffic``, ``traffic+perception``) built from package ``pkg``."""
+    import importlib
 
-
-def measure(routes, traffic: str) -> dict:
-    """Per run (``none``, ``traffic``): steps, wall, endings, at-fault collisions, actors; runs alternate per route."""
-    from edgebc.simharness.env import DrivingEnv
-    from edgebc.simharness.world.render import ImageSpec
-    from edgebc.simharness.world.town import generate_town
-
-    town = generate_town(0, "small")
+    DrivingEnv = importlib.import_module(f"{pkg}.simharness.env").DrivingEnv
+    ImageSpec = importlib.import_module(f"{pkg}.simharness.world.render").ImageSpec
+    town = importlib.import_module(f"{pkg}.simharness.world.town").generate_town(0, "small")
     # the issue's target configuration: the same actors, seen through the camera perception model, with the
     # perceived-tracks layer drawn (line-of-sight rays, tracker, trails), as perceived-mode collection runs
-    envs = {"none": DrivingEnv(town), traffic: DrivingEnv(town, traffic=traffic),
+    return {"none": DrivingEnv(town), traffic: DrivingEnv(town, traffic=traffic),
             f"{traffic}+perception": DrivingEnv(town, traffic=traffic, yield_cue="perceived", perception="camera",
                                                 image_spec=ImageSpec(tracks=True))}
-    tot = {name: {"steps": 0, "wall_s": 0.0, "cpu_s": 0.0, "ends": Counter(), "at_fault": 0, "actors": 0}
-           for name in envs}
+
+
+def measure(routes, traffic: str, packages: tuple[str, ...] = ("edgebc",), load: list | None = None) -> dict:
+    """Per package, per run (``none``, ``traffic``, ``traffic+perception``): steps, wall s, CPU s, endings,
+    at-fault collisions, actors. Every route is driven by the expert in every run; the packages' envs step in
+    turn, one control step each. CPU s is this process's own time around each ``step``: on a shared host it
+    says what the code costs, wall s what it got."""
+    envs = {pkg: _envs(pkg, traffic) for pkg in packages}
+    runs = list(envs[packages[0]])
+    tot = {pkg: {name: {"steps": 0, "wall_s": 0.0, "cpu_s": 0.0, "ends": Counter(), "at_fault": 0, "actors": 0}
+                 for name in runs} for pkg in packages}
+    clock, cpu = time.perf_counter, time.process_time
     try:
         for k in routes:
-            for name, env in envs.items():
-                steps, wall, cpu, end, n_act, faults = drive(env, k)
-                t = tot[name]
-                t["steps"] += steps
-                t["wall_s"] += wall
-                t["cpu_s"] += cpu
-                t["ends"][end] += 1
-                t["at_fault"] += faults
-                t["actors"] = max(t["actors"], n_act)
+            for name in runs:
+                info = {pkg: envs[pkg][name].reset(seed=k, options={"route_index": k})[1] for pkg in packages}
+                live = list(packages)
+                while live:
+                    for pkg in list(live):
+                        t, env = tot[pkg][name], envs[pkg][name]
+                        w0, c0 = clock(), cpu()
+                        _, _, term, trunc, info[pkg] = env.step(info[pkg]["expert_action"])
+                        t["cpu_s"] += cpu() - c0
+                        t["wall_s"] += clock() - w0
+                        t["steps"] += 1
+                        t["at_fault"] += sum(1 for e in info[pkg]["events"]
+                                             if e["kind"] == "collision" and e.get("at_fault", True))
+                        if term or trunc:
+                            live.remove(pkg)
+                            t["ends"][info[pkg]["termination"]] += 1
+                            t["actors"] = max(t["actors"], len(info[pkg]["actors"]))
+                steps = {pkg: tot[pkg][name]["steps"] for pkg in packages}
+                if len(set(steps.values())) > 1:
+                    raise SystemExit(f"route {k}, {name}: the revisions drove different steps {steps}; "
+                                     "a speed comparison needs the same episodes")
+            if load is not None:
+                load.append(os.getloadavg()[0])
     finally:
-        for env in envs.values():
-            env.close()
+        for by_run in envs.values():
+            for env in by_run.values():
+                env.close()
     return tot
 
 
@@ -103,33 +116,30 @@ def summarise(tot: dict) -> dict:
             for name, t in tot.items()}
 
 
-def _export(rev: str, into: Path) -> Path:
-    """The packages of ``rev`` laid out as an importable ``edgebc`` under ``into`` (the PYTHONPATH to give)."""
+def _export(rev: str, into: Path, name: str = "edgebc_before") -> None:
+    """The packages of ``rev`` laid out under ``into`` as an importable package ``name``: ``edgebc.`` in its
+    imports becomes ``name.``, so it loads beside this tree's ``edgebc`` (put ``into`` on sys.path)."""
+    import re
+
     blob = subprocess.run(["git", "-C", str(REPO), "archive", rev, *PACKAGES], check=True, capture_output=True).stdout
     with tarfile.open(fileobj=BytesIO(blob)) as tar:
-        tar.extractall(into / "edgebc", filter="data")
-    return into
+        tar.extractall(into / name, filter="data")
+    (into / name / "__init__.py").write_text("")
+    for f in (into / name).rglob("*.py"):
+        text = f.read_text()
+        renamed = re.sub(r"\bedgebc\.", f"{name}.", text)
+        if renamed != text:
+            f.write_text(renamed)
 
 
-def _worker(args: list[str], traffic: str, pythonpath: str | None) -> dict:
+def _collect_worker(frames: int, traffic: str, pythonpath: str | None) -> dict:
+    """edge-collect's rate in a fresh process (of revision ``pythonpath``'s edgebc, if given)."""
     env = dict(os.environ)
     if pythonpath:
         env["PYTHONPATH"] = pythonpath  # ahead of the editable install's finder: that revision's edgebc
-    out = subprocess.run([sys.executable, "-m", "bench.bench_actors", *args, "--traffic", traffic], cwd=REPO,
-                         env=env, check=True, capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "bench.bench_actors", "--worker-collect", str(frames),
+                          "--traffic", traffic], cwd=REPO, env=env, check=True, capture_output=True, text=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
-
-
-def _add(into: dict, part: dict) -> None:
-    for name, t in part.items():
-        d = into.setdefault(name, {"steps": 0, "wall_s": 0.0, "cpu_s": 0.0, "ends": Counter(), "at_fault": 0,
-                                   "actors": 0})
-        d["steps"] += t["steps"]
-        d["wall_s"] += t["wall_s"]
-        d["cpu_s"] += t["cpu_s"]
-        d["ends"].update(t["ends"])
-        d["at_fault"] += t["at_fault"]
-        d["actors"] = max(d["actors"], t["actors"])
 
 
 def main(argv=None) -> int:
@@ -139,33 +149,30 @@ def main(argv=None) -> int:
     ap.add_argument("--traffic", default="busy", help="density of the run with actors (default busy)")
     ap.add_argument("--before", metavar="REV", help="also measure git revision REV, route by route in turn")
     ap.add_argument("--collect-frames", type=int, default=None, help="edge-collect frames per run (1000; quick 300)")
-    ap.add_argument("--worker", help=argparse.SUPPRESS)  # internal: measure these routes, print JSON
     ap.add_argument("--worker-collect", type=int, help=argparse.SUPPRESS)  # internal: collect this many frames
     args = ap.parse_args(argv)
     if args.worker_collect is not None:
         print(json.dumps(collect_rate(args.worker_collect, args.traffic)))
         return 0
-    if args.worker is not None:
-        part = measure([int(k) for k in args.worker.split(",")], args.traffic)
-        print(json.dumps({n: t | {"ends": dict(t["ends"])} for n, t in part.items()}))
-        return 0
     routes = list(range(args.routes or (4 if args.quick else 12)))
     frames = args.collect_frames or (300 if args.quick else 1000)
     load = [os.getloadavg()[0]]
     if args.before is None:
-        versions = {"after": summarise(measure(routes, args.traffic))}
+        versions = {"after": summarise(measure(routes, args.traffic, load=load)["edgebc"])}
         collecting = {"after": collect_rate(frames, args.traffic)}
     else:
-        tot: dict[str, dict] = {"before": {}, "after": {}}
         with tempfile.TemporaryDirectory(prefix="bench_actors.") as tmp:
-            old = str(_export(args.before, Path(tmp)))
-            for k in routes:
-                for version, path in (("before", old), ("after", None)):
-                    _add(tot[version], _worker(["--worker", str(k)], args.traffic, path))
-                load.append(os.getloadavg()[0])
-            collecting = {v: _worker(["--worker-collect", str(frames)], args.traffic, path)
-                          for v, path in (("before", old), ("after", None))}
-        versions = {v: summarise(t) for v, t in tot.items()}
+            _export(args.before, Path(tmp))
+            sys.path.insert(0, tmp)
+            tot = measure(routes, args.traffic, ("edgebc_before", "edgebc"), load)
+            old = tmp + "/plain"
+            subprocess.run(["git", "-C", str(REPO), "archive", "-o", tmp + "/rev.tar", args.before, *PACKAGES],
+                           check=True)
+            with tarfile.open(tmp + "/rev.tar") as tar:
+                tar.extractall(Path(old) / "edgebc", filter="data")
+            collecting = {v: _collect_worker(frames, args.traffic, path) for v, path in (("before", old),
+                                                                                        ("after", None))}
+        versions = {"before": summarise(tot["edgebc_before"]), "after": summarise(tot["edgebc"])}
     for version, runs in versions.items():
         for name, r in runs.items():
             print(f"{version:>6} {name:>6}: {r['steps_per_s']:7.1f} control steps/s ({r['steps_per_cpu_s']:.1f} per "

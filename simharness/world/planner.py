@@ -275,27 +275,29 @@ class LocalPlanner:
         self.spacing = spacing
         self._i = 0
         self._s = 0.0
+        self._ahead = spacing * np.arange(n_waypoints + 1)
+        # the route's pieces as columns, worked out once (project runs every control step)
+        w = route.waypoints
+        ab = w[1:] - w[:-1]
+        self._pieces = (w[:-1, 0].copy(), w[:-1, 1].copy(), ab[:, 0].copy(), ab[:, 1].copy(),
+                        np.maximum(ab[:, 0] * ab[:, 0] + ab[:, 1] * ab[:, 1], 1e-12))
 
     def project(self, x: float, y: float) -> tuple[float, float]:
         """(arc length s, signed lateral offset, + = left of the route) of the nearest route point,
         searched in a window around the last one so that a route crossing itself does not jump."""
         r = self.route
         lo, hi = max(0, self._i - 5), min(len(r.s) - 1, self._i + 40)
-        a, b = r.waypoints[lo:hi], r.waypoints[lo + 1 : hi + 1]
-        if len(a) == 0:
-            a, b = r.waypoints[-2:-1], r.waypoints[-1:]
-            lo = len(r.s) - 2
-        ab = b - a
-        L2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
-        p = np.array([x, y])
-        t = np.minimum(np.maximum(np.einsum("ij,ij->i", p - a, ab) / L2, 0.0), 1.0)  # np.clip's dispatch costs more
-        q = a + t[:, None] * ab
-        d = np.hypot(*(q - p).T)
-        k = int(np.argmin(d))
+        if hi <= lo:
+            lo, hi = len(r.s) - 2, len(r.s) - 1
+        ax, ay, abx, aby, L2 = (c[lo:hi] for c in self._pieces)
+        dx, dy = x - ax, y - ay
+        t = np.minimum(np.maximum((dx * abx + dy * aby) / L2, 0.0), 1.0)  # np.clip's dispatch costs more
+        d = np.hypot(ax + t * abx - x, ay + t * aby - y)
+        k = int(d.argmin())
         self._i = lo + k
         s = float(r.s[lo + k] + t[k] * math.sqrt(L2[k]))
         self._s = s
-        cross = ab[k, 0] * (p[1] - a[k, 1]) - ab[k, 1] * (p[0] - a[k, 0])
+        cross = abx[k] * (y - ay[k]) - aby[k] * (x - ax[k])
         return s, float(math.copysign(d[k], cross))
 
     def speed_limit(self) -> float:
@@ -319,4 +321,4 @@ class LocalPlanner:
 
     def waypoints(self, s: float) -> np.ndarray:
         """The route point under the scooter followed by the next ``n`` waypoints, (n+1) x 2."""
-        return self.route.point_at(s + self.spacing * np.arange(self.n + 1))
+        return self.route.point_at(s + self._ahead)
