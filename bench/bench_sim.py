@@ -6,7 +6,8 @@ and the expert's route success rate, which is what makes the harness fit to judg
 Also compares the physics rate chosen (120 Hz) with 240 Hz: speed, and the braking distance from 20 km/h; and
 cheaper solver settings than the one in use (PyBullet's: 50 iterations, residual threshold 1e-7, so every iteration
 runs): an early stop at residual 1e-4 or 1e-3, and fewer iterations. For each, how far a scripted ride (accelerate,
-brake to rest, turn both ways, stop and go) strays from the 240 Hz ride, and the CPU time of one substep.
+brake to rest, turn both ways, stop and go) strays from the 240 Hz ride, how far a straight 275 m ride with no
+steering strays sideways (the physics' own drift), and the CPU time of one substep.
 ``--solver-only`` runs just that (``results/sim_solver.json``).
 """
 from __future__ import annotations
@@ -24,6 +25,9 @@ from edgebc.simharness.world.town import generate_town, t_junction
 
 F, L, R, S = Action.FORWARD, Action.LEFT, Action.RIGHT, Action.STOP
 #: The scripted ride of the solver comparison: 31 s of driving on a straight 300 m arm.
+#: The straight ride: 50 s of forward on the same arm (275 m), then a stop. Nothing steers, so how far the
+#: scooter strays sideways is the physics' own drift.
+STRAIGHT = [F] * 500 + [S] * 40
 RIDE = [F] * 50 + [S] * 25 + [F] * 40 + [L] * 8 + [F] * 10 + [R] * 8 + [F] * 30 + [S] * 5 + [F] * 5 + [S] * 30 \
     + [F] * 60 + [R] * 6 + [L] * 6 + [S] * 30
 
@@ -82,9 +86,9 @@ def time_physics(env: DrivingEnv):
     return lambda: 1e6 * cpu[0] / max(1, n[0])
 
 
-def ride(physics_hz: float, solver: dict) -> tuple[np.ndarray, float]:
-    """(x, y, speed) after each step of ``RIDE`` with PyBullet engine parameters ``solver``, and the mean CPU
-    microseconds of one physics substep."""
+def ride(physics_hz: float, solver: dict, actions=RIDE) -> tuple[np.ndarray, float]:
+    """(x, y, speed) after each step of ``actions`` (``RIDE``) on the straight 300 m arm of a T-junction, along
+    y = -1.75, with PyBullet engine parameters ``solver``, and the mean CPU microseconds of one physics substep."""
     import pybullet as p
 
     with DrivingEnv(t_junction(arm_m=150), physics_hz=physics_hz, max_time_s=200) as env:
@@ -92,7 +96,7 @@ def ride(physics_hz: float, solver: dict) -> tuple[np.ndarray, float]:
         p.setPhysicsEngineParameter(**solver, physicsClientId=env.world.client)
         us = time_physics(env)
         out = []
-        for a in RIDE:
+        for a in actions:
             info = env.step(a)[4]
             out.append((info["x"], info["y"], info["speed"]))
         return np.array(out), us()
@@ -127,12 +131,15 @@ def solver_comparison() -> dict:
     out = {}
     for name, (tr, us) in rides.items():
         hz, solver = cases[name]
+        straight = ride(hz, solver, STRAIGHT)[0]
         out[name] = {"max_position_gap_cm": round(100 * float(np.hypot(*(tr[:, :2] - ref[:, :2]).T).max()), 2),
                      "max_speed_gap_m_s": round(float(np.abs(tr[:, 2] - ref[:, 2]).max()), 3),
+                     "straight_ride_max_sideways_cm": round(100 * float(np.abs(straight[:, 1] + 1.75).max()), 1),
                      "us_per_substep_ride": round(us, 1),
                      "us_per_substep_expert_routes": round(closed_loop_us(solver), 1) if hz == 120.0 else None}
         print(f"  {name}: {out[name]['max_position_gap_cm']} cm, {out[name]['max_speed_gap_m_s']} m/s from the "
-              f"reference; {out[name]['us_per_substep_ride']} us a substep on the ride, "
+              f"reference; {out[name]['straight_ride_max_sideways_cm']} cm sideways on the straight ride; "
+              f"{out[name]['us_per_substep_ride']} us a substep on the ride, "
               f"{out[name]['us_per_substep_expert_routes']} on two expert routes")
     return out
 

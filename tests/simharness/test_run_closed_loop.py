@@ -226,12 +226,16 @@ def test_profile_sets_latency_and_control_rate(tmp_path, suite):
     assert not (tmp_path / "prof" / "maps").exists()
 
 
-def test_results_with_actors_do_not_depend_on_worker_count(tmp_path):
-    """Background traffic and a scenario are drawn from each episode's seed: the same motion on any worker."""
+@pytest.mark.parametrize("sees", ["truth", "tracks"])
+def test_results_with_actors_do_not_depend_on_worker_count(tmp_path, sees):
+    """Background traffic, a scenario and the camera perception (the suite's default with actors) are drawn
+    from each episode's seed: the same motion on any worker. With ``tracks`` the expert drives on what the
+    perception reports, so a perception that depended on the worker would change the episodes."""
     from edgebc.simharness.judge.suite import default_suite
 
     s = default_suite(2, scenarios="lead_vehicle_brake", traffic="light", routes_per_town=2)
-    one = run(tmp_path, s, workers=1, expert=True, max_time_s=15.0)
-    two = run(tmp_path, s, workers=2, expert=True, max_time_s=15.0)
+    assert all(c.yield_cue == "perceived" and c.perception["fov_deg"] == 120.0 for c in s.cases)
+    one = run(tmp_path, s, workers=1, expert=True, expert_sees=sees, max_time_s=15.0)
+    two = run(tmp_path, s, workers=2, expert=True, expert_sees=sees, max_time_s=15.0)
     assert [e["scenario_status"] for e in one["episodes"]] == ["triggered", "triggered"]
     assert one["episodes"] == two["episodes"] and one["aggregate"] == two["aggregate"]
