@@ -34,7 +34,7 @@ def figures(res: dict) -> dict:
         f["episodes_at_fault_pct"] = at_fault_share({"episodes": eps})
         # A stalled policy is no safe one: the episodes that stood still until the judge ended them.
         f["episodes_blocked"] = sum(e.get("termination") == "blocked" for e in eps)
-        km = sum(e.get("distance_m", 0.0) for e in eps) / 1000.0
+        km = f.get("km_driven") or 0.0  # the judge's own figure, as for at fault / km
         steps = sum((e.get("extra") or {}).get("stop_hold_steps_n", 0) for e in eps)
         f["stop_hold_steps_per_km"] = round(steps / km, 2) if held and km > 0 else None
     return table
