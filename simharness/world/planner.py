@@ -16,7 +16,7 @@ import numpy as np
 
 from ..errors import SimError
 from .layout import Obstacle, SpeedZone
-from .roads import RoadNetwork, footprint
+from .roads import RoadNetwork, footprint, onto_pieces, piece_columns
 from .scooter import ScooterSpec
 
 WAYPOINT_SPACING_M = 1.0  # route resolution: 1-2 m keeps turns smooth at 1.5 m look-ahead spacing
@@ -276,11 +276,7 @@ class LocalPlanner:
         self._i = 0
         self._s = 0.0
         self._ahead = spacing * np.arange(n_waypoints + 1)
-        # the route's pieces as columns, worked out once (project runs every control step)
-        w = route.waypoints
-        ab = w[1:] - w[:-1]
-        self._pieces = (w[:-1, 0].copy(), w[:-1, 1].copy(), ab[:, 0].copy(), ab[:, 1].copy(),
-                        np.maximum(ab[:, 0] * ab[:, 0] + ab[:, 1] * ab[:, 1], 1e-12))
+        self._pieces = piece_columns(route.waypoints[:-1], route.waypoints[1:])  # once: project runs every step
 
     def project(self, x: float, y: float) -> tuple[float, float]:
         """(arc length s, signed lateral offset, + = left of the route) of the nearest route point,
@@ -289,10 +285,9 @@ class LocalPlanner:
         lo, hi = max(0, self._i - 5), min(len(r.s) - 1, self._i + 40)
         if hi <= lo:
             lo, hi = len(r.s) - 2, len(r.s) - 1
-        ax, ay, abx, aby, L2 = (c[lo:hi] for c in self._pieces)
-        dx, dy = x - ax, y - ay
-        t = np.minimum(np.maximum((dx * abx + dy * aby) / L2, 0.0), 1.0)  # np.clip's dispatch costs more
-        d = np.hypot(ax + t * abx - x, ay + t * aby - y)
+        window = tuple(c[lo:hi] for c in self._pieces)
+        t, d = onto_pieces(window, x, y)
+        ax, ay, abx, aby, L2 = window
         k = int(d.argmin())
         self._i = lo + k
         s = float(r.s[lo + k] + t[k] * math.sqrt(L2[k]))

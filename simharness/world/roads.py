@@ -211,14 +211,9 @@ class RoadNetwork:
             a.append(pts[:-1])
             b.append(pts[1:])
             hw.append(np.full(len(pts) - 1, r.width / 2))
-        self._ra, self._rb, self._rhw = np.concatenate(a), np.concatenate(b), np.concatenate(hw)
+        self._road_pieces, self._rhw = piece_columns(np.concatenate(a), np.concatenate(b)), np.concatenate(hw)
         self._junction_xy = np.array([[nodes[n].x, nodes[n].y] for n in nodes if deg[n] >= 2]).reshape(-1, 2)
         self._junction_r = np.array([self.node_radius[n] * math.sqrt(2) for n in nodes if deg[n] >= 2])
-        # ... as plain columns, with what depends on the pieces alone worked out once, not per query (on_road
-        # runs every control step): the same arithmetic, term for term, as the einsum form
-        ab = self._rb - self._ra
-        self._on_road = (self._ra[:, 0].copy(), self._ra[:, 1].copy(), ab[:, 0].copy(), ab[:, 1].copy(),
-                         np.maximum(ab[:, 0] * ab[:, 0] + ab[:, 1] * ab[:, 1], 1e-12))
         self._jx, self._jy = self._junction_xy[:, 0].copy(), self._junction_xy[:, 1].copy()
         lanes_a = [s.points[:-1] for s in self.lanes]
         self._la = np.concatenate(lanes_a)
@@ -256,9 +251,7 @@ class RoadNetwork:
         """True when (x, y) lies on a road's carriageway or inside a junction area (sidewalks are off-road)."""
         if len(self._junction_r) and (np.hypot(self._jx - x, self._jy - y) <= self._junction_r).any():
             return True
-        ax, ay, abx, aby, ab2 = self._on_road
-        t = np.minimum(np.maximum(((x - ax) * abx + (y - ay) * aby) / ab2, 0.0), 1.0)
-        return bool((np.hypot(ax + t * abx - x, ay + t * aby - y) <= self._rhw).any())
+        return bool((onto_pieces(self._road_pieces, x, y)[1] <= self._rhw).any())
 
     def nearest_lane(self, x: float, y: float, heading: float | None = None) -> tuple[Segment, float, float]:
         """(lane, arc length along it, distance) of the lane nearest (x, y); with ``heading``, lanes
@@ -275,6 +268,26 @@ class RoadNetwork:
         i = int(np.argmin(d))
         seg = self.segments[int(self._lseg[i])]
         return seg, float(self._lcum[i] + t[i] * math.sqrt(L2[i])), float(d[i])
+
+
+# ---- a point against many polyline pieces (every control step: the on-road test, the planner) ----------
+
+
+def piece_columns(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The pieces a[i] -> b[i] (N x 2 each) as columns (ax, ay, abx, aby, squared length floored at 1e-12), worked
+    out once for ``onto_pieces``: per query, np.stack and np.einsum over (N, 2) arrays cost more than the
+    arithmetic. Slices of every column (``c[lo:hi]``) are the pieces lo..hi."""
+    ab = b - a
+    return (a[:, 0].copy(), a[:, 1].copy(), ab[:, 0].copy(), ab[:, 1].copy(),
+            np.maximum(ab[:, 0] * ab[:, 0] + ab[:, 1] * ab[:, 1], 1e-12))
+
+
+def onto_pieces(pieces: tuple[np.ndarray, ...], x: float, y: float) -> tuple[np.ndarray, np.ndarray]:
+    """(t, distance) of (x, y) to each of ``piece_columns``' pieces: t in [0, 1] along the piece to the nearest
+    point, and the distance to that point."""
+    ax, ay, abx, aby, ab2 = pieces
+    t = np.minimum(np.maximum(((x - ax) * abx + (y - ay) * aby) / ab2, 0.0), 1.0)  # np.clip's dispatch costs more
+    return t, np.hypot(ax + t * abx - x, ay + t * aby - y)
 
 
 # ---- obstacles against the scooter's corridor ----------------------------------------------------
