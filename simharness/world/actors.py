@@ -22,7 +22,7 @@ from ..errors import SimError
 from .kinematics import idm_free, leader_accel, pad_samples
 from .layout import Obstacle
 from .roads import RoadNetwork
-from .vehicles import LEADER_LATERAL_M, LOOKAHEAD_M, IDMParams, LanePath, Vehicle, pose_on
+from .vehicles import LEADER_LATERAL_M, LOOKAHEAD_M, IDMParams, LanePath, Vehicle
 from .walkers import IN_THE_WAY_AHEAD_M, IN_THE_WAY_SIDE_M, PED_HEIGHT, PED_RADIUS, Pedestrian, Sidewalks
 
 #: Actors this close to the scooter (m), at the start or the end of a control step, are moved every physics
@@ -398,8 +398,7 @@ class Traffic:
         """(x, y, yaw) rows of actors ``ids`` at their arc length now. Scalar ``pose_on`` per actor: a bank of all
         polylines searched at once measured 282 us a step against 129 us for this at 30 actors (481 vs 426 at
         122): a bisect per actor is cheaper than the two dozen numpy calls that replace it."""
-        actors = self.actors
-        return np.array([pose_on(*actors[i].pose_lists(), actors[i].s) for i in ids.tolist()], float).reshape(-1, 3)
+        return np.array([self.actors[i].pose() for i in ids.tolist()], float).reshape(-1, 3)
 
     def substep(self, k: int) -> None:
         if not self._near:

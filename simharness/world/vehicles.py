@@ -190,7 +190,3 @@ class Vehicle:
 
     def pose(self) -> tuple[float, float, float]:
         return self.path.pose(self.s)
-
-    def pose_lists(self) -> tuple[list, list, list]:
-        """Its path as the plain lists ``pose_on`` takes."""
-        return self.path._lists

@@ -203,10 +203,6 @@ class Pedestrian:
     def pose(self) -> tuple[float, float, float]:
         return pose_on(*self._lists, self.s)
 
-    def pose_lists(self) -> tuple[list, list, list]:
-        """Its path as the plain lists ``pose_on`` takes."""
-        return self._lists
-
 
 def crosswalk_path(cw: Crosswalk, sidewalk_m: float, start_side: int) -> np.ndarray:
     """A scenario walker's path straight over crosswalk ``cw``, from the sidewalk on ``start_side``
