@@ -118,7 +118,8 @@ def summarise(tot: dict) -> dict:
 
 def _export(rev: str, into: Path, name: str = "edgebc_before") -> None:
     """The packages of ``rev`` laid out under ``into`` as an importable package ``name``: ``edgebc.`` in its
-    imports becomes ``name.``, so it loads beside this tree's ``edgebc`` (put ``into`` on sys.path)."""
+    imports becomes ``name.``, so it loads beside this tree's ``edgebc`` (put ``into`` on sys.path). With
+    ``name="edgebc"`` it is that revision's edgebc, for a process given ``into`` as its PYTHONPATH."""
     import re
 
     blob = subprocess.run(["git", "-C", str(REPO), "archive", rev, *PACKAGES], check=True, capture_output=True).stdout
@@ -147,7 +148,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="4 routes instead of 12")
     ap.add_argument("--routes", type=int, default=None, help="routes to drive (default 12; quick 4)")
     ap.add_argument("--traffic", default="busy", help="density of the run with actors (default busy)")
-    ap.add_argument("--before", metavar="REV", help="also measure git revision REV, route by route in turn")
+    ap.add_argument("--before", metavar="REV",
+                    help="also measure git revision REV in the same process, a control step of each in turn")
     ap.add_argument("--collect-frames", type=int, default=None, help="edge-collect frames per run (1000; quick 300)")
     ap.add_argument("--worker-collect", type=int, help=argparse.SUPPRESS)  # internal: collect this many frames
     args = ap.parse_args(argv)
@@ -165,11 +167,8 @@ def main(argv=None) -> int:
             _export(args.before, Path(tmp))
             sys.path.insert(0, tmp)
             tot = measure(routes, args.traffic, ("edgebc_before", "edgebc"), load)
-            old = tmp + "/plain"
-            subprocess.run(["git", "-C", str(REPO), "archive", "-o", tmp + "/rev.tar", args.before, *PACKAGES],
-                           check=True)
-            with tarfile.open(tmp + "/rev.tar") as tar:
-                tar.extractall(Path(old) / "edgebc", filter="data")
+            old = tmp + "/plain"  # edge-collect runs in its own process: there the revision is plain edgebc
+            _export(args.before, Path(old), name="edgebc")
             collecting = {v: _collect_worker(frames, args.traffic, path) for v, path in (("before", old),
                                                                                         ("after", None))}
         versions = {"before": summarise(tot["edgebc_before"]), "after": summarise(tot["edgebc"])}
