@@ -63,8 +63,9 @@ STOP_SIGN_ZONE_M = 4.0
 STOP_SPEED = 0.1
 #: A stop becomes active (its disc drawn, the expert braking) when the front of the deck is within the
 #: scooter's braking distance from its speed now (``ScooterSpec.braking_distance``, ramps included), plus one
-#: control period (a stop is seen up to one period late), plus this margin before the stop point. The scooter
-#: then halts 0.8-1.4 m before the line, inside the 4 m stop-sign zone, whatever its speed: the line is met
+#: control period (a stop is seen up to one period late), plus what the scooter covers before a command lands
+#: when the loop has an action latency (``_until_command_lands``), plus this margin before the stop point. The
+#: scooter then halts 0.8-1.4 m before the line, inside the 4 m stop-sign zone, whatever its speed: the line is met
 #: by braking earlier, not harder. Once braking for a stop, it stays active while the scooter moves (the
 #: braking distance shrinks as it slows) and, at rest, while it is within ``STOP_HOLD_M`` of the line.
 STOP_MARGIN_M = 0.8
@@ -349,8 +350,22 @@ class DrivingEnv(gym.Env):
 
     def stop_reach_m(self, speed: float) -> float:
         """How far before a stop point a stop must become active for the nominal scooter to halt short of it."""
-        braking = self.scooter_spec.braking_distance(speed, self.world.scooter.a_cmd)
-        return braking + speed / self.control_hz + STOP_MARGIN_M
+        ahead, speed, accel = self._until_command_lands(speed)
+        braking = self.scooter_spec.braking_distance(speed, accel)
+        return ahead + braking + speed / self.control_hz + STOP_MARGIN_M
+
+    def _until_command_lands(self, speed: float) -> tuple[float, float, float]:
+        """(metres covered, speed, acceleration) by the time a command given now lands, ``action_latency_s``
+        later: until then the scooter goes on under the command in force (a planner that knows its device's
+        latency plans its stops with it). Nothing changes without latency, so that world is the same to the bit."""
+        lat = self.action_latency_s
+        if lat <= 0.0:
+            return 0.0, speed, self.world.scooter.a_cmd
+        spec = self.scooter_spec
+        a0 = max(self.world.scooter.a_cmd, 0.0)
+        # The worst case for a stop: the command in force keeps ramping the motor up (at its jerk, else a step).
+        a1 = spec.max_accel if spec.service_jerk is None else min(spec.max_accel, a0 + spec.service_jerk * lat)
+        return speed * lat + (2.0 * a0 + a1) * lat * lat / 6.0, speed + 0.5 * (a0 + a1) * lat, a1
 
     def _active_stop(self, s: float, speed: float) -> RouteStop | None:
         front = s + self.scooter_spec.deck_length / 2
@@ -377,7 +392,8 @@ class DrivingEnv(gym.Env):
                 continue
             if i not in self._commit:
                 # At yellow (or a red first seen in the window) decide once: stop if the rider's brake can make it.
-                need = self.scooter_spec.braking_distance(speed) + speed / self.control_hz + 0.3
+                ahead, v_land, _ = self._until_command_lands(speed)
+                need = ahead + self.scooter_spec.braking_distance(v_land) + v_land / self.control_hz + 0.3
                 self._commit[i] = "stop" if (light == "red" and ds > 0) or ds > need else "go"
             if self._commit[i] == "stop":
                 self._braking.add(i)

@@ -111,6 +111,18 @@ def test_running_a_red_light_is_an_infraction():
     assert waiting[-1]["expert_action"] == Action.STOP
 
 
+@pytest.mark.parametrize("latency_s, start_x", [(0.1, -15.5), (0.1, -12.0), (0.1, -10.0), (0.2, -30.0), (0.2, -12.0)])
+def test_with_action_latency_the_expert_still_halts_before_a_stop_sign_line(latency_s, start_x):
+    """A stop must become active earlier by what the scooter covers before the command lands: planned as if
+    the brake came on at once, the expert ran these signs at one and two control periods of latency, while
+    the jerk-limited brake was still ramping out the acceleration in force."""
+    with DrivingEnv(t_junction("stop_sign"), action_latency_s=latency_s) as env:
+        infos = _run(env, options={"route": ((start_x, -1.75), (40.0, -1.75))})
+    assert infos[-1]["termination"] == "goal"
+    assert [e["kind"] for i in infos for e in i["events"]] == []
+    assert min(i["speed"] for i in infos[20:]) < 0.1  # it did stop
+
+
 def test_action_latency_holds_the_previous_action():
     with DrivingEnv(t_junction(), action_latency_s=0.25) as env:
         env.reset(options={"route": ROUTE})
