@@ -1,5 +1,5 @@
 """edge-run --sweep: the command line becomes an edge-sweep with one row per swept value (table, JSON, PNG);
-latency reaches the episodes (a stop-sign street's compliance does not improve with it); ``--profile all`` is
+latency reaches the episodes (and the stops, planned with it, still serve a stop-sign street's signs); ``--profile all`` is
 every packaged profile; bad axes are one line; a resume runs nothing new; edge-sweep takes --controls and the
 trust flags."""
 from __future__ import annotations
@@ -38,7 +38,7 @@ def street_suite(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def latency_sweep(street_suite, tmp_path_factory):
-    """The expert on the stop-sign street at 0 and 300 ms: at 300 ms its stop comes too late for the line."""
+    """The expert on the stop-sign street at 0 and 300 ms of action latency."""
     out = tmp_path_factory.mktemp("sweep") / "out"
     rc = main(["--expert", "--suite", str(street_suite), "--sweep", "latency=0,300", "--out", str(out),
                "--workers", "2"])
@@ -61,14 +61,17 @@ def test_a_latency_sweep_writes_one_row_per_value_a_table_and_a_plot(latency_swe
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 2
 
 
-def test_higher_latency_does_not_improve_stop_sign_compliance(latency_sweep):
+def test_latency_reaches_the_episodes_and_the_stops_are_planned_with_it(latency_sweep):
     rows = json.loads((latency_sweep / "results.json").read_text())["rows"]
     by = {r["latency"]: r for r in rows}
-    # the expert serves every sign when its stop takes effect at once, and runs them when it comes 300 ms late
+    assert by[300.0]["latency_ms_used"] == 300.0
+    episodes = [json.loads(line) for line in (latency_sweep / "episodes.jsonl").read_text().splitlines()]
+    steps = {e["axes"]["latency"]: e["episode"]["steps"] for e in episodes}
+    assert steps[300.0] != steps[0.0]  # the late commands drove a different episode
+    # a stop becomes active earlier by what the scooter covers before the command lands, so the expert serves
+    # every sign 300 ms late as it does at once (it ran them before the reach counted the latency)
     assert by[0.0]["stop_sign_violation_pct"] == 0.0
-    assert by[300.0]["stop_sign_violation_pct"] >= by[0.0]["stop_sign_violation_pct"]
-    assert by[300.0]["stop_sign_violation_pct"] > 0.0
-    assert by[300.0]["driving_score"] < by[0.0]["driving_score"]
+    assert by[300.0]["stop_sign_violation_pct"] == 0.0
 
 
 def test_resume_runs_nothing_new(latency_sweep, street_suite, capsys):

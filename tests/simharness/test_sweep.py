@@ -1,7 +1,7 @@
 """edge-sweep on the process backend: a tiny sweep writes its table, plots and records; --resume keeps finished
 episodes and runs only the rest; an episode that raises is recorded and the sweep goes on; a bad sweep file or
-output folder is one line, exit 2; new axes plug in by registration. Episodes are short (a 3 s time limit), in a
-town whose routes start outside its slow zones (at a zone's walking pace, latency changes nothing in 3 s)."""
+output folder is one line, exit 2; new axes plug in by registration. Episodes are short (a 5 s time limit), in a
+town whose routes start outside its slow zones (at a zone's walking pace, latency changes nothing in 5 s)."""
 from __future__ import annotations
 
 import csv
@@ -27,7 +27,7 @@ routes_per_town = 1
 [axes]
 latency_ms = [0, 300]
 [run]
-max_time_s = 3
+max_time_s = 5
 """
 
 
@@ -58,7 +58,8 @@ def test_a_sweep_writes_one_row_per_combination_and_every_record(tiny):
     rows = list(csv.DictReader((out / "results.csv").open()))
     assert [r["latency_ms"] for r in rows] == ["0.0", "300.0"]
     assert all(r["seeds"] == "2" and r["episodes"] == "2" for r in rows)
-    # 3 s at 300 ms latency covers less of the route than 3 s at 0 ms: the axis reaches the episodes
+    # the axis reaches the episodes: the route that brakes within 5 s brakes for it from further out at 300 ms,
+    # where its stop is planned with the latency (a route that only accelerates covers the same ground either way)
     recs = list(records(out).values())
     dist = {lat: [r["episode"]["distance_m"] for r in recs if r["axes"]["latency_ms"] == lat] for lat in (0.0, 300.0)}
     assert all(d > 0 for d in dist[0.0]) and dist[0.0] != dist[300.0]
