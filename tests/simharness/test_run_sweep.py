@@ -1,7 +1,7 @@
 """edge-run --sweep: the command line becomes an edge-sweep with one row per swept value (table, JSON, PNG);
-latency reaches the episodes (and the stops, planned with it, still serve a stop-sign street's signs); ``--profile all`` is
-every packaged profile; bad axes are one line; a resume runs nothing new; edge-sweep takes --controls and the
-trust flags."""
+latency reaches the episodes (and the stops, planned with it, still serve a stop-sign street's signs);
+``--profile all`` is every packaged profile; bad axes are one line; a resume runs nothing new; edge-sweep takes
+--controls and the trust flags."""
 from __future__ import annotations
 
 import json
