@@ -1,0 +1,47 @@
+"""bench.trace_episode: an episode traced again from its results.json is the episode the judge scored (same steps,
+same end), and a bad results file or episode id is one line, exit 2."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+pytest.importorskip("edgebc.simharness.env")
+
+from bench.trace_episode import main, trace  # noqa: E402
+from edgebc.simharness.judge.evaluate import main as edge_run  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def judged(tmp_path_factory):
+    """The perceived rule driving one crosswalk episode among light traffic to its end, judged by edge-run."""
+    out = tmp_path_factory.mktemp("trace") / "run"
+    rc = edge_run(["--expert", "--expert-sees", "tracks-held", "--routes", "1", "--scenario", "pedestrian_crossing",
+                   "--traffic", "light", "--no-plots", "--workers", "1", "--out", str(out)])
+    assert rc == 0
+    return json.loads((out / "results.json").read_text()), out / "results.json"
+
+
+def test_the_traced_episode_is_the_judged_one(judged):
+    res, _ = judged
+    ep = res["episodes"][0]
+    tr = trace(res, ep["id"])
+    # it ends where the judge ended it: at its first collision, or at the same step with the same ending (the
+    # privileged expert, a different driver, ends this route some 600 steps sooner)
+    if ep["collisions"]:
+        assert tr["end"]["collisions"] and tr["end"]["t"] == pytest.approx(ep["collisions"][0]["t"])
+    else:
+        assert (len(tr["steps"]), tr["end"]["termination"]) == (ep["steps"], ep["termination"])
+    # the rule on the tracks is this run's driver: its traced own action is the command (no hold, no filter)
+    assert all(r["own"] == r["command"] for r in tr["steps"])
+    assert any(r["walker_m"] is not None for r in tr["steps"])  # the scenario's walker is in the trace
+
+
+def test_bad_input_is_one_line_and_exit_2(judged, tmp_path, capsys):
+    _, path = judged
+    assert main([str(tmp_path / "missing.json"), "x"]) == 2
+    (tmp_path / "other.json").write_text('{"rows": []}')
+    assert main([str(tmp_path / "other.json"), "x"]) == 2
+    assert main([str(path), "no-such-episode"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(line.startswith("trace_episode: ") for line in err)
