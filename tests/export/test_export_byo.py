@@ -44,8 +44,13 @@ def test_onnx_classifier_with_a_class_mapping_round_trips_in_int8(tmp_path):
     cols, bias = _toy_classifier(tmp_path / "m.onnx")
     calib = write_dataset(tmp_path / "calib", n=64, episodes=2, seed=4)
     out = tmp_path / "b"
+    # The gate is set to the int8 tolerance this test asserts below (95 %): at the default 99 % one of the 64
+    # calibration frames decides, and whether it flips depends on the installed numerics (a fresh install on
+    # 2026-12-21, onnxruntime 1.32.0, onnx 1.24.0, numpy 2.4.6, got 63 of 64; earlier installs 64). What is under
+    # test is the class mapping and the folding.
     assert main(["--onnx", str(tmp_path / "m.onnx"), "--classes", "right,-,fwd,left,stop", "--input-spec",
-                 "64x64,view=bev,scale=unit", "--int8", "--calib", str(calib), "--out", str(out)]) == 0
+                 "64x64,view=bev,scale=unit", "--int8", "--calib", str(calib), "--out", str(out),
+                 "--min-agreement", "0.95"]) == 0
     m = read_manifest(out)
     assert (m["kind"], m["precision"], m["image_spec"]["view"]) == ("onnx", "int8", "bev")
     assert m["model"]["class_index"] == [2, 3, 0, 4] and m["model"]["outputs"] == "logits"
