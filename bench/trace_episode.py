@@ -5,9 +5,10 @@ perceived tracks, and the nearest walker, true and tracked.
 
     python -m bench.trace_episode OUT/results.json EPISODE_ID [--window 8] [--json FILE]
 
-The run is rebuilt from ``results.json`` (its config and suite), so the episode is the one the judge scored: the
-same seed, latency, perception and wrappers. Reading the experts does not change the episode (neither keeps
-state the drive depends on). This is how the README's traced contacts were found.
+The run is rebuilt from ``results.json`` (its config and suite) and driven through the judge's own loop
+(``run_episode``), so the episode is the one the judge scored: the same seed, latency (fixed, per frame or
+replayed), perception and wrappers. Reading the experts does not change the episode (neither keeps state the
+drive depends on). This is how the README's traced contacts were found.
 """
 from __future__ import annotations
 
@@ -18,14 +19,14 @@ import math
 import sys
 from pathlib import Path
 
+from edgebc.runtime.actions import ACTIONS, Action
 from edgebc.runtime.atomic import atomic_write_json
 from edgebc.simharness.judge.drivers import make_driver
-from edgebc.simharness.judge.episode import env_kwargs
+from edgebc.simharness.judge.episode import run_episode
 from edgebc.simharness.judge.runconfig import RunConfig
-from edgebc.simharness.judge.suite import Suite, make_env
+from edgebc.simharness.judge.suite import Suite
 
-ACTION_LETTERS = "FLRS"  # forward, left, right, stop (ids 0-3)
-STOP = 3
+ACTION_LETTERS = "".join(name[0].upper() for name in ACTIONS)  # F, L, R, S in id order
 
 
 def _innermost(driver):
@@ -43,13 +44,14 @@ def _nearest(xy, items, kind: str):
 
 
 def trace(results: dict, episode_id: str) -> dict:
-    """Drive ``episode_id`` of an edge-run ``results`` dict again and return its steps and how it ended."""
+    """Drive ``episode_id`` of an edge-run ``results`` dict again, through the judge's own loop
+    (``run_episode``), and return its steps up to its first collision, that collision and how it ended."""
     fields = {f.name for f in dataclasses.fields(RunConfig)}
     cfg = RunConfig(**{k: v for k, v in results["config"].items() if k in fields})
+    cfg = dataclasses.replace(cfg, plots=False, video=False, rerun=None)
     cases = [c for c in Suite.from_dict(results["suite"]).cases if c.id == episode_id]
     if not cases:
         raise KeyError(episode_id)
-    case = cases[0]
     driver = make_driver(cfg)
     inner = _innermost(driver)
     own: dict = {}
@@ -61,34 +63,28 @@ def trace(results: dict, episode_id: str) -> dict:
         return action, lat
 
     inner.decide = spy
-    env = make_env(case, **env_kwargs(cfg))
-    steps, end = [], {}
-    try:
-        if hasattr(driver, "reset"):
-            driver.reset()
-        obs, info = env.reset(seed=case.seed, options=case.reset_options())
-        while True:
-            action, _ = driver.decide(obs, env)
-            st = env.state
-            probs = own.get("probs")
-            walker, walker_id = _nearest((st.x, st.y), info.get("actors", []), "pedestrian")
-            track, _ = _nearest((st.x, st.y), info.get("tracks", []), "pedestrian")
-            steps.append({
-                "t": round(env.t, 2), "speed": round(st.speed, 3), "s": round(st.s, 2),
-                "own": own.get("action"), "p_stop": None if probs is None else round(float(probs[STOP]), 3),
-                "command": action, "expert": int(env.expert_action()),
-                "rule_on_tracks": int(env.perceived_expert_action(False)),
-                "walker_m": None if walker is None else round(walker, 2), "walker_id": walker_id,
-                "walker_track_m": None if track is None else round(track, 2),
-            })
-            obs, _r, terminated, truncated, info = env.step(action)
-            hits = [e for e in info.get("events", []) if e.get("kind") == "collision"]
-            if hits or terminated or truncated:
-                end = {"t": round(env.t, 2), "termination": env.termination or ("timeout" if truncated else None),
-                       "collisions": hits}
-                break
-    finally:
-        env.close()
+    steps = []
+
+    def record(env, info, action):
+        st = env.state
+        probs = own.get("probs")
+        walker, walker_id = _nearest((st.x, st.y), info.get("actors", []), "pedestrian")
+        track, _ = _nearest((st.x, st.y), info.get("tracks", []), "pedestrian")
+        steps.append({
+            "t": round(env.t, 2), "speed": round(st.speed, 3), "s": round(st.s, 2),
+            "own": own.get("action"), "p_stop": None if probs is None else round(float(probs[Action.STOP]), 3),
+            "command": action, "expert": int(env.expert_action()),
+            "rule_on_tracks": int(env.perceived_expert_action(False)),
+            "walker_m": None if walker is None else round(walker, 2), "walker_id": walker_id,
+            "walker_track_m": None if track is None else round(track, 2),
+        })
+
+    episode = run_episode(cases[0], cfg, driver, on_decide=record)["episode"]
+    hits = sorted(episode["collisions"], key=lambda c: float(c.get("t", 0.0)))[:1]
+    if hits:  # the steps decided before the collision's step landed
+        steps = [r for r in steps if r["t"] < hits[0]["t"] - 1e-6]
+    end = {"t": round(hits[0]["t"] if hits else episode["time_s"], 2), "termination": episode["termination"],
+           "collisions": hits}
     return {"episode": episode_id, "config": cfg.to_dict(), "end": end, "steps": steps}
 
 

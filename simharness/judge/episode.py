@@ -61,9 +61,12 @@ def scooter_for(cfg: RunConfig):
     return ScooterSpec(**cfg.scooter_model) if cfg.scooter_model else scooter_preset(cfg.scooter)
 
 
-def run_episode(case: RouteCase, cfg: RunConfig, driver, out_dir: Path | None = None, env=None) -> dict:
+def run_episode(case: RouteCase, cfg: RunConfig, driver, out_dir: Path | None = None, env=None,
+                on_decide=None) -> dict:
     """Drive one route to its end and score it. Returns ``{"episode": ..., "timing": ...}``; the episode part
-    depends only on the case and the config, the timing part is wall-clock measurement."""
+    depends only on the case and the config, the timing part is wall-clock measurement. ``on_decide(env, info,
+    action)``, if given, is called each step between the decision and the step (``info`` the one the decision
+    saw): a tracer's view of the judged loop itself (``bench.trace_episode``)."""
     own_env = env is None
     if own_env:
         env = make_env(case, **env_kwargs(cfg))
@@ -98,6 +101,8 @@ def run_episode(case: RouteCase, cfg: RunConfig, driver, out_dir: Path | None = 
             elif replay is not None:
                 replayed_ms.append(replay.draw_ms(replay_rng))
                 env.action_latency_s = replayed_ms[-1] / 1000.0
+            if on_decide is not None:
+                on_decide(env, info, action)
             obs, _reward, terminated, truncated, info = env.step(action)
             if "pose_error_m" in info:
                 pose_err.append(info["pose_error_m"])
