@@ -21,6 +21,7 @@ from pathlib import Path
 
 from edgebc.runtime.actions import ACTIONS, Action
 from edgebc.runtime.atomic import atomic_write_json
+from edgebc.runtime.cli import progress
 from edgebc.simharness.judge.drivers import make_driver
 from edgebc.simharness.judge.episode import run_episode
 from edgebc.simharness.judge.runconfig import RunConfig
@@ -64,6 +65,8 @@ def trace(results: dict, episode_id: str) -> dict:
 
     inner.decide = spy
     steps = []
+    judged = next((e for e in results.get("episodes", []) if e.get("id") == episode_id), {})
+    bar = progress(desc=f"tracing {episode_id}", total=judged.get("steps"), unit="step")
 
     def record(env, info, action):
         st = env.state
@@ -78,8 +81,10 @@ def trace(results: dict, episode_id: str) -> dict:
             "walker_m": None if walker is None else round(walker, 2), "walker_id": walker_id,
             "walker_track_m": None if track is None else round(track, 2),
         })
+        bar.update(1)
 
-    episode = run_episode(cases[0], cfg, driver, on_decide=record)["episode"]
+    with bar:
+        episode = run_episode(cases[0], cfg, driver, on_decide=record)["episode"]
     hits = sorted(episode["collisions"], key=lambda c: float(c.get("t", 0.0)))[:1]
     if hits:  # the steps decided before the collision's step landed
         steps = [r for r in steps if r["t"] < hits[0]["t"] - 1e-6]
