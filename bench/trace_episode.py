@@ -22,11 +22,14 @@ from pathlib import Path
 from edgebc.runtime.actions import ACTIONS, Action
 from edgebc.runtime.atomic import atomic_write_json
 from edgebc.runtime.cli import progress
+from edgebc.runtime.outputs import FileKind, OutputError, check_output_file
 from edgebc.simharness.judge.drivers import make_driver
 from edgebc.simharness.judge.episode import run_episode
 from edgebc.simharness.judge.runconfig import RunConfig
 from edgebc.simharness.judge.suite import Suite
 
+#: What ``--json`` writes, recognised in an earlier file by its format field (anything else is refused).
+TRACE_FILE = FileKind("episode trace", "edgebc.episode-trace")
 ACTION_LETTERS = "".join(name[0].upper() for name in ACTIONS)  # F, L, R, S in id order
 
 
@@ -90,7 +93,7 @@ def trace(results: dict, episode_id: str) -> dict:
         steps = [r for r in steps if r["t"] < hits[0]["t"] - 1e-6]
     end = {"t": round(hits[0]["t"] if hits else episode["time_s"], 2), "termination": episode["termination"],
            "collisions": hits}
-    return {"episode": episode_id, "config": cfg.to_dict(), "end": end, "steps": steps}
+    return {"format": TRACE_FILE.format, "episode": episode_id, "config": cfg.to_dict(), "end": end, "steps": steps}
 
 
 def table(tr: dict, window_s: float) -> str:
@@ -118,8 +121,16 @@ def main(argv=None) -> int:
     ap.add_argument("results", type=Path, help="an edge-run --out folder's results.json")
     ap.add_argument("episode", help="the episode id, as in results.json (e.g. pedestrian_crossing-t1001-r02)")
     ap.add_argument("--window", type=float, default=8.0, help="seconds before the end to print (default 8)")
-    ap.add_argument("--json", type=Path, default=None, help="also write every step of the trace to this file")
+    ap.add_argument("--json", type=Path, default=None, help="also write every step of the trace to this file (an "
+                    "existing file is replaced only if it is an earlier trace)")
+    ap.add_argument("--force", action="store_true", help="let --json replace a file that is not an earlier trace")
     args = ap.parse_args(argv)
+    if args.json:
+        try:
+            check_output_file(args.json, TRACE_FILE, inputs=[args.results], force=args.force, flag="--json")
+        except OutputError as e:
+            print(f"trace_episode: {e}", file=sys.stderr)
+            return 2
     try:
         results = json.loads(args.results.read_text())
     except (OSError, ValueError) as e:

@@ -1,5 +1,5 @@
 """bench.trace_episode: an episode traced again from its results.json is the episode the judge scored (same steps,
-same end), and a bad results file or episode id is one line, exit 2."""
+same end); a bad results file or episode id is one line, exit 2; --json never replaces a file it did not write."""
 from __future__ import annotations
 
 import json
@@ -8,7 +8,7 @@ import pytest
 
 pytest.importorskip("edgebc.simharness.env")
 
-from bench.trace_episode import main, trace  # noqa: E402
+from bench.trace_episode import main  # noqa: E402
 from edgebc.simharness.judge.evaluate import main as edge_run  # noqa: E402
 
 
@@ -22,10 +22,12 @@ def judged(tmp_path_factory):
     return json.loads((out / "results.json").read_text()), out / "results.json"
 
 
-def test_the_traced_episode_is_the_judged_one(judged):
-    res, _ = judged
+def test_the_traced_episode_is_the_judged_one(judged, tmp_path):
+    res, path = judged
     ep = res["episodes"][0]
-    tr = trace(res, ep["id"])
+    assert main([str(path), ep["id"], "--json", str(tmp_path / "trace.json")]) == 0
+    tr = json.loads((tmp_path / "trace.json").read_text())
+    assert tr["format"] == "edgebc.episode-trace" and tr["episode"] == ep["id"]
     # it ends where the judge ended it: at its first collision, or at the same step with the same ending (the
     # privileged expert, a different driver, ends this route some 600 steps sooner)
     if ep["collisions"]:
@@ -43,5 +45,10 @@ def test_bad_input_is_one_line_and_exit_2(judged, tmp_path, capsys):
     (tmp_path / "other.json").write_text('{"rows": []}')
     assert main([str(tmp_path / "other.json"), "x"]) == 2
     assert main([str(path), "no-such-episode"]) == 2
+    # --json onto a file it did not write, or onto its own input, is refused before any work, the file intact
+    (tmp_path / "notes.json").write_text('{"mine": 1}')
+    assert main([str(path), "x", "--json", str(tmp_path / "notes.json")]) == 2
+    assert (tmp_path / "notes.json").read_text() == '{"mine": 1}'
+    assert main([str(path), "x", "--json", str(path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 3 and all(line.startswith("trace_episode: ") for line in err)
+    assert len(err) == 5 and all(line.startswith("trace_episode: ") for line in err)
