@@ -13,7 +13,7 @@ from edgebc.bc.checkpoint import XGB_HEAD
 from edgebc.runtime import manifest
 from edgebc.runtime.cli import ArgumentParser, float_in, int_in, progress, run_cli
 from edgebc.runtime.outputs import OutputKind, check_output_dir
-from edgebc.runtime.stop_hold import CREEP_SPEED_MPS, HOLD_S, STANDOFF_S, SURE_STOP
+from edgebc.runtime.stop_hold import CREEP_SPEED_MPS, HOLD_S, LEAD_S, STANDOFF_S, SURE_STOP
 from edgebc.runtime.tables import markdown_table
 
 from . import byo
@@ -97,6 +97,14 @@ def build_parser() -> ArgumentParser:
         help="with --stop-hold: the hold's standoff release, so a wait ends: after S s (default %(const)s) stood "
         f"below the creep speed, a stop with p(stop) < {SURE_STOP:g} is asked again of the frame with its tracks "
         "erased, and the scooter edges on as that answer says (edge-run --stop-hold-standoff)",
+    )
+    p.add_argument(
+        "--stop-hold-lead",
+        metavar="S",
+        default=None,
+        help=f"with --stop-hold: the creep test reads the speed S s ahead at the present acceleration (default "
+        f"{LEAD_S:g}; 0: the speed as it is), so a scooter pulling away is held before its brake's ramp lets it "
+        "overshoot the creep speed (edge-run --stop-hold-lead)",
     )
     p.add_argument("--json", action="store_true", help="print the manifest as JSON instead of the summary table")
     byo.add_arguments(p)

@@ -25,8 +25,8 @@ class ExportOptions:
     name: str | None = None
     sign_key: Any = None  # an Ed25519 private-key file, or a loaded key
     compile_trees: bool = True
-    #: The manifest's ``stop_hold`` section ({"hold_s", "creep_speed_mps"[, "standoff_s", "sure_stop"]}, from
-    #: ``--stop-hold``); None: none.
+    #: The manifest's ``stop_hold`` section ({"hold_s", "creep_speed_mps"[, "standoff_s", "sure_stop"]
+    #: [, "lead_s"]}, from ``--stop-hold``); None: none.
     stop_hold: dict | None = None
     on_step: Callable[[str], None] | None = None
 
@@ -64,25 +64,30 @@ def stop_hold_from_args(args) -> dict | None:
     without ``--stop-hold``. A bad value is an ExportError naming it."""
     from edgebc.runtime.stop_hold_config import (
         CREEP_SPEED_MPS,
+        LEAD_NEEDS_HOLD,
+        LEAD_S,
         SPEED_NEEDS_HOLD,
         STANDOFF_NEEDS_HOLD,
         SURE_STOP,
         StopHoldError,
+        check_lead,
         check_settings,
         check_standoff,
     )
 
     hold, speed = getattr(args, "stop_hold", None), getattr(args, "stop_hold_speed", None)
-    standoff = getattr(args, "stop_hold_standoff", None)
+    standoff, lead = getattr(args, "stop_hold_standoff", None), getattr(args, "stop_hold_lead", None)
     if hold is None:
-        if speed is not None or standoff is not None:
-            raise ExportError(SPEED_NEEDS_HOLD if speed is not None else STANDOFF_NEEDS_HOLD)
+        if speed is not None or standoff is not None or lead is not None:
+            raise ExportError(SPEED_NEEDS_HOLD if speed is not None else
+                              STANDOFF_NEEDS_HOLD if standoff is not None else LEAD_NEEDS_HOLD)
         return None
     try:
         hold_s, creep = check_settings(hold, CREEP_SPEED_MPS if speed is None else speed)
         section = {"hold_s": hold_s, "creep_speed_mps": creep}
         if standoff is not None:
             section |= dict(zip(("standoff_s", "sure_stop"), check_standoff(standoff, SURE_STOP)))
+        section["lead_s"] = check_lead(LEAD_S if lead is None else lead)
     except StopHoldError as e:
         raise ExportError(str(e)) from None
     return section

@@ -14,6 +14,17 @@ rule's labels could not learn the hold from one frame (83.9 % held-out accuracy,
 defaults are the same figures as that rule's (``HOLD_S``, ``CREEP_SPEED_MPS``). A hold at every speed is worse:
 held at rest, the next stop renews it and the scooter stands for good.
 
+**The creep test looks ahead** (``lead_s``, ``LEAD_S`` = 0.5 s): it compares the creep speed with the speed the
+scooter will have ``lead_s`` from now at its present acceleration (``SpeedAhead``; a falling speed counts as it
+is). A stop slows the scooter only after the loop's latency and the brake's ramp; pulling away at 2 m/s^2 the
+rider scooter gains 0.87 m/s before its brake bites, so a hold that read the speed as it was let go at 1.4 m/s and
+the scooter met the walker it had just stopped for at up to 2.4 m/s. That was the camera bundle's walker contact
+at 100 ms (a walker timed by the scooter's arrival steps out as it pulls away, 4.9 m ahead). With the look-ahead,
+on the 120-episode perceived suite behind the safety filter and the standoff release, the camera bundle at 100 ms
+had 5 episodes at fault instead of 8 and no walker instead of 1 (93.3 % success either way, 3 blocked instead of
+1); ``docs/results/perceived-yielding.md``. A manifest section written before it has no ``lead_s`` and holds as
+it was judged: the speed as it is.
+
 **A wait must always end: the standoff release** (``standoff_s``, off unless given). A one-frame policy trained on
 a flickering teacher stops where its teacher stopped only some of the time: beside a standing walker whose camera
 track jitters, or at a junction where a car waits for the scooter while the scooter waits for the car's noisy
@@ -55,12 +66,14 @@ from .stop_hold_config import (  # noqa: F401 (the hold's settings, re-exported 
     CREEP_SPEED_MPS,
     FIX,
     HOLD_S,
+    LEAD_S,
     MAX_CREEP_SPEED_MPS,
     MAX_HOLD_S,
     STANDOFF_S,
     SURE_STOP,
     StopHoldConfig,
     StopHoldError,
+    check_lead,
     check_settings,
     check_standoff,
 )
@@ -76,6 +89,25 @@ def still_held(t: float, last_t: float, speed: float, hold_s: float, creep_speed
     return not (t - last_t > hold_s + 1e-9 or speed < creep_speed_mps)
 
 
+class SpeedAhead:
+    """The speed the hold compares with the creep speed: ``update(speed, t)`` returns ``speed`` plus ``lead_s``
+    seconds of the acceleration between the last two distinct times (a falling speed adds nothing). A stop asked
+    for now slows the scooter only after the control loop's latency and the brake's ramp, and meanwhile a
+    scooter pulling away keeps gaining speed, so the creep test reads the speed it will have when the brake
+    bites. Calling it again at the same ``t`` repeats the answer."""
+
+    def __init__(self, lead_s: float = 0.0):
+        self.lead_s = lead_s
+        self._v, self._t, self._accel = None, -math.inf, 0.0
+
+    def update(self, speed: float, t: float) -> float:
+        if t > self._t:
+            if self._v is not None:
+                self._accel = max(speed - self._v, 0.0) / (t - self._t)
+            self._v, self._t = speed, t
+        return speed + self._accel * self.lead_s if self.lead_s else speed
+
+
 class StopHold:
     """Any ``Policy`` with its ``stop`` held: ``act(image, speed=..., t=...)`` returns the policy's Decision, or
     ``stop`` with ``intervened=True`` within ``hold_s`` of its last ``stop`` while not slower than the creep speed.
@@ -86,9 +118,10 @@ class StopHold:
 
     def __init__(self, policy: "Policy | None" = None, hold_s: float = HOLD_S,
                  creep_speed_mps: float = CREEP_SPEED_MPS, standoff_s: float | None = None,
-                 sure_stop: float = SURE_STOP):
+                 sure_stop: float = SURE_STOP, lead_s: float = LEAD_S):
         self.policy = policy
         self.hold_s, self.creep_speed_mps = check_settings(hold_s, creep_speed_mps)
+        self.lead_s = check_lead(lead_s)
         self.standoff_s, self.sure_stop = (None, SURE_STOP) if standoff_s is None else check_standoff(standoff_s,
                                                                                                       sure_stop)
         self.name = getattr(policy, "name", "policy")
@@ -99,6 +132,7 @@ class StopHold:
         self._last_stop_t = -math.inf
         self._counted = False
         self._slow_since = math.inf  # when the present run of the policy's stops below the creep speed began
+        self._ahead = SpeedAhead(self.lead_s)
         self.holds = 0
         self.held_frames = 0
         self.released_frames = 0
@@ -119,6 +153,7 @@ class StopHold:
         """Pass ``decision`` (from any source), made at time ``t`` (s, any monotonic clock), through the hold;
         ``clear``: the policy's decision on the same frame without its tracks layer, for the standoff release
         (without it nothing is released)."""
+        ahead = self._ahead.update(speed, t)
         if decision.action_id == STOP:
             if speed >= self.creep_speed_mps:
                 self._slow_since = math.inf
@@ -132,7 +167,7 @@ class StopHold:
             self._last_stop_t, self._counted = t, False
             return decision
         self._slow_since = math.inf
-        if not still_held(t, self._last_stop_t, speed, self.hold_s, self.creep_speed_mps):
+        if not still_held(t, self._last_stop_t, ahead, self.hold_s, self.creep_speed_mps):
             return decision
         self.held_frames += 1
         if not self._counted:  # one hold per stop of the policy, however many steps it holds
@@ -147,7 +182,8 @@ class StopHold:
 
     def settings(self) -> dict:
         """The hold's settings, as results record them (the standoff's only when it is on)."""
-        return StopHoldConfig(self.hold_s, self.creep_speed_mps, self.standoff_s, self.sure_stop).settings()
+        return StopHoldConfig(self.hold_s, self.creep_speed_mps, self.standoff_s, self.sure_stop,
+                              self.lead_s).settings()
 
     def stats(self) -> dict:
         """This drive's counters, as results record them (the standoff's only when it is on)."""

@@ -20,6 +20,12 @@ CREEP_SPEED_MPS = 1.5
 MAX_HOLD_S = 10.0
 #: The highest creep speed accepted (m/s): above it the hold would never hold.
 MAX_CREEP_SPEED_MPS = 20.0
+#: How far ahead (s) the creep test looks at the speed the scooter is gaining (``StopHold``'s ``lead_s``): a stop
+#: slows the scooter only once the loop's latency and the brake's ramp have passed. Pulling away at the rider
+#: scooter's 2 m/s^2, it gains a * period + a^2 / (2 * brake jerk) = 0.2 + 0.67 m/s before its 3 m/s^3 brake
+#: bites on a 0.1 s loop: the speed 0.43 s ahead at that acceleration, rounded up.
+LEAD_S = 0.5
+MAX_LEAD_S = 3.0
 #: With a standoff release: how long (s) the scooter stands below the creep speed under the policy's stops before a
 #: stop it is unsure of lets it edge on.
 STANDOFF_S = 3.0
@@ -31,6 +37,8 @@ STANDOFF_FIX = (f"give the standoff wait in seconds, 0 < S <= {MAX_STANDOFF_S:g}
 #: edge-export's and edge-run's error for ``--stop-hold-speed`` given alone.
 SPEED_NEEDS_HOLD = "--stop-hold-speed needs --stop-hold (it is the speed below which the hold lets go)"
 STANDOFF_NEEDS_HOLD = "--stop-hold-standoff needs --stop-hold (the release is part of the hold)"
+LEAD_FIX = f"give the hold's look-ahead in seconds, 0 <= S <= {MAX_LEAD_S:g}"
+LEAD_NEEDS_HOLD = "--stop-hold-lead needs --stop-hold (it is how far ahead the hold reads the speed)"
 FIX = (f"give the hold in seconds, 0 < H <= {MAX_HOLD_S:g}, and the creep speed in m/s, "
        f"0 <= V <= {MAX_CREEP_SPEED_MPS:g}")
 
@@ -44,10 +52,13 @@ class StopHoldConfig(Struct, forbid_unknown_fields=True, frozen=True):
     #: The standoff release's wait (``edge-export --stop-hold-standoff``); None (a manifest written before it): off.
     standoff_s: Annotated[float, Meta(gt=0, le=MAX_STANDOFF_S)] | None = None
     sure_stop: Annotated[float, Meta(gt=0, le=1)] = SURE_STOP
+    #: The creep test's look-ahead (``LEAD_S``); None (a manifest written before it): 0, the speed as it is.
+    lead_s: Annotated[float, Meta(ge=0, le=MAX_LEAD_S)] | None = None
 
     def settings(self) -> dict:
-        """The ``StopHold`` keyword arguments, as results record them: the standoff's only when it is on."""
-        out = {"hold_s": self.hold_s, "creep_speed_mps": self.creep_speed_mps}
+        """The ``StopHold`` keyword arguments, as results record them: the standoff's only when it is on; the
+        look-ahead always (0 for a section written before it, the hold that bundle was judged with)."""
+        out = {"hold_s": self.hold_s, "creep_speed_mps": self.creep_speed_mps, "lead_s": self.lead_s or 0.0}
         if self.standoff_s is not None:
             out |= {"standoff_s": self.standoff_s, "sure_stop": self.sure_stop}
         return out
@@ -78,3 +89,8 @@ def check_standoff(standoff_s, sure_stop=SURE_STOP) -> tuple[float, float]:
     """``(standoff_s, sure_stop)`` as floats, or ``StopHoldError`` naming the bad one and the fix."""
     return (_checked("standoff wait", standoff_s, MAX_STANDOFF_S, False, STANDOFF_FIX),
             _checked("sure stop", sure_stop, 1.0, False, STANDOFF_FIX))
+
+
+def check_lead(lead_s) -> float:
+    """``lead_s`` as a float in [0, MAX_LEAD_S], or ``StopHoldError`` and the fix."""
+    return _checked("look-ahead", lead_s, MAX_LEAD_S, True, LEAD_FIX)

@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from edgebc.runtime.stop_hold import CREEP_SPEED_MPS, still_held
+from edgebc.runtime.stop_hold import CREEP_SPEED_MPS, LEAD_S, SpeedAhead, still_held
 from edgebc.runtime.stop_hold import HOLD_S as STOP_HOLD_S
 
 #: What the expert yields to (edge-collect, edge-run and the perceived bench take ``--expert-sees``): ``truth``,
@@ -102,17 +102,20 @@ def actor_conflict(route, s_front: float, x: float, y: float, yaw: float, speed:
 class YieldHold:
     """The yielding rule's memory on perceived tracks: ``update(t, stop, speed)`` -> ``stop``, or while none is
     asked for, the last one asked for within ``HOLD_S`` seconds as long as the scooter is not slower than
-    ``CREEP_SPEED``. Calling it again at the same ``t`` repeats the answer."""
+    ``CREEP_SPEED`` (its speed ``lead_s`` ahead at its present acceleration, as the runtime hold reads it:
+    ``edgebc.runtime.stop_hold.SpeedAhead``). Calling it again at the same ``t`` repeats the answer."""
 
-    def __init__(self, hold_s: float = HOLD_S, creep_speed: float = CREEP_SPEED):
-        self.hold_s, self.creep_speed = hold_s, creep_speed
+    def __init__(self, hold_s: float = HOLD_S, creep_speed: float = CREEP_SPEED, lead_s: float = LEAD_S):
+        self.hold_s, self.creep_speed, self.lead_s = hold_s, creep_speed, lead_s
         self.reset()
 
     def reset(self) -> None:
         self.stop, self.t = None, -math.inf
+        self._ahead = SpeedAhead(self.lead_s)
 
     def update(self, t: float, stop, speed: float):
+        ahead = self._ahead.update(speed, t)
         if stop is not None:
             self.stop, self.t = stop, t
             return stop
-        return self.stop if still_held(t, self.t, speed, self.hold_s, self.creep_speed) else None
+        return self.stop if still_held(t, self.t, ahead, self.hold_s, self.creep_speed) else None

@@ -31,10 +31,13 @@ from edgebc.runtime.outputs import check_output_dir, check_output_file
 from edgebc.runtime.stop_hold_config import (
     CREEP_SPEED_MPS,
     HOLD_S,
+    LEAD_NEEDS_HOLD,
+    LEAD_S,
     SPEED_NEEDS_HOLD,
     STANDOFF_NEEDS_HOLD,
     STANDOFF_S,
     SURE_STOP,
+    check_lead,
     check_settings,
     check_standoff,
 )
@@ -205,6 +208,14 @@ def build_parser() -> ArgumentParser:
         "as that answer says (a sure stop, a red light's disc, never); without it, the bundle manifest's "
         "(edge-export --stop-hold-standoff), if any",
     )
+    g.add_argument(
+        "--stop-hold-lead",
+        metavar="S",
+        default=None,
+        help=f"with --stop-hold: the creep test reads the speed S s ahead at the present acceleration (default "
+        f"{LEAD_S:g}; the bundle manifest's with a bare --stop-hold; 0: the speed as it is), so a scooter pulling "
+        "away is held before its brake's ramp lets it overshoot the creep speed",
+    )
     g = BACKEND.add_to(p, title="execution and outputs")
     g.add_argument(
         "--out",
@@ -261,7 +272,8 @@ def _stop_hold(a, policy) -> tuple[dict, str]:
     if a.stop_hold is None:
         return {}, ""
     if a.stop_hold != FROM_MANIFEST:
-        settings, source = {"hold_s": a.stop_hold, "creep_speed_mps": CREEP_SPEED_MPS}, "--stop-hold"
+        settings = {"hold_s": a.stop_hold, "creep_speed_mps": CREEP_SPEED_MPS, "lead_s": LEAD_S}
+        source = "--stop-hold"
     else:
         found = stop_hold_for(policy)
         settings, source = found["stop_hold"], found["stop_hold_source"]
@@ -269,6 +281,8 @@ def _stop_hold(a, policy) -> tuple[dict, str]:
         settings = settings | {"creep_speed_mps": a.stop_hold_speed}
     if a.stop_hold_standoff is not None:
         settings = settings | {"standoff_s": a.stop_hold_standoff, "sure_stop": settings.get("sure_stop", SURE_STOP)}
+    if a.stop_hold_lead is not None:
+        settings = settings | {"lead_s": a.stop_hold_lead}
     return settings, source
 
 
@@ -306,6 +320,10 @@ def _main(argv: Sequence[str] | None) -> int:
         if a.expert:
             raise EvalError("--stop-hold-standoff reads the policy's confidence in its stop; the expert has none")
         a.stop_hold_standoff = check_standoff(a.stop_hold_standoff)[0]
+    if a.stop_hold_lead is not None:
+        if a.stop_hold is None:
+            raise EvalError(LEAD_NEEDS_HOLD)
+        a.stop_hold_lead = check_lead(a.stop_hold_lead)
     if a.stop_hold is not None:  # bad values fail here, before any work; from here on they are floats
         hold_s, creep = check_settings(HOLD_S if a.stop_hold == FROM_MANIFEST else a.stop_hold,
                                        CREEP_SPEED_MPS if a.stop_hold_speed is None else a.stop_hold_speed)

@@ -61,8 +61,8 @@ class RunConfig:
     safety_filter: dict = field(default_factory=dict)  # SafetyFilterConfig fields; {} = no filter, no range sensors
     safety_filter_source: str = ""  # the file, "bundle manifest" or "defaults for this loop"
     range_sensors: dict = field(default_factory=dict)  # the RangeSensorSpec the filter reads
-    #: ``edgebc.runtime.stop_hold.StopHold`` settings (hold_s, creep_speed_mps[, standoff_s, sure_stop]); {} = the
-    #: policy's stops as said
+    #: ``edgebc.runtime.stop_hold.StopHold`` settings (hold_s, creep_speed_mps, lead_s[, standoff_s, sure_stop]);
+    #: {} = the policy's stops as said
     stop_hold: dict = field(default_factory=dict)
     stop_hold_source: str = ""  # "--stop-hold", "bundle manifest" or "defaults"
     rerun: str | None = None  # --rerun: the .rrd file every episode's steps are logged into (judge/rerunlog.py)
@@ -105,9 +105,9 @@ def safety_for_loop(policy, control_hz: float, latency_ms: float) -> dict:
 def stop_hold_for(policy) -> dict:
     """The RunConfig fields of the hold ``edge-run --stop-hold`` (no H) runs for this policy: its bundle manifest's
     ``stop_hold`` section, else the defaults (an expert, ``policy`` None, has no manifest)."""
-    from edgebc.runtime.stop_hold import StopHoldConfig
+    from edgebc.runtime.stop_hold import LEAD_S, StopHoldConfig
 
     section = policy.bundle.manifest.stop_hold if policy is not None else None
     if section is None:
-        return {"stop_hold": StopHoldConfig().settings(), "stop_hold_source": "defaults"}
+        return {"stop_hold": StopHoldConfig(lead_s=LEAD_S).settings(), "stop_hold_source": "defaults"}
     return {"stop_hold": section.settings(), "stop_hold_source": "bundle manifest"}

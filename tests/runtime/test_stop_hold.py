@@ -11,7 +11,16 @@ import pytest
 
 from edgebc.runtime.actions import ACTIONS, Action
 from edgebc.runtime.decision import Decision
-from edgebc.runtime.stop_hold import CREEP_SPEED_MPS, HOLD_S, StopHold, StopHoldError, check_settings
+from edgebc.runtime.stop_hold import (
+    CREEP_SPEED_MPS,
+    HOLD_S,
+    LEAD_S,
+    SpeedAhead,
+    StopHold,
+    StopHoldError,
+    check_lead,
+    check_settings,
+)
 
 F, L, S = int(Action.FORWARD), int(Action.LEFT), int(Action.STOP)
 PERIOD = 0.1  # a 10 Hz control loop
@@ -45,13 +54,40 @@ def test_a_turn_is_held_as_well_and_a_longer_hold_lasts_longer():
 
 
 def test_below_the_creep_speed_the_hold_lets_go_so_a_stop_sign_releases_it():
-    # Standing at a stop line (speed 0), the policy says go: it goes at once, however recent its stop.
-    out = drive(StopHold(), [S, S, F, F], [0.0, 0.0, 0.0, 0.3])
+    # Standing at a stop line (speed 0), the policy says go: it goes at once, however recent its stop (the motor's
+    # jerk-limited start: 0.01 m/s after 0.1 s).
+    out = drive(StopHold(), [S, S, F, F], [0.0, 0.0, 0.0, 0.01])
     assert [d.action_id for d in out] == [S, S, F, F]
     # Braking through the creep speed, the hold lets go on the step the speed is below it.
     speeds = [4.0, 3.0, 2.0, CREEP_SPEED_MPS, 1.4, 1.0]
     ids = [d.action_id for d in drive(StopHold(), [S, F, F, F, F, F], speeds)]
     assert ids == [S, S, S, S, F, F]
+
+
+def test_a_scooter_pulling_away_is_held_before_its_brake_would_let_it_pass_the_creep_speed():
+    # Standing at 0.5 m/s after a stop, then pulling away at 2 m/s^2: 0.4 s after the stop, at 0.7 m/s, it gains
+    # 1 m/s in the 0.5 s look-ahead, so the stop is held from there; read as it is, the speed holds it only at 1.5.
+    speeds = [0.5, 0.5, 0.5, 0.5, 0.7, 0.9, 1.1, 1.3, 1.5]
+    actions = [S, F, F, F, F, F, F, F, F]
+    ahead = [d.action_id for d in drive(StopHold(), actions, speeds)]
+    now = [d.action_id for d in drive(StopHold(lead_s=0.0), actions, speeds)]
+    assert ahead == [S, F, F, F, S, S, S, S, S]
+    assert now == [S] + [F] * 7 + [S]
+    # Braking or steady, the look-ahead adds nothing: the hold lets go below the creep speed as before.
+    assert [d.action_id for d in drive(StopHold(), [S, F, F, F], [2.0, 1.6, 1.2, 1.2])] == [S, S, F, F]
+
+
+def test_speed_ahead_reads_the_last_acceleration_and_repeats_itself_at_the_same_time():
+    ahead = SpeedAhead(0.5)
+    assert ahead.update(1.0, 0.0) == 1.0  # no acceleration known yet
+    assert ahead.update(1.2, 0.1) == pytest.approx(1.2 + 2.0 * 0.5)
+    assert ahead.update(1.2, 0.1) == pytest.approx(1.2 + 2.0 * 0.5)  # the same step asked again
+    assert ahead.update(1.0, 0.2) == 1.0  # slowing: the speed as it is
+    assert SpeedAhead(0.0).update(3.0, 0.3) == 3.0
+    assert check_lead("0.25") == 0.25 and check_lead(0) == 0.0
+    for bad, want in (("x", "is not a number"), (-0.1, "out of range"), (9, "out of range")):
+        with pytest.raises(StopHoldError, match=want):
+            check_lead(bad)
 
 
 def test_each_new_stop_renews_the_hold_and_counts_once():
@@ -85,7 +121,8 @@ def test_defaults_are_the_yielding_rules_held_yield():
     from edgebc.simharness.drivers import yielding
 
     assert (HOLD_S, CREEP_SPEED_MPS) == (yielding.HOLD_S, yielding.CREEP_SPEED)
-    assert StopHold().settings() == {"hold_s": HOLD_S, "creep_speed_mps": CREEP_SPEED_MPS}
+    assert StopHold().settings() == {"hold_s": HOLD_S, "creep_speed_mps": CREEP_SPEED_MPS, "lead_s": LEAD_S}
+    assert LEAD_S == yielding.YieldHold().lead_s
 
 
 @pytest.mark.parametrize("hold_s, creep, want", [

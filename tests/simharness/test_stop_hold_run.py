@@ -10,6 +10,7 @@ import pytest
 
 from edgebc.runtime.actions import Action
 from edgebc.runtime.safety import SafetyFilterConfig
+from edgebc.runtime.stop_hold import LEAD_S
 from edgebc.simharness.judge.drivers import SafetyFilteredDriver, StopHeldDriver, make_driver
 from edgebc.simharness.judge.evaluate import main as edge_run
 from edgebc.simharness.judge.runconfig import RunConfig
@@ -66,7 +67,7 @@ def test_make_driver_stacks_policy_hold_filter():
     cfg = SafetyFilterConfig().to_dict() | {"beam_angles_deg": [0.0]}
     d = make_driver(RunConfig(expert=True, stop_hold={"hold_s": 2.0, "creep_speed_mps": 1.0}, safety_filter=cfg))
     assert isinstance(d, SafetyFilteredDriver) and isinstance(d.inner, StopHeldDriver)
-    assert d.inner.hold.settings() == {"hold_s": 2.0, "creep_speed_mps": 1.0}
+    assert d.inner.hold.settings() == {"hold_s": 2.0, "creep_speed_mps": 1.0, "lead_s": LEAD_S}
     assert not isinstance(make_driver(RunConfig(expert=True)), (SafetyFilteredDriver, StopHeldDriver))
 
 
@@ -90,7 +91,7 @@ def test_edge_run_records_the_hold_and_leaves_the_filters_stop_at_a_wall_alone(t
     alone = json.loads((tmp_path / "filter" / "results.json").read_text())
     both = json.loads((tmp_path / "both" / "results.json").read_text())
     assert alone["config"]["stop_hold"] == {} and "stop_hold_steps_n" not in alone["aggregate"]
-    assert both["config"]["stop_hold"] == {"hold_s": 1.5, "creep_speed_mps": 1.0}
+    assert both["config"]["stop_hold"] == {"hold_s": 1.5, "creep_speed_mps": 1.0, "lead_s": LEAD_S}
     # The policy never says stop, so nothing is held: the filter's stop at the wall is not the policy's.
     assert both["aggregate"]["stop_hold_steps_n"] == 0 and both["aggregate"]["stop_hold_steps_per_km"] == 0
     ep_a, ep_b = alone["episodes"][0], both["episodes"][0]
@@ -140,7 +141,8 @@ def test_edge_run_records_the_standoff_release_and_a_bundle_without_tracks_is_ne
     assert edge_run([str(bundle), "--suite", str(suite), "--workers", "1", "--no-plots", "--latency-ms", "0",
                      "--max-time-s", "6", "--stop-hold", "--stop-hold-standoff", "1", "--out", str(out)]) == 0
     res = json.loads(out.joinpath("results.json").read_text())
-    assert res["config"]["stop_hold"] == {"hold_s": 1.0, "creep_speed_mps": 1.5, "standoff_s": 1.0, "sure_stop": 0.99}
+    assert res["config"]["stop_hold"] == {"hold_s": 1.0, "creep_speed_mps": 1.5, "lead_s": LEAD_S, "standoff_s": 1.0,
+                                          "sure_stop": 0.99}
     # nothing to erase, so nothing to ask: the unsure stop stands (the release is for perceived actors)
     assert res["episodes"][0]["distance_m"] < 0.5 and res["aggregate"]["stop_hold_released_steps_n"] == 0
 
@@ -152,6 +154,8 @@ def test_edge_run_records_the_standoff_release_and_a_bundle_without_tracks_is_ne
     (["--stop-hold", "0"], "stop-hold hold '0' is out of range"),
     (["--stop-hold", "1", "--stop-hold-speed", "-2"], "stop-hold creep speed '-2' is out of range"),
     (["--stop-hold-speed", "1"], "--stop-hold-speed needs --stop-hold"),
+    (["--stop-hold-lead", "0.5"], "--stop-hold-lead needs --stop-hold"),
+    (["--stop-hold", "--stop-hold-lead", "-1"], "stop-hold look-ahead '-1' is out of range"),
 ])
 def test_bad_stop_hold_is_one_line(capsys, tmp_path, forward_bundle, argv, want):
     rc = edge_run([str(forward_bundle), "--routes", "1", *argv, "--out", str(tmp_path / "out")])
@@ -173,7 +177,8 @@ def test_a_sweep_carries_the_hold_into_every_combination(tmp_path, forward_bundl
     assert edge_run([str(forward_bundle), "--suite", str(tmp_path / "suite.json"), "--stop-hold", "2",
                      "--sweep", "latency=0,100", "--max-time-s", "2", "--workers", "1", "--out", str(out)]) == 0
     runs = [json.loads(r)["config"]["run"] for r in (out / "episodes.jsonl").read_text().splitlines()]
-    assert len(runs) == 2 and all(r["stop_hold"] == {"hold_s": 2.0, "creep_speed_mps": 1.5} for r in runs)
+    assert len(runs) == 2 and all(r["stop_hold"] == {"hold_s": 2.0, "creep_speed_mps": 1.5, "lead_s": LEAD_S}
+                                  for r in runs)
 
 
 def _with_manifest_hold(bundle, dst, section):
@@ -192,12 +197,18 @@ def test_stop_hold_without_a_value_is_the_bundles_then_the_defaults(tmp_path, ca
     _one_route_suite(tmp_path)
     held = _with_manifest_hold(forward_bundle, tmp_path / "held", {"hold_s": 2.5, "creep_speed_mps": 0.5})
     common = ["--suite", str(tmp_path / "suite.json"), "--max-time-s", "1", "--workers", "1", "--no-plots"]
+    # A manifest written before the look-ahead holds as it was judged (lead 0); a hold given or by default looks ahead.
     cases = {  # out: (argv, the hold driven, where it came from)
-        "manifest": ([str(held), "--stop-hold"], {"hold_s": 2.5, "creep_speed_mps": 0.5}, "bundle manifest"),
-        "speed": ([str(held), "--stop-hold", "--stop-hold-speed", "1"], {"hold_s": 2.5, "creep_speed_mps": 1.0},
-                  "bundle manifest"),
-        "given": ([str(held), "--stop-hold", "3"], {"hold_s": 3.0, "creep_speed_mps": 1.5}, "--stop-hold"),
-        "defaults": ([str(forward_bundle), "--stop-hold"], {"hold_s": 1.0, "creep_speed_mps": 1.5}, "defaults"),
+        "manifest": ([str(held), "--stop-hold"], {"hold_s": 2.5, "creep_speed_mps": 0.5, "lead_s": 0.0},
+                     "bundle manifest"),
+        "speed": ([str(held), "--stop-hold", "--stop-hold-speed", "1"],
+                  {"hold_s": 2.5, "creep_speed_mps": 1.0, "lead_s": 0.0}, "bundle manifest"),
+        "lead": ([str(held), "--stop-hold", "--stop-hold-lead", "0.25"],
+                 {"hold_s": 2.5, "creep_speed_mps": 0.5, "lead_s": 0.25}, "bundle manifest"),
+        "given": ([str(held), "--stop-hold", "3"], {"hold_s": 3.0, "creep_speed_mps": 1.5, "lead_s": LEAD_S},
+                  "--stop-hold"),
+        "defaults": ([str(forward_bundle), "--stop-hold"], {"hold_s": 1.0, "creep_speed_mps": 1.5, "lead_s": LEAD_S},
+                     "defaults"),
         "off": ([str(held)], {}, ""),
     }
     for out, (argv, want, source) in cases.items():
@@ -222,7 +233,7 @@ def test_a_stop_hold_axis_sweeps_the_bundles_hold_against_none(tmp_path, forward
     _one_route_suite(tmp_path)
     held = _with_manifest_hold(forward_bundle, tmp_path / "held", {"hold_s": 2.5, "creep_speed_mps": 0.5})
     common = ["--suite", str(tmp_path / "suite.json"), "--max-time-s", "1", "--workers", "1"]
-    want = {"off": ({}, ""), "on": ({"hold_s": 2.5, "creep_speed_mps": 0.5}, "bundle manifest")}
+    want = {"off": ({}, ""), "on": ({"hold_s": 2.5, "creep_speed_mps": 0.5, "lead_s": 0.0}, "bundle manifest")}
     assert edge_run([str(held), *common, "--sweep", "stop_hold=off,on", "--out", str(tmp_path / "s")]) == 0
     rows = [json.loads(r) for r in (tmp_path / "s" / "episodes.jsonl").read_text().splitlines()]
     got = {r["axes"]["stop_hold"]: (r["config"]["run"]["stop_hold"], r["config"]["run"]["stop_hold_source"])

@@ -26,6 +26,18 @@ def test_a_yield_lasts_hold_s_after_its_last_conflict_and_asking_twice_gives_the
     assert hold.update(5.1, None, v) is None  # a new episode forgets
 
 
+def test_a_yield_is_held_below_the_creep_speed_while_the_scooter_pulls_away_past_it():
+    # As the runtime hold: the speed the lead ahead at the present acceleration is what meets the creep speed.
+    pulling, reading_now = YieldHold(), YieldHold(lead_s=0.0)
+    v = CREEP_SPEED - 0.3  # 0.3 m/s under it, gaining 2 m/s^2
+    for h in (pulling, reading_now):
+        h.update(0.0, STOP, v - 0.2)
+        h.update(0.1, None, v - 0.2)
+    assert pulling.update(0.2, None, v) is STOP
+    assert reading_now.update(0.2, None, v) is None
+    assert pulling.update(0.3, None, v) is None  # steady under it: let go
+
+
 def test_a_yield_is_not_held_at_a_creep():
     hold = YieldHold()
     hold.update(0.0, STOP, 4.0)
