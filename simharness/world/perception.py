@@ -17,6 +17,14 @@ sideways). A track is reported once it has ``confirm_hits`` detections (track st
 ``coast_frames`` frames without one, during which it coasts on its velocity. A spec with no noise reports the
 true position and velocity of every confirmed track.
 
+``memory_frames`` (a file's choice; 0, off, in every preset) lets a confirmed track whose predicted position has
+left the field of view, past the edge of the cone but within range, coast that many frames instead: out of view,
+a missing detection is no evidence that the actor has gone (a tracker knows its own field of view; it cannot tell
+a hidden actor from a gone one inside it, so there the usual coast stands). It is for the walker the scooter
+passes close by, who leaves a forward camera's view beside it. With 20 frames (2 s) the expert's held rule on the
+camera tracks scored as without it on the 120-episode perceived suite (96.7 %, the same 4 cars at fault), so the
+rule does not need it; what a bundle does with it is in ``docs/results/perceived-yielding.md``.
+
 ``tracker = "imm"`` (a file's choice) is an interacting multiple model filter that weighs "standing" against "moving
 at a near-constant velocity" (``world.tracking``: ``accel_sigma`` for walkers, ``car_accel_sigma`` for cars,
 ``start_prob``, ``stop_prob``). It reports a standing walker at ~0.2 m/s where the alpha-beta filter reports
@@ -81,6 +89,9 @@ class PerceptionSpec:
     sigma_rel: float = 0.04
     confirm_hits: int = 3
     coast_frames: int = 3
+    #: Frames a confirmed track coasts once its predicted position has left the field of view (beyond the FOV's
+    #: edge, within range), instead of ``coast_frames``: out of view, no detection is no evidence that it has gone.
+    memory_frames: int = 0
     tracker: str = "alpha_beta"  # or "imm" (world.tracking)
     alpha: float = 0.5  # alpha_beta's gains
     beta: float = 0.2
@@ -100,8 +111,8 @@ class PerceptionSpec:
                 raise ValueError(f"{k} must be >= 0, got {getattr(self, k)}")
         if not 0 <= self.miss_prob < 1:
             raise ValueError(f"miss_prob must be in [0, 1), got {self.miss_prob}")
-        if self.rays < 1 or self.confirm_hits < 1 or self.coast_frames < 0:
-            raise ValueError("rays and confirm_hits must be >= 1 and coast_frames >= 0")
+        if self.rays < 1 or self.confirm_hits < 1 or self.coast_frames < 0 or self.memory_frames < 0:
+            raise ValueError("rays and confirm_hits must be >= 1, coast_frames and memory_frames >= 0")
         if self.tracker not in TRACKERS:
             raise ValueError(f"tracker must be one of {', '.join(TRACKERS)}, got {self.tracker!r}")
         if not (self.accel_sigma > 0 and self.car_accel_sigma > 0 and 0 < self.start_prob < 1
@@ -179,6 +190,7 @@ class Perception:
         self.detections: dict[int, tuple[float, float]] = {}  # this step's noisy positions, by actor id
         self.rays_cast = 0  # this step's
         self._imm_dt, self._imm_cache = None, None
+        self._pose = (0.0, 0.0, 0.0)  # the scooter's (x, y, yaw) this step
 
     def reset(self, rng: np.random.Generator) -> None:
         self.rng = rng
@@ -239,6 +251,7 @@ class Perception:
             sig = s.sigma_at(math.hypot(a["x"] - x, a["y"] - y))
             detected[aid] = (a, a["x"] + sig * noise[aid, 0], a["y"] + sig * noise[aid, 1])
         self.detections = {k: (v[1], v[2]) for k, v in detected.items()}
+        self._pose = (x, y, yaw)
         if s.tracker == "imm":
             self._imm_step(detected, x, y, dt)
         else:
@@ -259,7 +272,7 @@ class Perception:
             tr.y += tr.vy * dt
             if tid not in detected:
                 tr.missed += 1
-                if tr.missed > s.coast_frames:
+                if tr.missed > self._coast_limit(tr):
                     del self.tracks[tid]
         for aid, (a, zx, zy) in detected.items():
             tr, ayaw = self.tracks.get(aid), a["yaw"]
@@ -308,13 +321,26 @@ class Perception:
                     t.yaw = detected[t.id][0]["yaw"]
                 else:
                     t.missed += 1
-                    if t.missed > s.coast_frames:
+                    if t.missed > self._coast_limit(t):
                         del self.tracks[t.id]
         for aid, (a, zx, zy) in detected.items():
             if aid not in self.tracks:
                 r = float(self._variance(zx, zy, x, y))
                 self.tracks[aid] = Track(aid, a["kind"], zx, zy, yaw=a["yaw"], length=a["length"], width=a["width"],
                                          imm=tracking.new_state(zx, zy, r, tracking.INIT_SPEED[a["kind"]]))
+
+    def _coast_limit(self, tr: Track) -> int:
+        """How many frames ``tr`` may coast: ``memory_frames`` for a confirmed track whose predicted position lies
+        outside the field of view (but within range) from this step's pose, else ``coast_frames``."""
+        s = self.spec
+        if not s.memory_frames or tr.hits < s.confirm_hits or s.fov_deg >= 360.0:
+            return s.coast_frames
+        x, y, yaw = self._pose
+        c, si = math.cos(yaw), math.sin(yaw)
+        dx, dy = tr.x - (x + SENSOR_AHEAD_M * c), tr.y - (y + SENSOR_AHEAD_M * si)
+        bearing = abs(math.degrees(math.atan2(dy * c - dx * si, dx * c + dy * si)))
+        out_of_view = bearing > s.fov_deg / 2 and math.hypot(dx, dy) <= s.range_m
+        return max(s.memory_frames, s.coast_frames) if out_of_view else s.coast_frames
 
     def _variance(self, zx, zy, x: float, y: float):
         """The imm tracker's measurement variance per axis for detections at (zx, zy) from the scooter at (x, y):

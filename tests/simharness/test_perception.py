@@ -135,6 +135,49 @@ def test_a_track_starts_after_its_confirming_detections_and_tracks_the_velocity(
     assert abs(vy + 1.5) < 0.3 and abs(vx) < 0.3
 
 
+class _Vanishing(_FakeTraffic):
+    """_FakeTraffic whose walkers the detector stops seeing from ``gone_t`` on (hidden where it looks)."""
+
+    gone_t = math.inf
+
+    def infos(self):
+        return [] if self.t >= self.gone_t else super().infos()
+
+
+def _frames_kept(spec, scooter_x, gone_t=math.inf):
+    """Frames a standing walker's confirmed track outlives its last detection: the scooter stands at x = 0 for
+    1 s, then at ``scooter_x`` (the walker 4 m to its left at x = 5)."""
+    per = Perception(dataclasses.replace(spec, occlusion=False, miss_prob=0.0, sigma_m=0.0, sigma_rel=0.0))
+    per.reset(np.random.default_rng(0))
+    tr = _Vanishing([[5.0, 4.0]], (0.0, 0.0))
+    tr.gone_t = gone_t
+    last = None
+    for k in range(60):
+        tr.t = 0.1 * k
+        x = 0.0 if k < 10 else scooter_x
+        per.update(None, tr, x, 0.0, 0.0, 0.1)
+        if per.detections:
+            last = k
+        elif not per.reported:
+            return k - last - 1
+    return None
+
+
+def test_a_track_that_leaves_the_field_of_view_is_remembered_for_memory_frames_one_hidden_in_it_is_not():
+    camera = PERCEPTION_PRESETS["camera"]
+    remembering = dataclasses.replace(camera, memory_frames=20)
+    # Passing it, the scooter at x = 4.5 sees the walker at 83 degrees, outside the camera's 60 degree half angle.
+    assert _frames_kept(camera, 4.5) == camera.coast_frames
+    assert _frames_kept(remembering, 4.5) == 20
+    # Not detected where the camera looks (hidden, or gone): no memory, the usual coast.
+    assert _frames_kept(remembering, 0.0, gone_t=1.0) == camera.coast_frames
+    # All round there is no edge of the view to leave.
+    assert _frames_kept(dataclasses.replace(PERCEPTION_PRESETS["surround"], memory_frames=20), 0.0,
+                        gone_t=1.0) == camera.coast_frames
+    with pytest.raises(ValueError, match="memory_frames"):
+        dataclasses.replace(camera, memory_frames=-1)
+
+
 def test_a_car_track_moves_along_the_car_s_heading_and_finds_its_speed():
     # Across its heading a car does not move: the detector's noise there is not velocity (it made a crossing
     # car's track drift sideways into the scooter's path or out of it).
