@@ -161,8 +161,11 @@ def test_a_signal_stops_collection_cleanly(tmp_path, sig):
     exe = str(Path(sys.executable).parent / "edge-collect")
     out = tmp_path / "ds"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    # As a terminal starts it: a shell without job control starts background jobs with SIGINT ignored, and Python
+    # keeps an ignored SIGINT, so under `make test &` Ctrl-C would never reach the collector this test plays.
     proc = subprocess.Popen([exe, "--out", str(out), "--frames", "1000000", "--workers", "2"], cwd=tmp_path, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 60
     while not list(tmp_path.glob(".ds.*.partial/images/*.png")):  # wait until frames are being written
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
