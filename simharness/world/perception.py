@@ -74,6 +74,19 @@ _HEIGHT = {"pedestrian": PED_HEIGHT, "vehicle": CAR_HEIGHT}
 TRACKERS = ("alpha_beta", "imm")
 
 
+def sensor_view(spec: "PerceptionSpec", x: float, y: float, yaw: float, points: np.ndarray):
+    """Where ``points`` (N x 2, world m) lie from the sensor of a scooter at (x, y, yaw): ``(origin, offsets,
+    distances, in_cone)``, ``in_cone`` True within ``spec.fov_deg / 2`` of the heading (1e-9 degrees of tolerance
+    at the edge). The one field-of-view test: what the detector may see (``Perception.visible``) and where a
+    track counts as out of view (``Perception._coast_limit``) must agree on every point."""
+    c, si = math.cos(yaw), math.sin(yaw)
+    origin = (x + SENSOR_AHEAD_M * c, y + SENSOR_AHEAD_M * si)
+    d = np.asarray(points, float) - origin
+    dist = np.hypot(d[:, 0], d[:, 1])
+    bearing = np.degrees(np.abs(np.arctan2(d[:, 1] * c - d[:, 0] * si, d[:, 0] * c + d[:, 1] * si)))
+    return origin, d, dist, bearing <= spec.fov_deg / 2 + 1e-9
+
+
 @dataclass(frozen=True)
 class PerceptionSpec:
     """One detector + tracker model (SI units, angles in degrees)."""
@@ -205,12 +218,8 @@ class Perception:
         if not shown:
             return []
         pose = np.array([(a["x"], a["y"]) for a in shown], float)
-        c, si = math.cos(yaw), math.sin(yaw)
-        ox, oy = x + SENSOR_AHEAD_M * c, y + SENSOR_AHEAD_M * si
-        d = pose - (ox, oy)
-        dist = np.hypot(d[:, 0], d[:, 1])
-        bearing = np.abs(np.arctan2(d[:, 1] * c - d[:, 0] * si, d[:, 0] * c + d[:, 1] * si))
-        cand = np.flatnonzero((dist <= s.range_m) & (np.degrees(bearing) <= s.fov_deg / 2 + 1e-9))
+        (ox, oy), d, dist, in_cone = sensor_view(s, x, y, yaw, pose)
+        cand = np.flatnonzero((dist <= s.range_m) & in_cone)
         if not len(cand) or not s.occlusion:
             return [shown[i] for i in cand]
         frm, to = [], []
@@ -335,11 +344,8 @@ class Perception:
         s = self.spec
         if not s.memory_frames or tr.hits < s.confirm_hits or s.fov_deg >= 360.0:
             return s.coast_frames
-        x, y, yaw = self._pose
-        c, si = math.cos(yaw), math.sin(yaw)
-        dx, dy = tr.x - (x + SENSOR_AHEAD_M * c), tr.y - (y + SENSOR_AHEAD_M * si)
-        bearing = abs(math.degrees(math.atan2(dy * c - dx * si, dx * c + dy * si)))
-        out_of_view = bearing > s.fov_deg / 2 and math.hypot(dx, dy) <= s.range_m
+        _, _, dist, in_cone = sensor_view(s, *self._pose, np.array([[tr.x, tr.y]]))
+        out_of_view = not in_cone[0] and dist[0] <= s.range_m
         return max(s.memory_frames, s.coast_frames) if out_of_view else s.coast_frames
 
     def _variance(self, zx, zy, x: float, y: float):

@@ -215,3 +215,19 @@ def test_perception_depends_on_the_episode_seed_only_never_on_what_the_worker_ra
         ta, tb = _tracks(a, 7, 40), _tracks(b, 7, 40)
     assert ta == tb
     assert sum(len(t) for t in ta) > 0  # something was perceived
+
+
+def test_the_detector_and_the_track_memory_share_one_field_of_view_edge():
+    """A point on the cone's edge (to the float) is in view for both; a hair past it, out of view for both."""
+    from edgebc.simharness.world.perception import SENSOR_AHEAD_M, sensor_view
+
+    camera = dataclasses.replace(PERCEPTION_PRESETS["camera"], memory_frames=20)
+    half = math.radians(camera.fov_deg / 2)
+    for angle, inside in ((half, True), (half + 1e-6, False)):
+        point = (SENSOR_AHEAD_M + 10.0 * math.cos(angle), 10.0 * math.sin(angle))
+        _, _, dist, in_cone = sensor_view(camera, 0.0, 0.0, 0.0, np.array([point]))
+        assert bool(in_cone[0]) is inside and abs(dist[0] - 10.0) < 1e-9
+        per = Perception(camera)
+        per._pose = (0.0, 0.0, 0.0)
+        track = type("T", (), {"x": point[0], "y": point[1], "hits": camera.confirm_hits})()
+        assert per._coast_limit(track) == (camera.coast_frames if inside else camera.memory_frames)
