@@ -1,6 +1,9 @@
 """The per-scenario table of edge-run outputs, side by side: success, driving score, at-fault collisions by class,
 at fault per km, episodes at fault, episodes blocked, steps the stop hold changed per km (``edge-run --stop-hold``),
-near misses per km and the minimum TTC, per scenario and over all.
+near misses per km and the minimum TTC, per scenario and over all. With a perception model, the at-fault actor
+collisions whose actor the scooter's perception had tracked for less than ``LATE_S`` before the contact (or not at
+all: ``tracked_s`` of the collision event) are counted apart: within a second nothing the driver decides stops a
+moving scooter (0.1 s of loop, then the brake's ramp), so those are the sensors' to answer for, the rest the driver's.
 
     python -m bench.scenario_table OUT[=LABEL] [OUT[=LABEL] ...] --name NAME
 
@@ -18,6 +21,16 @@ from pathlib import Path
 from bench.bench_perceived import at_fault_per_km, at_fault_share
 from bench.bench_scenarios import _fmt, by_scenario, figure_cells
 from bench.common import write_markdown, write_result
+
+#: Tracked for less than this (s) before an at-fault contact: too late for any driver (see the module's text).
+LATE_S = 1.0
+
+
+def late_tracked(episodes: list[dict]) -> int | None:
+    """At-fault actor collisions of ``episodes`` tracked for less than ``LATE_S`` before contact; None when no
+    collision records ``tracked_s`` (no perception model, or results written before the field)."""
+    hits = [c for e in episodes for c in e.get("collisions", ()) if c.get("at_fault") and "tracked_s" in c]
+    return sum(c["tracked_s"] < LATE_S for c in hits) if hits else None
 
 
 def figures(res: dict) -> dict:
@@ -37,12 +50,14 @@ def figures(res: dict) -> dict:
         km = f.get("km_driven") or 0.0  # the judge's own figure, as for at fault / km
         steps = sum((e.get("extra") or {}).get("stop_hold_steps_n", 0) for e in eps)
         f["stop_hold_steps_per_km"] = round(steps / km, 2) if held and km > 0 else None
+        f["at_fault_tracked_late"] = late_tracked(eps)
     return table
 
 
 def markdown(runs: dict[str, dict]) -> str:
     head = ["scenario", "driver", "latency", "success %", "DS", "at-fault ped / veh / static / bldg",
-            "at fault / km", "episodes at fault %", "blocked", "held steps / km", "near misses / km", "min TTC s"]
+            "at fault / km", "episodes at fault %", f"of them tracked < {LATE_S:g} s", "blocked", "held steps / km",
+            "near misses / km", "min TTC s"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     scenarios = list(dict.fromkeys(sc for r in runs.values() for sc in r["table"] if sc != "all")) + ["all"]
     for sc in scenarios:
@@ -53,6 +68,7 @@ def markdown(runs: dict[str, dict]) -> str:
             lines.append("| " + " | ".join([sc, label, f"{r['latency_ms']:.1f} ms",
                                             *figure_cells(f, _fmt(f["at_fault_per_km"], ".2f"),
                                                           _fmt(f["episodes_at_fault_pct"]),
+                                                          _fmt(f["at_fault_tracked_late"], "d"),
                                                           str(f["episodes_blocked"]),
                                                           _fmt(f["stop_hold_steps_per_km"]))]) + " |")
     return "\n".join(lines) + "\n"

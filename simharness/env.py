@@ -217,6 +217,7 @@ class DrivingEnv(gym.Env):
         self._target: ControlTarget | None = None
         self._pending: deque[tuple[float, int]] = deque()
         self._touching: dict[int, str] = {}
+        self._tracked_since: dict[int, float] = {}  # actor id -> when its present unbroken run of reports began
         self.progress = 0.0
         self._last_progress = (0.0, 0.0)  # (time, progress) of the last real advance
         self._served = np.zeros(len(self._stop_line_xy), bool)
@@ -343,6 +344,8 @@ class DrivingEnv(gym.Env):
         if self.traffic is not None:
             if self.perception is not None:
                 self.perception.update(self.world, self.traffic, x, y, yaw, 1.0 / self.control_hz)
+                now = {tr.id for tr in self.perception.reported}
+                self._tracked_since = {k: self._tracked_since.get(k, self.t) for k in now}
             yield_stop = self._actor_stop(s, speed)
             if yield_stop is not None and (stop is None or yield_stop.s < stop.s):
                 stop = yield_stop
@@ -442,7 +445,10 @@ class DrivingEnv(gym.Env):
     def _collisions(self, speed_before: float) -> list[dict]:
         """New contacts of this step, by class, each with the scooter's speed at contact (for an actor: just
         before its first touching substep; for a static body: at the start of the step) and whether the
-        scooter was moving then (at fault)."""
+        scooter was moving then (at fault). With a perception model, a collision with an actor records
+        ``tracked_s``: for how long (s) before the contact the scooter's perception had reported that actor without
+        a break (0.0: it was not reported in the last frame the driver saw, never seen or lost), which tells a
+        collision the sensors could not have warned of from one the driver was warned of and ignored."""
         now = self.world.touching()
         tr = self.traffic
         if tr is not None:
@@ -454,9 +460,12 @@ class DrivingEnv(gym.Env):
                 continue
             actor = tr.actor_of_body.get(body) if tr is not None else None
             speed = tr.contact_speed.get(body, speed_before) if tr is not None else speed_before
-            events.append({"kind": "collision", "with": kind, "t": self.t, "x": x, "y": y,
-                           "speed": round(abs(speed), 3), "at_fault": bool(abs(speed) >= AT_REST_SPEED),
-                           "actor": actor})
+            event = {"kind": "collision", "with": kind, "t": self.t, "x": x, "y": y,
+                     "speed": round(abs(speed), 3), "at_fault": bool(abs(speed) >= AT_REST_SPEED), "actor": actor}
+            if actor is not None and self.perception is not None:
+                since = self._tracked_since.get(actor)
+                event["tracked_s"] = 0.0 if since is None else round(self.t - since, 3)
+            events.append(event)
         self._touching = now
         return events
 

@@ -3,6 +3,7 @@
 and files written before the field read as ``oracle``."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -12,6 +13,7 @@ from edgebc.runtime.imagespec import STOP_VALUE, TRACK_RANGE, ImageSpec
 from edgebc.simharness.drivers.expert import label_from_image
 from edgebc.simharness.env import DrivingEnv
 from edgebc.simharness.judge.suite import Suite, default_suite, make_env
+from edgebc.simharness.world.perception import PERCEPTION_PRESETS
 from edgebc.simharness.world.scooter import scooter_preset
 from edgebc.simharness.world.town import generate_town, t_junction
 
@@ -77,26 +79,44 @@ def test_perceived_mode_keeps_the_disc_for_a_stop_sign():
 CROSSING_TOWN, CROSSING_ROUTE = 0, 2  # a crosswalk on this route, its walker timed to meet the scooter
 
 
+def _disc_ignorer(obs, env):
+    """Steers along the drawn path and never stops, disc or no disc."""
+    a = _disc_reader(obs, env)
+    return Action.FORWARD if a == Action.STOP else a
+
+
+def _walker_hits(cue, driver=_disc_reader, **kw):
+    """The at-fault walker contacts of ``driver`` on the crosswalk route (none: it stopped for the walker)."""
+    env = DrivingEnv(generate_town(CROSSING_TOWN), town_seed=CROSSING_TOWN, scenario="pedestrian_crossing",
+                     yield_cue=cue, **kw)
+    obs, info = env.reset(seed=1, options={"route_index": CROSSING_ROUTE})
+    out = []
+    for _ in range(200):
+        obs, _, term, trunc, info = env.step(driver(obs, env))
+        out += [e for e in info["events"] if e["kind"] == "collision" and e["with"] == "pedestrian" and e["at_fault"]]
+        if term or trunc or out:
+            break
+    env.close()
+    assert info["scenario_status"] == "triggered"
+    return out
+
+
 def test_a_disc_reading_driver_stops_for_a_crossing_walker_in_oracle_mode_and_hits_it_when_perceived():
     # The jaywalker no longer serves: past the parked car it steps out from, the controller slows to 10 km/h
     # (planner.CAUTION_SPEED) and the walker is across before the scooter arrives, whoever drives.
-    def hits(cue):
-        env = DrivingEnv(generate_town(CROSSING_TOWN), town_seed=CROSSING_TOWN, scenario="pedestrian_crossing",
-                         yield_cue=cue)
-        obs, info = env.reset(seed=1, options={"route_index": CROSSING_ROUTE})
-        out = []
-        for _ in range(200):
-            obs, _, term, trunc, info = env.step(_disc_reader(obs, env))
-            out += [e for e in info["events"] if e["kind"] == "collision" and e["with"] == "pedestrian"
-                    and e["at_fault"]]
-            if term or trunc or out:
-                break
-        env.close()
-        assert info["scenario_status"] == "triggered"
-        return out
+    assert not _walker_hits("oracle")
+    assert _walker_hits("perceived")
 
-    assert not hits("oracle")
-    assert hits("perceived")
+
+def test_a_collision_records_how_long_the_sensor_had_tracked_the_actor():
+    # In plain view: the camera had tracked this walker for seconds (the driver was warned and ran it down) ...
+    assert _walker_hits("perceived")[0]["tracked_s"] >= 1.0
+    # ... a sensor that sees 0.2 m never reported it (the driver could not have been warned) ...
+    blind = dataclasses.replace(PERCEPTION_PRESETS["camera"], range_m=0.2)
+    assert _walker_hits("perceived", perception=blind)[0]["tracked_s"] == 0.0
+    # ... and without a perception model (the oracle world) there is nothing to say.
+    hit = _walker_hits("oracle", driver=_disc_ignorer)
+    assert hit and "tracked_s" not in hit[0]
 
 
 def test_specs_suites_and_datasets_written_before_the_cue_read_as_oracle(tmp_path):
