@@ -1,7 +1,8 @@
 """Step one episode of an edge-run result again, by hand, and print what every layer of the driver decided in
 the seconds before it ended (its first collision, or the judge's end): the policy's own action and p(stop), the
 command after the stop hold and the safety filter, the privileged expert's action, the expert's rule on the
-perceived tracks, and the nearest walker, true and tracked.
+perceived tracks, and the nearest walker, true and tracked. When the episode ended in a collision with an actor,
+also that actor: its true distance and speed, and its distance as tracked ('-': perception did not report it).
 
     python -m bench.trace_episode OUT/results.json EPISODE_ID [--window 8] [--json FILE]
 
@@ -40,6 +41,11 @@ def _innermost(driver):
     return driver
 
 
+def _by_id(items, actor_id):
+    """The item with id ``actor_id``, or None."""
+    return next((a for a in items if a.get("id") == actor_id), None)
+
+
 def _nearest(xy, items, kind: str):
     """(distance, id) of the nearest item of ``kind`` to ``xy``, or (None, None)."""
     best = min(((math.hypot(a["x"] - xy[0], a["y"] - xy[1]), a.get("id")) for a in items if a.get("kind") == kind),
@@ -69,6 +75,8 @@ def trace(results: dict, episode_id: str) -> dict:
     inner.decide = spy
     steps = []
     judged = next((e for e in results.get("episodes", []) if e.get("id") == episode_id), {})
+    first = sorted(judged.get("collisions") or [], key=lambda c: float(c.get("t", 0.0)))[:1]
+    hit_id = first[0].get("actor") if first else None  # the actor the judged episode first collided with
     bar = progress(desc=f"tracing {episode_id}", total=judged.get("steps"), unit="step")
 
     def record(env, info, action):
@@ -84,6 +92,13 @@ def trace(results: dict, episode_id: str) -> dict:
             "walker_m": None if walker is None else round(walker, 2), "walker_id": walker_id,
             "walker_track_m": None if track is None else round(track, 2),
         })
+        if hit_id is not None:
+            hit, hit_track = _by_id(info.get("actors", []), hit_id), _by_id(info.get("tracks", []), hit_id)
+            steps[-1] |= {"hit_id": hit_id,
+                          "hit_m": None if hit is None else round(math.hypot(hit["x"] - st.x, hit["y"] - st.y), 2),
+                          "hit_speed": None if hit is None else round(math.hypot(hit["vx"], hit["vy"]), 2),
+                          "hit_track_m": None if hit_track is None else
+                          round(math.hypot(hit_track["x"] - st.x, hit_track["y"] - st.y), 2)}
         bar.update(1)
 
     with bar:
@@ -103,7 +118,9 @@ def table(tr: dict, window_s: float) -> str:
     end = tr["end"]
     lines = [f"{tr['episode']}: stopped at {end.get('t')} s (its first collision or its end), termination "
              f"{end.get('termination') or '-'}, collisions {end.get('collisions') or '-'}",
-             "    t  speed       s  own p(stop)  cmd  expert  rule  walker m (id)  track m"]
+             "    t  speed       s  own p(stop)  cmd  expert  rule  walker m (id)  track m"
+             + (f"  hit actor {tr['steps'][0]['hit_id']}: m  m/s  track m" if tr["steps"] and "hit_id" in tr["steps"][0]
+                else "")]
     for r in tr["steps"]:
         if r["t"] < t_end - window_s:
             continue
@@ -112,8 +129,16 @@ def table(tr: dict, window_s: float) -> str:
         k = "-" if r["walker_track_m"] is None else f"{r['walker_track_m']:5.1f}"
         own = "-" if r["own"] is None else a[r["own"]]
         lines.append(f"{r['t']:5.1f}  {r['speed']:5.2f}  {r['s']:6.1f}    {own}  {p:>6}    {a[r['command']]}"
-                     f"       {a[r['expert']]}     {a[r['rule_on_tracks']]}  {w:>13}  {k:>7}")
+                     f"       {a[r['expert']]}     {a[r['rule_on_tracks']]}  {w:>13}  {k:>7}" + _hit_cells(r))
     return "\n".join(lines)
+
+
+def _hit_cells(r: dict) -> str:
+    """The collided actor's cells of a step: true distance, speed, tracked distance ('-' where none)."""
+    if "hit_id" not in r:
+        return ""
+    cell = ("-" if r[k] is None else f"{r[k]:.1f}" for k in ("hit_m", "hit_speed", "hit_track_m"))
+    return "  {:>17} {:>4} {:>8}".format(*cell)
 
 
 def main(argv=None) -> int:

@@ -52,3 +52,18 @@ def test_bad_input_is_one_line_and_exit_2(judged, tmp_path, capsys):
     assert main([str(path), "x", "--json", str(path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 5 and all(line.startswith("trace_episode: ") for line in err)
+
+
+def test_the_table_shows_the_collided_actor_true_and_tracked_and_a_dash_where_it_was_not_tracked():
+    from bench.trace_episode import table
+
+    step = {"t": 10.0, "speed": 1.0, "s": 5.0, "own": 3, "p_stop": 0.9, "command": 3, "expert": 3, "rule_on_tracks": 0,
+            "walker_m": None, "walker_id": None, "walker_track_m": None}
+    tr = {"episode": "x", "end": {"t": 10.2, "termination": "goal", "collisions": [{"actor": 4}]},
+          "steps": [step | {"hit_id": 4, "hit_m": 6.25, "hit_speed": 8.0, "hit_track_m": None},
+                    step | {"t": 10.1, "hit_id": 4, "hit_m": 5.4, "hit_speed": 8.1, "hit_track_m": 5.6}]}
+    lines = table(tr, 8.0).splitlines()
+    assert "hit actor 4" in lines[1]
+    assert lines[2].split()[-3:] == ["6.2", "8.0", "-"] and lines[3].split()[-3:] == ["5.4", "8.1", "5.6"]
+    plain = {"episode": "x", "end": {}, "steps": [step]}  # no collision: the walker columns alone
+    assert "hit actor" not in table(plain, 8.0)
