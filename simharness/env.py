@@ -72,6 +72,14 @@ STOP_MARGIN_M = 0.8
 STOP_HOLD_M = 3.0
 #: Below this speed (m/s) at contact a collision is not the scooter's fault.
 AT_REST_SPEED = 0.1
+#: Nor is one with a moving actor (faster than REAR_MOVING_SPEED, m/s) whose centre lies more than REAR_ANGLE_DEG
+#: off the scooter's heading, seen from its rear axle: it ran into the scooter from behind. nuPlan's
+#: ACTIVE_REAR_COLLISION (nuplan-devkit ``no_ego_at_fault_collisions``: ``is_agent_behind``'s 150 degrees, its
+#: 0.05 m/s for a stopped track). Without it a car that pulled away into a scooter edging on at 0.2 m/s in front
+#: of it was the scooter's fault. A lateral contact stays the scooter's (stricter than nuPlan, which blames the ego
+#: there only off its lane): a scooter that noses into a junction answers for what meets its side.
+REAR_ANGLE_DEG = 150.0
+REAR_MOVING_SPEED = 0.05
 MIN_ROUTE_M = 40.0
 #: A scooter standing still this long (s) gives up its junction claim: it is waiting, most likely for a car,
 #: and a car kept waiting on that claim would wait for good (a standoff in which each waits for the other).
@@ -445,29 +453,45 @@ class DrivingEnv(gym.Env):
     def _collisions(self, speed_before: float) -> list[dict]:
         """New contacts of this step, by class, each with the scooter's speed at contact (for an actor: just
         before its first touching substep; for a static body: at the start of the step) and whether the
-        scooter was moving then (at fault). With a perception model, a collision with an actor records
-        ``tracked_s``: for how long (s) before the contact the scooter's perception had reported that actor without
-        a break (0.0: it was not reported in the last frame the driver saw, never seen or lost), which tells a
-        collision the sensors could not have warned of from one the driver was warned of and ignored."""
+        scooter was moving then and was not run into from behind (at fault; ``rear`` True: it was run into). With
+        a perception model, a collision with an actor records ``tracked_s``: for how long (s) before the contact
+        the scooter's perception had reported that actor without a break (0.0: it was not reported in the last
+        frame the driver saw, never seen or lost), which tells a collision the sensors could not have warned of
+        from one the driver was warned of and ignored."""
         now = self.world.touching()
         tr = self.traffic
         if tr is not None:
             now = now | {b: self.world.kind_of[b] for b in tr.touched}
-        x, y, _, _ = self.world.scooter.state()
+        x, y, yaw, _ = self.world.scooter.state()
         events = []
         for body, kind in now.items():
             if body in self._touching:
                 continue
             actor = tr.actor_of_body.get(body) if tr is not None else None
             speed = tr.contact_speed.get(body, speed_before) if tr is not None else speed_before
-            event = {"kind": "collision", "with": kind, "t": self.t, "x": x, "y": y,
-                     "speed": round(abs(speed), 3), "at_fault": bool(abs(speed) >= AT_REST_SPEED), "actor": actor}
+            rear = actor is not None and self._from_behind(actor, x, y, yaw)
+            event = {"kind": "collision", "with": kind, "t": self.t, "x": x, "y": y, "speed": round(abs(speed), 3),
+                     "at_fault": bool(abs(speed) >= AT_REST_SPEED and not rear), "actor": actor}
+            if rear:
+                event["rear"] = True
             if actor is not None and self.perception is not None:
                 since = self._tracked_since.get(actor)
                 event["tracked_s"] = 0.0 if since is None else round(self.t - since, 3)
             events.append(event)
         self._touching = now
         return events
+
+    def _from_behind(self, actor: int, x: float, y: float, yaw: float) -> bool:
+        """Whether actor ``actor`` is moving and lies behind the scooter at (x, y, yaw) (its deck centre), as
+        ``REAR_ANGLE_DEG`` has it: a collision with it is a rear-end, not the scooter's fault."""
+        tr = self.traffic
+        if tr.actors[actor].v <= REAR_MOVING_SPEED:
+            return False
+        c, si = math.cos(yaw), math.sin(yaw)
+        half = self.scooter_spec.wheelbase / 2  # deck centre to rear axle
+        dx, dy = tr.poses[actor, 0] - (x - half * c), tr.poses[actor, 1] - (y - half * si)
+        norm = math.hypot(dx, dy)
+        return norm > 0 and (dx * c + dy * si) / norm < math.cos(math.radians(REAR_ANGLE_DEG))
 
     # ---- actors and scenarios ---------------------------------------------------------------
     @property

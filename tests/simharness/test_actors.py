@@ -78,7 +78,7 @@ def test_driving_into_a_crossing_walker_is_an_at_fault_pedestrian_collision():
         hits = [e for i in infos for e in i["events"] if e["kind"] == "collision"]
         assert hits and hits[0]["with"] == "pedestrian" and hits[0]["actor"] == walker.id
         assert hits[0]["at_fault"] and hits[0]["speed"] > 2.0
-        assert infos[0]["footprint_m"] == [1.0, 0.24] and infos[0]["scenario"] is None
+        assert "rear" not in hits[0] and infos[0]["footprint_m"] == [1.0, 0.24] and infos[0]["scenario"] is None
 
 
 def test_a_walker_hitting_a_stationary_scooter_is_not_its_fault():
@@ -200,3 +200,14 @@ def test_a_car_that_leaves_the_world_frees_the_junction_it_held():
         assert info["termination"] == "goal"
     finally:
         env.close()
+
+
+def test_a_walker_running_into_the_back_of_a_moving_scooter_is_not_its_fault():
+    # nuPlan's rear collision: the scooter moves (here braking from a walking pace), the walker catches it up.
+    with DrivingEnv(t_junction(), traffic=HAND) as env:
+        env.reset(seed=0, options={"route": ((-40.0, -1.75), (40.0, -1.75))})
+        walker = env.traffic.add_pedestrian(np.array([[-42.6, -1.75], [-30.0, -1.75]]), 2.5)
+        infos = _steps(env, 4, Action.FORWARD) + _steps(env, 40, Action.STOP)
+        hits = [e for i in infos for e in i["events"] if e["kind"] == "collision"]
+        assert hits and hits[0]["actor"] == walker.id and hits[0]["speed"] >= 0.1
+        assert hits[0]["rear"] and not hits[0]["at_fault"]
