@@ -40,6 +40,12 @@ def build_parser() -> ArgumentParser:
     g.add_argument("--town-seed", default="0-9", help="collection towns (as edge-collect; never the suite's)")
     g.add_argument("--dart-prob", type=float_in(0, 1), default=0.0, help="DART on the expert's steps of a round")
     g.add_argument("--seed", type=int_in(0, 2**31 - 1000), default=0, help="round k drives routes of seed SEED + k")
+    from edgebc.simharness.drivers.yielding import EXPERT_SEES
+
+    g.add_argument("--expert-sees", choices=EXPERT_SEES, default="truth",
+                   help="the expert that labels every visited state yields from the true actors (default: the "
+                   "privileged teacher) or from the perceived tracks (as edge-collect --expert-sees: the teacher of "
+                   "a bundle trained on --expert-sees tracks data)")
     PERTURBATIONS.add_to(p, title="perturbations while driving and judging (as edge-run)")
     LATENCY.add_to(p, title="latency while driving and judging", help={
         "--latency-from": "replay an edge-profile report's latencies while collecting and judging",
@@ -80,6 +86,7 @@ def _main(argv: Sequence[str] | None) -> int:
         run=str(Path(a.run).resolve()), data=str(Path(a.data).resolve()), rounds=a.rounds,
         beta_schedule=a.beta_schedule, beta_decay=a.beta_decay, patience=a.patience,
         frames_per_round=a.frames_per_round, town_seeds=a.town_seed, dart_prob=a.dart_prob, seed=a.seed,
+        expert_sees=a.expert_sees,
         noise=a.noise, localizer=a.localizer, dynamics=a.dynamics, scenario=a.scenario, traffic=a.traffic,
         yield_cue=a.yield_cue, perception=a.perception,
         latency_from=str(Path(a.latency_from).resolve()) if a.latency_from else None,

@@ -54,6 +54,9 @@ class DaggerConfig:
     frames_per_round: int = 5000
     town_seeds: str = "0-9"          # collection towns (never the suite's)
     dart_prob: float = 0.0           # DART on the expert's steps of a round
+    #: What the labelling expert yields from (edge-collect --expert-sees): the true actors (the privileged teacher,
+    #: DAgger's textbook setting) or the perceived tracks, the teacher the shipped perceived recipe is trained on.
+    expert_sees: str = "truth"
     seed: int = 0                    # round k drives routes of seed seed + k
     noise: str | None = None
     localizer: str | None = None
@@ -82,6 +85,10 @@ class DaggerConfig:
     def validate(self) -> None:
         if self.rounds < 1:
             raise DaggerError(f"--rounds must be >= 1, got {self.rounds}")
+        from edgebc.simharness.drivers.yielding import EXPERT_SEES
+
+        if self.expert_sees not in EXPERT_SEES:
+            raise DaggerError(f"--expert-sees must be one of {', '.join(EXPERT_SEES)}, got {self.expert_sees!r}")
         if self.beta_schedule not in SCHEDULES:
             raise DaggerError(f"--beta-schedule must be one of {', '.join(SCHEDULES)}, got {self.beta_schedule!r}")
         if not 0 < self.beta_decay < 1:
@@ -115,7 +122,8 @@ def _collect(cfg: DaggerConfig, k: int, beta: float, driver: Path, out: Path) ->
         str(out), frames=cfg.frames_per_round, town_seeds=parse_town_seeds(cfg.town_seeds), dart_prob=cfg.dart_prob,
         workers=cfg.workers, seed=cfg.seed + k, noise=cfg.noise, localizer=cfg.localizer, dynamics=cfg.dynamics,
         latency_from=cfg.latency_from, scenario=cfg.scenario, traffic=cfg.traffic, yield_cue=cfg.yield_cue,
-        perception=cfg.perception, driver=str(driver), beta=beta, trusted_keys=cfg.trusted_keys,
+        perception=cfg.perception, expert_sees=cfg.expert_sees, driver=str(driver), beta=beta,
+        trusted_keys=cfg.trusted_keys,
         allow_native=cfg.allow_native, show_progress=True,
     )
 
@@ -205,7 +213,9 @@ def _load_state(out: Path, cfg: DaggerConfig) -> dict:
     # rounds and patience may grow on resume (go on for longer); everything else decides the data
     # the parity threshold only decides whether a bundle is accepted, never what it holds
     free = ("rounds", "patience", "workers", "threads", "min_agreement")
-    differ = [f.name for f in fields(DaggerConfig) if f.name not in free and saved.get(f.name) != getattr(cfg, f.name)]
+    # a field added since a folder was written reads as its default there (what that folder was run with)
+    differ = [f.name for f in fields(DaggerConfig) if f.name not in free
+              and saved.get(f.name, f.default) != getattr(cfg, f.name)]
     if differ:
         raise DaggerError(f"--resume: {out} was started with other settings ({', '.join(differ)} differ); "
                           "give the same options or a new --out")

@@ -117,3 +117,23 @@ def test_bad_inputs_are_one_line_errors(start, tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and message in err and "Traceback" not in err, err
     assert (user / "notes.txt").read_text() == "keep me" and not (tmp_path / "o").exists()
+
+
+def test_the_labelling_expert_can_be_the_rule_on_the_perceived_tracks(start, one_round, tmp_path, monkeypatch):
+    import edgebc.simharness.collect as collect_mod
+    from edgebc.dagger.rounds import _collect
+
+    seen = {}
+    monkeypatch.setattr(collect_mod, "collect", lambda out, **kw: seen.update(kw))
+    _collect(_cfg(start, expert_sees="tracks"), 1, 0.5, tmp_path / "bundle", tmp_path / "data")
+    assert seen["expert_sees"] == "tracks" and seen["beta"] == 0.5
+    with pytest.raises(DaggerError, match="--expert-sees must be one of"):
+        _cfg(start, expert_sees="radar").validate()
+    # a folder written before the option was run with the privileged teacher: it resumes as that, and only as that
+    out, _ = one_round
+    saved = json.loads((out / "rounds.json").read_text())
+    del saved["config"]["expert_sees"]
+    (out / "rounds.json").write_text(json.dumps(saved))
+    assert run_dagger(_cfg(start), out, resume=True, log=lambda *_: None)["config"]["expert_sees"] == "truth"
+    with pytest.raises(DaggerError, match="expert_sees differ"):
+        run_dagger(_cfg(start, expert_sees="tracks"), out, resume=True)
