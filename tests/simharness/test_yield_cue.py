@@ -4,6 +4,7 @@ and files written before the field read as ``oracle``."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 
 import numpy as np
@@ -85,6 +86,7 @@ def _disc_ignorer(obs, env):
     return Action.FORWARD if a == Action.STOP else a
 
 
+@functools.lru_cache(maxsize=None)  # two tests read the same drive; each one costs seconds
 def _walker_hits(cue, driver=_disc_reader, **kw):
     """The at-fault walker contacts of ``driver`` on the crosswalk route (none: it stopped for the walker)."""
     env = DrivingEnv(generate_town(CROSSING_TOWN), town_seed=CROSSING_TOWN, scenario="pedestrian_crossing",
@@ -98,7 +100,7 @@ def _walker_hits(cue, driver=_disc_reader, **kw):
             break
     env.close()
     assert info["scenario_status"] == "triggered"
-    return out
+    return tuple(out)
 
 
 def test_a_disc_reading_driver_stops_for_a_crossing_walker_in_oracle_mode_and_hits_it_when_perceived():
