@@ -114,11 +114,16 @@ def _check_inputs(cfg) -> None:
     from edgebc.simharness.collect import parse_town_seeds
     from edgebc.simharness.perturb import load_dynamics, load_latency_replay, load_noise
 
+    from .rounds import DaggerError
+
     load_noise(cfg.noise, cfg.localizer)
     load_dynamics(cfg.dynamics)
     if cfg.latency_from:
         load_latency_replay(cfg.latency_from)
     parse_town_seeds(cfg.town_seeds)
+    if cfg.expert_sees != "truth" and not (cfg.scenario or cfg.traffic):
+        raise DaggerError(f"--expert-sees {cfg.expert_sees} labels from the perceived tracks of actors: give "
+                          "--scenario and/or --traffic")
     if cfg.suite:
         from edgebc.simharness.judge.suite import Suite
 

@@ -111,6 +111,8 @@ def test_bad_inputs_are_one_line_errors(start, tmp_path, capsys):
         ([str(start / "run"), "--data", str(start / "data"), "--out", str(tmp_path / "o"), "--localizer", "fused"],
          "give --noise too"),
         ([str(start / "run"), "--data", str(start / "data"), "--out", str(start / "data")], "is the input"),
+        ([str(start / "run"), "--data", str(start / "data"), "--out", str(tmp_path / "o"), "--expert-sees", "tracks"],
+         "give --scenario and/or --traffic"),
     ]
     for argv, message in cases:
         assert main(argv) == 2, argv
