@@ -45,6 +45,7 @@ from .errors import SimError
 from .world.actors import Traffic, TrafficDensity, route_junctions, scooter_claims
 from .world.controls import ControlTarget, controls_for
 from .world.dynamics import DRY_FRICTION, DynamicsSpec
+from .world.kinematics import behind
 from .world.layout import TownLayout
 from .world.localization import LocalizationSpec, Localizer, lane_map
 from .world.perception import DEFAULT_PERCEPTION, PERCEPTION_PRESETS, Perception, PerceptionSpec
@@ -72,13 +73,12 @@ STOP_MARGIN_M = 0.8
 STOP_HOLD_M = 3.0
 #: Below this speed (m/s) at contact a collision is not the scooter's fault.
 AT_REST_SPEED = 0.1
-#: Nor is one with a moving actor (faster than REAR_MOVING_SPEED, m/s) whose centre lies more than REAR_ANGLE_DEG
-#: off the scooter's heading, seen from its rear axle: it ran into the scooter from behind. nuPlan's
-#: ACTIVE_REAR_COLLISION (nuplan-devkit ``no_ego_at_fault_collisions``: ``is_agent_behind``'s 150 degrees, its
-#: 0.05 m/s for a stopped track). Without it a car that pulled away into a scooter edging on at 0.2 m/s in front
-#: of it was the scooter's fault. A lateral contact stays the scooter's (stricter than nuPlan, which blames the ego
-#: there only off its lane): a scooter that noses into a junction answers for what meets its side.
-REAR_ANGLE_DEG = 150.0
+#: Nor is one with a moving actor (faster than REAR_MOVING_SPEED, m/s) whose centre lies behind the scooter, seen
+#: from its rear axle (``kinematics.behind``, 150 degrees off its heading): it ran into the scooter from behind.
+#: nuPlan's ACTIVE_REAR_COLLISION (nuplan-devkit ``no_ego_at_fault_collisions``, its 0.05 m/s for a stopped
+#: track). Without it a car that pulled away into a scooter edging on at 0.2 m/s in front of it was the scooter's
+#: fault. A lateral contact stays the scooter's (stricter than nuPlan, which blames the ego there only off its
+#: lane): a scooter that noses into a junction answers for what meets its side.
 REAR_MOVING_SPEED = 0.05
 MIN_ROUTE_M = 40.0
 #: A scooter standing still this long (s) gives up its junction claim: it is waiting, most likely for a car,
@@ -482,16 +482,14 @@ class DrivingEnv(gym.Env):
         return events
 
     def _from_behind(self, actor: int, x: float, y: float, yaw: float) -> bool:
-        """Whether actor ``actor`` is moving and lies behind the scooter at (x, y, yaw) (its deck centre), as
-        ``REAR_ANGLE_DEG`` has it: a collision with it is a rear-end, not the scooter's fault."""
+        """Whether actor ``actor`` is moving and lies behind the scooter at (x, y, yaw) (its deck centre), seen
+        from the rear axle: a collision with it is a rear-end, not the scooter's fault."""
         tr = self.traffic
         if tr.actors[actor].v <= REAR_MOVING_SPEED:
             return False
         c, si = math.cos(yaw), math.sin(yaw)
         half = self.scooter_spec.wheelbase / 2  # deck centre to rear axle
-        dx, dy = tr.poses[actor, 0] - (x - half * c), tr.poses[actor, 1] - (y - half * si)
-        norm = math.hypot(dx, dy)
-        return norm > 0 and (dx * c + dy * si) / norm < math.cos(math.radians(REAR_ANGLE_DEG))
+        return bool(behind(tr.poses[actor, 0] - (x - half * c), tr.poses[actor, 1] - (y - half * si), c, si))
 
     # ---- actors and scenarios ---------------------------------------------------------------
     @property

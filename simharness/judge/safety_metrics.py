@@ -23,10 +23,11 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from ..world.kinematics import behind
+
 TTC_STEP_S = 0.1
 TTC_HORIZON_S = 3.0
 STOPPED_SPEED_MPS = 5e-3  # nuPlan's "stopped" threshold: below it the scooter has no TTC
-BEHIND_DEG = 150.0
 NEAR_MISS_TTC_S = 1.0
 #: Dips of one actor's TTC under the near-miss threshold closer together than this are one encounter.
 ENCOUNTER_GAP_S = 1.0
@@ -144,9 +145,7 @@ def time_to_collision(t_ego: np.ndarray, xy: np.ndarray, yaw: np.ndarray, speed:
     hit = (k <= n_grid) & (k * step_s <= hi + 1e-9)
     ttc = np.where(hit, k * step_s, np.inf)
     # which actors count: present, not behind the scooter, while the scooter moves
-    dist = np.hypot(dx, dy)
-    behind = ((dx * ce + dy * se) < math.cos(math.radians(BEHIND_DEG)) * dist) & (dist > 1e-9)
-    counted = actors.present & ~behind & (speed[:, None] > STOPPED_SPEED_MPS)
+    counted = actors.present & ~behind(dx, dy, ce, se) & (speed[:, None] > STOPPED_SPEED_MPS)
     return np.where(counted, ttc, np.inf)
 
 

@@ -12,6 +12,18 @@ import math
 import numpy as np
 
 _FAR = 1.0e9  # padding for absent path samples: never the nearest
+#: nuPlan's ``is_agent_behind`` (150 degrees): an actor further than this off a heading, seen from the ego's
+#: reference point, is behind it. The judge's TTC leaves such actors out; a collision with one that is moving
+#: is a rear-end, not the scooter's fault.
+BEHIND_DEG = 150.0
+_COS_BEHIND = math.cos(math.radians(BEHIND_DEG))
+
+
+def behind(dx, dy, cos_h, sin_h):
+    """Whether an actor at offset (dx, dy) (m, from the ego's reference point) lies behind the heading
+    (cos_h, sin_h), as ``BEHIND_DEG`` has it: floats or arrays; never at zero offset."""
+    dist = np.hypot(dx, dy)
+    return ((dx * cos_h + dy * sin_h) < _COS_BEHIND * dist) & (dist > 1e-9)
 
 
 def _pow(base: np.ndarray, exp: np.ndarray) -> np.ndarray:
