@@ -41,6 +41,11 @@ def _innermost(driver):
     return driver
 
 
+def _first_collision(collisions) -> list[dict]:
+    """The earliest of ``collisions``, as a list of one (empty when there is none)."""
+    return sorted(collisions or [], key=lambda c: float(c.get("t", 0.0)))[:1]
+
+
 def _by_id(items, actor_id):
     """The item with id ``actor_id``, or None."""
     return next((a for a in items if a.get("id") == actor_id), None)
@@ -75,7 +80,7 @@ def trace(results: dict, episode_id: str) -> dict:
     inner.decide = spy
     steps = []
     judged = next((e for e in results.get("episodes", []) if e.get("id") == episode_id), {})
-    first = sorted(judged.get("collisions") or [], key=lambda c: float(c.get("t", 0.0)))[:1]
+    first = _first_collision(judged.get("collisions"))
     hit_id = first[0].get("actor") if first else None  # the actor the judged episode first collided with
     bar = progress(desc=f"tracing {episode_id}", total=judged.get("steps"), unit="step")
 
@@ -94,16 +99,17 @@ def trace(results: dict, episode_id: str) -> dict:
         })
         if hit_id is not None:
             hit, hit_track = _by_id(info.get("actors", []), hit_id), _by_id(info.get("tracks", []), hit_id)
-            steps[-1] |= {"hit_id": hit_id,
-                          "hit_m": None if hit is None else round(math.hypot(hit["x"] - st.x, hit["y"] - st.y), 2),
-                          "hit_speed": None if hit is None else round(math.hypot(hit["vx"], hit["vy"]), 2),
-                          "hit_track_m": None if hit_track is None else
-                          round(math.hypot(hit_track["x"] - st.x, hit_track["y"] - st.y), 2)}
+
+            def away(a):
+                return None if a is None else round(math.hypot(a["x"] - st.x, a["y"] - st.y), 2)
+
+            steps[-1] |= {"hit_id": hit_id, "hit_m": away(hit), "hit_track_m": away(hit_track),
+                          "hit_speed": None if hit is None else round(math.hypot(hit["vx"], hit["vy"]), 2)}
         bar.update(1)
 
     with bar:
         episode = run_episode(cases[0], cfg, driver, on_decide=record)["episode"]
-    hits = sorted(episode["collisions"], key=lambda c: float(c.get("t", 0.0)))[:1]
+    hits = _first_collision(episode["collisions"])
     if hits:  # the steps decided before the collision's step landed
         steps = [r for r in steps if r["t"] < hits[0]["t"] - 1e-6]
     end = {"t": round(hits[0]["t"] if hits else episode["time_s"], 2), "termination": episode["termination"],
