@@ -12,8 +12,15 @@ Tracks (one per actor id: association is taken as solved) follow an alpha-beta f
 the control rate, the presets' ``tracker``. (Steady-state Kalman gains for this noise, Kalata's tracking index,
 smooth a walker's speed but lag its start: the expert's rule on such tracks hit 4-8 of 20 crossing walkers,
 against 3 with these. A two-point start, the velocity of the first two fixes, is 15 m/s of noise at 1 m and
-10 Hz.) A car's track keeps its velocity along its heading (the detector's box gives it; cars do not move
-sideways). A track is reported once it has ``confirm_hits`` detections (track start-up delay) and dropped after
+10 Hz.) A car's track keeps the forward part of its velocity along its heading (the detector's box gives it; cars
+do not move sideways, and in traffic they do not reverse: no car in the simulation does). The backward half of the
+noise is what a scooter queued behind a car cannot live with: a car standing 16 m ahead in its lane is tracked at
+2.2 m/s (1 sigma) along its heading with the ``camera`` preset, and a track reversing at 2 m/s closes 8 m within the
+yielding rule's 4 s horizon. Where the camera bundle stood behind such a car in busy traffic
+(``lead_vehicle_brake-t1001-r00``), the rule on its tracks asked to stop on 32 of 106 frames, none once the track
+moved forward only, and the bundle, trained on that coin flip, had stood there for good. What the noise adds in a
+car's direction of travel is unchanged, so a crossing or oncoming car's track is as conservative as before. A track
+is reported once it has ``confirm_hits`` detections (track start-up delay) and dropped after
 ``coast_frames`` frames without one, during which it coasts on its velocity. A spec with no noise reports the
 true position and velocity of every confirmed track.
 
@@ -296,9 +303,9 @@ class Perception:
                 tr.hits += 1
                 tr.missed = 0
                 tr.yaw = ayaw
-                if tr.kind == "vehicle":  # a car moves along its heading (the detector's box gives it): keep that part
+                if tr.kind == "vehicle":  # a car moves forward along its heading (the detector's box gives it)
                     c, si = math.cos(ayaw), math.sin(ayaw)
-                    along = tr.vx * c + tr.vy * si
+                    along = max(0.0, tr.vx * c + tr.vy * si)
                     tr.vx, tr.vy = along * c, along * si
 
     def _imm_step(self, detected: dict, x: float, y: float, dt: float) -> None:
@@ -317,9 +324,9 @@ class Perception:
                 r = self._variance(z[:, 0], z[:, 1], x, y)
                 xp[hit], Pp[hit], mu[hit] = tracking.update(xp[hit], Pp[hit], cbar[hit], z, r)
             for k, t in enumerate(old):
-                if t.kind == "vehicle" and hit[k]:  # a car moves along its heading (the detector's box gives it)
+                if t.kind == "vehicle" and hit[k]:  # a car moves forward along its heading (the detector's box)
                     u = np.array([np.cos(detected[t.id][0]["yaw"]), np.sin(detected[t.id][0]["yaw"])])
-                    xp[k, :, 2:] = np.outer(xp[k, :, 2:] @ u, u)
+                    xp[k, :, 2:] = np.outer(np.maximum(xp[k, :, 2:] @ u, 0.0), u)
             est = tracking.combine(xp, mu)
             for k, t in enumerate(old):
                 t.imm = (xp[k], Pp[k], mu[k])

@@ -196,6 +196,26 @@ def test_a_car_track_moves_along_the_car_s_heading_and_finds_its_speed():
     assert np.abs(side).max() < 1e-9
 
 
+@pytest.mark.parametrize("tracker", ["alpha_beta", "imm"])
+def test_a_standing_car_s_track_never_reverses_toward_the_scooter_queued_behind_it(tracker):
+    # A car standing 16 m ahead in the scooter's lane, facing the way the scooter goes: the detector's metre of
+    # noise is +-2 m/s of velocity, half of it backward, and a track reversing at 2 m/s closes 8 m within the
+    # yielding rule's horizon (the scooter stood for good behind a queue). Cars do not reverse: no track may.
+    spec = dataclasses.replace(PERCEPTION_PRESETS["camera"], occlusion=False, miss_prob=0.0, tracker=tracker)
+    per = Perception(spec)
+    per.reset(np.random.default_rng(4))
+    tr = _FakeTraffic([[16.0, 0.0]], (0.0, 0.0), kind="vehicle")  # yaw 0: the scooter's heading
+    along = []
+    for k in range(200):
+        tr.t = 0.1 * k
+        reported = per.update(None, tr, 0.0, 0.0, 0.0, 0.1)
+        if reported:
+            along.append(reported[0].vx)
+            assert abs(reported[0].vy) < 1e-9
+    assert len(along) > 150 and min(along) >= 0.0
+    assert max(along) > 0.2  # forward noise is left as it is: the track is not pinned to zero
+
+
 def _tracks(env, seed, steps):
     env.reset(seed=seed, options={"route_index": 0})
     out = []
