@@ -18,9 +18,11 @@ noise is what a scooter queued behind a car cannot live with: a car standing 16 
 2.2 m/s (1 sigma) along its heading with the ``camera`` preset, and a track reversing at 2 m/s closes 8 m within the
 yielding rule's 4 s horizon. Where the camera bundle stood behind such a car in busy traffic
 (``lead_vehicle_brake-t1001-r00``), the rule on its tracks asked to stop on 32 of 106 frames, none once the track
-moved forward only, and the bundle, trained on that coin flip, had stood there for good. What the noise adds in a
-car's direction of travel is unchanged, so a crossing or oncoming car's track is as conservative as before. A track
-is reported once it has ``confirm_hits`` detections (track start-up delay) and dropped after
+moved forward only, and the bundle, trained on that coin flip, had stood there for good. Only what is reported is
+clamped; the filter keeps its own signed velocity, so what the noise adds in a car's direction of travel is exactly
+as before and a crossing or oncoming car's track is as conservative (clamping the filter's state fed back: a
+standing car's P(v > 2 m/s) rose from 0.19 to 0.29, and the expert's held rule stood for good behind a standing car
+in a busy ``oncoming_left_turn`` episode it finishes either way). A track is reported once it has ``confirm_hits`` detections (track start-up delay) and dropped after
 ``coast_frames`` frames without one, during which it coasts on its velocity. A spec with no noise reports the
 true position and velocity of every confirmed track.
 
@@ -180,6 +182,9 @@ class Track:
     width: float = 0.7
     hits: int = 1
     missed: int = 0
+    #: The alpha-beta filter's own velocity; ``vx, vy`` are what is reported, for a car the forward part of it.
+    fvx: float = 0.0
+    fvy: float = 0.0
     imm: tuple | None = None  # the imm tracker's (x (2, 4), P (2, 4, 4), mu (2,)): world.tracking
 
     def corners(self, t_ahead: float = 0.0) -> np.ndarray:
@@ -189,6 +194,16 @@ class Track:
         hl, hw = self.length / 2, self.width / 2
         return np.array([(x + dx * c - dy * s, y + dx * s + dy * c)
                          for dx, dy in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw))])
+
+
+def _forward(tr: Track, vx: float, vy: float) -> tuple[float, float]:
+    """The velocity ``tr`` reports for a filter velocity (vx, vy): a car's only when it points forward along the
+    car's heading (cars do not reverse), else (0, 0); a walker's as it is. The filter keeps its own: clamping
+    its state would bias it forward and fatten the forward tail of the noise (a standing car's P(v > 2 m/s) went
+    from 0.19 to 0.29), so only what is reported is clamped."""
+    if tr.kind == "vehicle" and vx * math.cos(tr.yaw) + vy * math.sin(tr.yaw) < 0.0:
+        return 0.0, 0.0
+    return vx, vy
 
 
 @functools.lru_cache(maxsize=8)
@@ -276,6 +291,7 @@ class Perception:
             for aid, (a, zx, zy) in detected.items():
                 tr = self.tracks[aid]
                 tr.x, tr.y, tr.vx, tr.vy = zx, zy, a["vx"], a["vy"]
+                tr.fvx, tr.fvy = tr.vx, tr.vy
         self.reported = [self.tracks[k] for k in sorted(self.tracks) if self.tracks[k].hits >= s.confirm_hits]
         return self.reported
 
@@ -284,8 +300,8 @@ class Perception:
         s = self.spec
         for tid in list(self.tracks):
             tr = self.tracks[tid]
-            tr.x += tr.vx * dt
-            tr.y += tr.vy * dt
+            tr.x += tr.fvx * dt
+            tr.y += tr.fvy * dt
             if tid not in detected:
                 tr.missed += 1
                 if tr.missed > self._coast_limit(tr):
@@ -298,15 +314,16 @@ class Perception:
                 rx, ry = zx - tr.x, zy - tr.y
                 tr.x += s.alpha * rx
                 tr.y += s.alpha * ry
-                tr.vx += s.beta * rx / dt
-                tr.vy += s.beta * ry / dt
+                tr.fvx += s.beta * rx / dt
+                tr.fvy += s.beta * ry / dt
                 tr.hits += 1
                 tr.missed = 0
                 tr.yaw = ayaw
-                if tr.kind == "vehicle":  # a car moves forward along its heading (the detector's box gives it)
+                if tr.kind == "vehicle":  # a car moves along its heading (the detector's box gives it): keep that part
                     c, si = math.cos(ayaw), math.sin(ayaw)
-                    along = max(0.0, tr.vx * c + tr.vy * si)
-                    tr.vx, tr.vy = along * c, along * si
+                    along = tr.fvx * c + tr.fvy * si
+                    tr.fvx, tr.fvy = along * c, along * si
+            tr.vx, tr.vy = _forward(tr, tr.fvx, tr.fvy)
 
     def _imm_step(self, detected: dict, x: float, y: float, dt: float) -> None:
         """Predict every track, update the detected ones, drop those that coasted too long: all tracks at once."""
@@ -324,18 +341,17 @@ class Perception:
                 r = self._variance(z[:, 0], z[:, 1], x, y)
                 xp[hit], Pp[hit], mu[hit] = tracking.update(xp[hit], Pp[hit], cbar[hit], z, r)
             for k, t in enumerate(old):
-                if t.kind == "vehicle" and hit[k]:  # a car moves forward along its heading (the detector's box)
+                if t.kind == "vehicle" and hit[k]:  # a car moves along its heading (the detector's box gives it)
                     u = np.array([np.cos(detected[t.id][0]["yaw"]), np.sin(detected[t.id][0]["yaw"])])
-                    xp[k, :, 2:] = np.outer(np.maximum(xp[k, :, 2:] @ u, 0.0), u)
+                    xp[k, :, 2:] = np.outer(xp[k, :, 2:] @ u, u)
             est = tracking.combine(xp, mu)
             for k, t in enumerate(old):
                 t.imm = (xp[k], Pp[k], mu[k])
-                t.x, t.y, t.vx, t.vy = (float(v) for v in est[k])
+                t.x, t.y, vx, vy = (float(v) for v in est[k])
                 if hit[k]:
-                    t.hits += 1
-                    t.missed = 0
-                    t.yaw = detected[t.id][0]["yaw"]
-                else:
+                    t.hits, t.missed, t.yaw = t.hits + 1, 0, detected[t.id][0]["yaw"]
+                t.vx, t.vy = _forward(t, vx, vy)
+                if not hit[k]:
                     t.missed += 1
                     if t.missed > self._coast_limit(t):
                         del self.tracks[t.id]

@@ -196,24 +196,38 @@ def test_a_car_track_moves_along_the_car_s_heading_and_finds_its_speed():
     assert np.abs(side).max() < 1e-9
 
 
+def _standing_track_velocities(kind: str, tracker: str = "alpha_beta", frames: int = 200) -> list[tuple]:
+    """Reported (vx, vy) of an actor standing 16 m ahead of the scooter, facing its way, frame by frame."""
+    spec = dataclasses.replace(PERCEPTION_PRESETS["camera"], occlusion=False, miss_prob=0.0, tracker=tracker)
+    per = Perception(spec)
+    per.reset(np.random.default_rng(4))
+    tr = _FakeTraffic([[16.0, 0.0]], (0.0, 0.0), kind=kind)  # yaw 0: the scooter's heading
+    out = []
+    for k in range(frames):
+        tr.t = 0.1 * k
+        reported = per.update(None, tr, 0.0, 0.0, 0.0, 0.1)
+        out.append((reported[0].vx, reported[0].vy) if reported else None)
+    return out
+
+
 @pytest.mark.parametrize("tracker", ["alpha_beta", "imm"])
 def test_a_standing_car_s_track_never_reverses_toward_the_scooter_queued_behind_it(tracker):
     # A car standing 16 m ahead in the scooter's lane, facing the way the scooter goes: the detector's metre of
     # noise is +-2 m/s of velocity, half of it backward, and a track reversing at 2 m/s closes 8 m within the
     # yielding rule's horizon (the scooter stood for good behind a queue). Cars do not reverse: no track may.
-    spec = dataclasses.replace(PERCEPTION_PRESETS["camera"], occlusion=False, miss_prob=0.0, tracker=tracker)
-    per = Perception(spec)
-    per.reset(np.random.default_rng(4))
-    tr = _FakeTraffic([[16.0, 0.0]], (0.0, 0.0), kind="vehicle")  # yaw 0: the scooter's heading
-    along = []
-    for k in range(200):
-        tr.t = 0.1 * k
-        reported = per.update(None, tr, 0.0, 0.0, 0.0, 0.1)
-        if reported:
-            along.append(reported[0].vx)
-            assert abs(reported[0].vy) < 1e-9
-    assert len(along) > 150 and min(along) >= 0.0
-    assert max(along) > 0.2  # forward noise is left as it is: the track is not pinned to zero
+    car = [v for v in _standing_track_velocities("vehicle", tracker) if v is not None]
+    assert len(car) > 150 and min(vx for vx, _ in car) >= 0.0 and max(abs(vy) for _, vy in car) < 1e-9
+
+
+def test_a_car_s_forward_noise_is_the_filter_s_own_only_the_backward_part_is_cut():
+    # The alpha-beta filter runs per axis, so a standing walker's track along x is the filter a car facing +x
+    # runs (the same detections). The car reports exactly its positive part: clamping the filter's own state
+    # instead would feed back and fatten the forward tail (a standing car's P(v > 2 m/s) from 0.19 to 0.29),
+    # a crossing car at its stop line would seem to set off more often.
+    car, walker = _standing_track_velocities("vehicle"), _standing_track_velocities("pedestrian")
+    pairs = [(c[0], w[0]) for c, w in zip(car, walker) if c is not None]
+    assert len(pairs) > 150 and any(w < -1.0 for _, w in pairs) and any(w > 1.0 for _, w in pairs)
+    assert all(c == pytest.approx(max(w, 0.0), abs=1e-9) for c, w in pairs)
 
 
 def _tracks(env, seed, steps):
