@@ -22,9 +22,10 @@ moved forward only, and the bundle, trained on that coin flip, had stood there f
 clamped; the filter keeps its own signed velocity, so what the noise adds in a car's direction of travel is exactly
 as before and a crossing or oncoming car's track is as conservative (clamping the filter's state fed back: a
 standing car's P(v > 2 m/s) rose from 0.19 to 0.29, and the expert's held rule stood for good behind a standing car
-in a busy ``oncoming_left_turn`` episode it finishes either way). A track is reported once it has ``confirm_hits`` detections (track start-up delay) and dropped after
-``coast_frames`` frames without one, during which it coasts on its velocity. A spec with no noise reports the
-true position and velocity of every confirmed track.
+in a busy ``oncoming_left_turn`` episode it finishes either way). A track is reported once it has
+``confirm_hits`` detections (track start-up delay) and dropped after ``coast_frames`` frames without one, during
+which it coasts on its velocity. A spec with no noise reports the true position and velocity of every confirmed
+track.
 
 ``memory_frames`` (a file's choice; 0, off, in every preset) lets a confirmed track whose predicted position has
 left the field of view, past the edge of the cone but within range, coast that many frames instead: out of view,
