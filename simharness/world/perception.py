@@ -27,13 +27,17 @@ in a busy ``oncoming_left_turn`` episode it finishes either way). A track is rep
 which it coasts on its velocity. A spec with no noise reports the true position and velocity of every confirmed
 track.
 
-``memory_frames`` (a file's choice; 0, off, in every preset) lets a confirmed track whose predicted position has
-left the field of view, past the edge of the cone but within range, coast that many frames instead: out of view,
-a missing detection is no evidence that the actor has gone (a tracker knows its own field of view; it cannot tell
-a hidden actor from a gone one inside it, so there the usual coast stands). It is for the walker the scooter
-passes close by, who leaves a forward camera's view beside it. With 20 frames (2 s) the expert's held rule on the
-camera tracks scored as without it on the 120-episode perceived suite (96.7 %, the same 4 cars at fault), so the
-rule does not need it; what a bundle does with it is in ``docs/results/perceived-yielding.md``.
+``memory_frames`` (20 frames, 2 s, in ``camera`` and ``degraded``) lets a confirmed track that may have left the
+field of view, within range, coast that many frames instead: out of view, a missing detection is no evidence that
+the actor has gone. A tracker knows its own field of view, but its track is no better known than the detector's
+noise, so a track counts as possibly out of view when it is predicted beyond the cone's edge or within
+``EDGE_SIGMAS`` (2) of that noise, at its range, inside it; deeper inside, where the camera would see it, a missing
+detection stands for a hidden or gone actor and the usual coast stands. It is for the walker the scooter passes
+close by, who leaves a forward camera's view beside it: turning at a crosswalk (``pedestrian_crossing-t1001-r00``)
+the camera bundle slowed for a walker 3.4 m off, who left the 60 degree half-angle while her track was predicted
+2.1 m beside the scooter, just inside it; the track was dropped after the usual 3 frames and the scooter pulled
+away into her. Memory of the cone alone (the first form of this field, off in the presets) did not keep her; the
+band does, and the same bundle waits for her.
 
 ``tracker = "imm"`` (a file's choice) is an interacting multiple model filter that weighs "standing" against "moving
 at a near-constant velocity" (``world.tracking``: ``accel_sigma`` for walkers, ``car_accel_sigma`` for cars,
@@ -80,6 +84,8 @@ from .walkers import PED_HEIGHT
 
 #: Where the camera sits on the scooter: ahead of the deck centre (m).
 SENSOR_AHEAD_M = 0.3
+#: A track predicted within this many sigmas of the detector's noise of the field of view's edge may have left it.
+EDGE_SIGMAS = 2.0
 _HEIGHT = {"pedestrian": PED_HEIGHT, "vehicle": CAR_HEIGHT}
 TRACKERS = ("alpha_beta", "imm")
 
@@ -87,14 +93,20 @@ TRACKERS = ("alpha_beta", "imm")
 def sensor_view(spec: "PerceptionSpec", x: float, y: float, yaw: float, points: np.ndarray):
     """Where ``points`` (N x 2, world m) lie from the sensor of a scooter at (x, y, yaw): ``(origin, offsets,
     distances, in_cone)``, ``in_cone`` True within ``spec.fov_deg / 2`` of the heading (1e-9 degrees of tolerance
-    at the edge). The one field-of-view test: what the detector may see (``Perception.visible``) and where a
-    track counts as out of view (``Perception._coast_limit``) must agree on every point."""
+    at the edge). The one field-of-view test: what the detector may see (``Perception.visible``), and the edge from
+    which a track's memory band is measured (``Perception._coast_limit``)."""
     c, si = math.cos(yaw), math.sin(yaw)
     origin = (x + SENSOR_AHEAD_M * c, y + SENSOR_AHEAD_M * si)
     d = np.asarray(points, float) - origin
     dist = np.hypot(d[:, 0], d[:, 1])
-    bearing = np.degrees(np.abs(np.arctan2(d[:, 1] * c - d[:, 0] * si, d[:, 0] * c + d[:, 1] * si)))
+    bearing = _bearing_deg(d, c, si)
     return origin, d, dist, bearing <= spec.fov_deg / 2 + 1e-9
+
+
+def _bearing_deg(offsets: np.ndarray, c: float, si: float) -> np.ndarray:
+    """Unsigned bearing (degrees) of sensor-relative ``offsets`` from a heading of cosine ``c``, sine ``si``."""
+    return np.degrees(np.abs(np.arctan2(offsets[:, 1] * c - offsets[:, 0] * si,
+                                        offsets[:, 0] * c + offsets[:, 1] * si)))
 
 
 @dataclass(frozen=True)
@@ -112,8 +124,9 @@ class PerceptionSpec:
     sigma_rel: float = 0.04
     confirm_hits: int = 3
     coast_frames: int = 3
-    #: Frames a confirmed track coasts once its predicted position has left the field of view (beyond the FOV's
-    #: edge, within range), instead of ``coast_frames``: out of view, no detection is no evidence that it has gone.
+    #: Frames a confirmed track coasts once it may have left the field of view (predicted beyond the FOV's edge or
+    #: within EDGE_SIGMAS of the noise inside it, within range), instead of ``coast_frames``: out of view, no
+    #: detection is no evidence that it has gone. 0 here (a file's choice); 20 in the forward-camera presets.
     memory_frames: int = 0
     tracker: str = "alpha_beta"  # or "imm" (world.tracking)
     alpha: float = 0.5  # alpha_beta's gains
@@ -160,9 +173,9 @@ class PerceptionSpec:
 PERCEPTION_PRESETS: dict[str, PerceptionSpec] = {
     "ideal": PerceptionSpec(fov_deg=360.0, range_m=40.0, miss_prob=0.0, sigma_m=0.0, sigma_rel=0.0,
                             confirm_hits=1, coast_frames=0),
-    "camera": PerceptionSpec(),
+    "camera": PerceptionSpec(memory_frames=20),
     "degraded": PerceptionSpec(fov_deg=90.0, range_m=15.0, miss_prob=0.2, sigma_m=0.5, sigma_rel=0.08,
-                               confirm_hits=5, coast_frames=3),
+                               confirm_hits=5, coast_frames=3, memory_frames=20),
     "surround": PerceptionSpec(fov_deg=360.0),
 }
 DEFAULT_PERCEPTION = "camera"
@@ -363,13 +376,18 @@ class Perception:
                                          imm=tracking.new_state(zx, zy, r, tracking.INIT_SPEED[a["kind"]]))
 
     def _coast_limit(self, tr: Track) -> int:
-        """How many frames ``tr`` may coast: ``memory_frames`` for a confirmed track whose predicted position lies
-        outside the field of view (but within range) from this step's pose, else ``coast_frames``."""
+        """How many frames ``tr`` may coast: ``memory_frames`` for a confirmed track that may have left the field of
+        view (within range) from this step's pose, else ``coast_frames``. It may have left when its predicted
+        position lies beyond the cone's edge or within ``EDGE_SIGMAS`` of the detector's noise at its range inside it
+        (the track's own position is no better known than that)."""
         s = self.spec
         if not s.memory_frames or tr.hits < s.confirm_hits or s.fov_deg >= 360.0:
             return s.coast_frames
-        _, _, dist, in_cone = sensor_view(s, *self._pose, np.array([[tr.x, tr.y]]))
-        out_of_view = not in_cone[0] and dist[0] <= s.range_m
+        x, y, yaw = self._pose
+        _, d, dist, in_cone = sensor_view(s, x, y, yaw, np.array([[tr.x, tr.y]]))
+        inside_by = math.radians(s.fov_deg / 2 - float(_bearing_deg(d, math.cos(yaw), math.sin(yaw))[0]))
+        near_edge = dist[0] * math.sin(min(inside_by, math.pi / 2)) < EDGE_SIGMAS * s.sigma_at(dist[0])
+        out_of_view = (not in_cone[0] or near_edge) and dist[0] <= s.range_m
         return max(s.memory_frames, s.coast_frames) if out_of_view else s.coast_frames
 
     def _variance(self, zx, zy, x: float, y: float):

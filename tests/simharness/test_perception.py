@@ -11,7 +11,7 @@ import pytest
 from edgebc.runtime.actions import Action
 from edgebc.simharness.env import DrivingEnv
 from edgebc.simharness.world.actors import TrafficDensity
-from edgebc.simharness.world.perception import PERCEPTION_PRESETS, Perception
+from edgebc.simharness.world.perception import EDGE_SIGMAS, PERCEPTION_PRESETS, SENSOR_AHEAD_M, Perception, sensor_view
 from edgebc.simharness.world.town import t_junction
 
 HAND = TrafficDensity(walkers_per_km=0.01)  # no background actor, but a Traffic to add actors to by hand
@@ -165,9 +165,10 @@ def _frames_kept(spec, scooter_x, gone_t=math.inf):
 
 def test_a_track_that_leaves_the_field_of_view_is_remembered_for_memory_frames_one_hidden_in_it_is_not():
     camera = PERCEPTION_PRESETS["camera"]
-    remembering = dataclasses.replace(camera, memory_frames=20)
+    assert camera.memory_frames == 20 and PERCEPTION_PRESETS["degraded"].memory_frames == 20
+    remembering = camera
     # Passing it, the scooter at x = 4.5 sees the walker at 83 degrees, outside the camera's 60 degree half angle.
-    assert _frames_kept(camera, 4.5) == camera.coast_frames
+    assert _frames_kept(dataclasses.replace(camera, memory_frames=0), 4.5) == camera.coast_frames
     assert _frames_kept(remembering, 4.5) == 20
     # Not detected where the camera looks (hidden, or gone): no memory, the usual coast.
     assert _frames_kept(remembering, 0.0, gone_t=1.0) == camera.coast_frames
@@ -251,17 +252,62 @@ def test_perception_depends_on_the_episode_seed_only_never_on_what_the_worker_ra
     assert sum(len(t) for t in ta) > 0  # something was perceived
 
 
-def test_the_detector_and_the_track_memory_share_one_field_of_view_edge():
-    """A point on the cone's edge (to the float) is in view for both; a hair past it, out of view for both."""
-    from edgebc.simharness.world.perception import SENSOR_AHEAD_M, sensor_view
+def _coast_limit_at(spec, distance, inside_by_m, hits=None):
+    """``Perception._coast_limit`` for a track ``distance`` m from the sensor of a scooter at the origin facing +x,
+    ``inside_by_m`` m (perpendicular; negative: beyond) inside the left edge of the field of view."""
+    half = math.radians(spec.fov_deg / 2)
+    angle = half - math.asin(max(-1.0, min(1.0, inside_by_m / distance)))
+    point = (SENSOR_AHEAD_M + distance * math.cos(angle), distance * math.sin(angle))
+    per = Perception(spec)
+    per._pose = (0.0, 0.0, 0.0)
+    hits = spec.confirm_hits if hits is None else hits
+    return per._coast_limit(type("T", (), {"x": point[0], "y": point[1], "hits": hits})())
 
-    camera = dataclasses.replace(PERCEPTION_PRESETS["camera"], memory_frames=20)
+
+def test_the_track_memory_s_edge_is_the_detector_s_narrowed_by_the_track_s_uncertainty():
+    """The detector sees to the cone's edge; a track may have left it when predicted within EDGE_SIGMAS of the
+    detector's noise of that edge, inside or beyond it (the walker the camera bundle met turning at a crosswalk was
+    predicted 2.1 m beside it, inside the view, while she stood just past its edge)."""
+    camera = PERCEPTION_PRESETS["camera"]
     half = math.radians(camera.fov_deg / 2)
-    for angle, inside in ((half, True), (half + 1e-6, False)):
-        point = (SENSOR_AHEAD_M + 10.0 * math.cos(angle), 10.0 * math.sin(angle))
-        _, _, dist, in_cone = sensor_view(camera, 0.0, 0.0, 0.0, np.array([point]))
-        assert bool(in_cone[0]) is inside and abs(dist[0] - 10.0) < 1e-9
+    point = (SENSOR_AHEAD_M + 10.0 * math.cos(half), 10.0 * math.sin(half))
+    for p, inside in ((point, True), ((point[0], point[1] + 1e-6), False)):
+        _, _, dist, in_cone = sensor_view(camera, 0.0, 0.0, 0.0, np.array([p]))
+        assert bool(in_cone[0]) is inside and abs(dist[0] - 10.0) < 1e-6
+    for d in (3.0, 10.0, 20.0):
+        band = EDGE_SIGMAS * camera.sigma_at(d)
+        assert _coast_limit_at(camera, d, -0.5) == camera.memory_frames  # beyond the edge
+        assert _coast_limit_at(camera, d, 0.0) == camera.memory_frames  # on it
+        assert _coast_limit_at(camera, d, 0.98 * band) == camera.memory_frames  # inside, within the band
+        assert _coast_limit_at(camera, d, 1.02 * band) == camera.coast_frames  # deeper in: seen if there
+        assert _coast_limit_at(camera, d, 0.0, hits=camera.confirm_hits - 1) == camera.coast_frames  # unconfirmed
+    assert _coast_limit_at(camera, camera.range_m + 1.0, 0.0) == camera.coast_frames  # out of range: gone
+    exact = dataclasses.replace(camera, sigma_m=0.0, sigma_rel=0.0)  # a track known exactly has no band
+    assert _coast_limit_at(exact, 3.0, 0.05) == camera.coast_frames
+
+
+def test_noisy_walkers_hidden_near_the_edge_of_the_view_are_kept_more_often_for_the_band(monkeypatch):
+    """The scooter stands 1 s at x = 0, then at x = 2; a standing walker at (5, 4) is hidden from 1.5 s on, her
+    bearing 4 degrees inside the 60 degree half angle (0.34 m at 4.8 m, under 2 sigma = 0.99 m). Her noisy track
+    coasts on a noisy velocity, so over 40 seeds it sometimes drifts out of the view and sometimes deeper in: with
+    the band, 31 of the 40 are kept the whole memory (18 without it)."""
+    from edgebc.simharness.world import perception
+
+    camera = dataclasses.replace(PERCEPTION_PRESETS["camera"], occlusion=False, miss_prob=0.0)
+
+    def kept_whole_memory(seed):
         per = Perception(camera)
-        per._pose = (0.0, 0.0, 0.0)
-        track = type("T", (), {"x": point[0], "y": point[1], "hits": camera.confirm_hits})()
-        assert per._coast_limit(track) == (camera.coast_frames if inside else camera.memory_frames)
+        per.reset(np.random.default_rng(seed))
+        tr = _Vanishing([[5.0, 4.0]], (0.0, 0.0))
+        tr.gone_t = 1.5
+        for k in range(80):
+            tr.t = 0.1 * k
+            per.update(None, tr, 0.0 if k < 10 else 2.0, 0.0, 0.0, 0.1)
+            if tr.t >= tr.gone_t and not per.reported:
+                return k - 15 >= camera.memory_frames
+        return False
+
+    with_band = sum(kept_whole_memory(seed) for seed in range(40))
+    monkeypatch.setattr(perception, "EDGE_SIGMAS", 0.0)
+    without = sum(kept_whole_memory(seed) for seed in range(40))
+    assert with_band >= 28 and without <= 22

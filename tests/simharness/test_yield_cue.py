@@ -204,14 +204,15 @@ def test_a_perceived_collection_records_the_cue_the_layer_and_which_labels_the_i
     from edgebc.simharness.collect import main
 
     out = tmp_path / "ds"
-    assert main(["--out", str(out), "--frames", "150", "--workers", "1", "--controls", "all",
+    assert main(["--out", str(out), "--frames", "600", "--workers", "1", "--controls", "all",
                  "--traffic", "busy"]) == 0
     meta = json.loads((out / "meta.json").read_text())
     assert meta["image_spec"]["yield_cue"] == "perceived" and meta["image_spec"]["tracks"] is True  # the defaults
     assert meta["perception"]["name"] == "camera" and "no function of the image" in meta["labels"]
     rows = list(csv.DictReader((out / "labels.csv").open()))
     kinds = {r["label_stop"] for r in rows}
-    assert kinds <= {"", "light", "stop_sign", "actor"} and kinds - {""}  # some stop in 150 frames
+    # 600 frames: an actor stop and a map stop (150 frames held one actor stop frame or none, as the tracks fell)
+    assert kinds <= {"", "light", "stop_sign", "actor"} and "actor" in kinds and kinds & {"light", "stop_sign"}
     for r in rows:  # every non-actor stop label still has its disc; actor stops never do
         if r["stop"] == "1" and r["label_stop"] in ("light", "stop_sign", "actor"):
             import cv2
