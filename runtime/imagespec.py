@@ -28,6 +28,13 @@ TRACK_HORIZON_S = 2.4
 LEGACY_TRACK_HORIZON_S = 1.2
 TRACK_HORIZON_RANGE = (0.4, 6.0)
 TRACK_RANGE = (32, 96)
+#: What the trail shows. ``absolute``: where the track's velocity takes it over the ground (what a spec without
+#: the field means). ``relative``: where it goes relative to the scooter running straight on at its present
+#: speed, the closing motion a collision depends on. One absolute frame cannot tell a scooter standing 16 m behind
+#: a standing car from one closing on it at 2.8 m/s (the car has no trail in both); the teacher stops for the
+#: second and goes for the first, and the camera bundle trained on absolute trails stood behind such a car for
+#: good. In a relative frame the closing scooter draws the car's trail 6.7 m towards itself, the standing one none.
+TRACK_MOTIONS = ("absolute", "relative")
 #: What the stop disc marks. ``oracle``: every stop, an actor conflict the planner predicted from the true
 #: state included (a planner with perfect perception). ``perceived``: only the map's stops (lights, stop
 #: signs); a policy must yield to actors from what the image shows of them (the tracks layer, if any).
@@ -58,10 +65,11 @@ class ImageSpecSchema(msgspec.Struct, forbid_unknown_fields=True):
     yield_cue: Literal["oracle", "perceived"] = "oracle"  # absent (every spec before it): oracle
     track_horizon_s: Annotated[float, msgspec.Meta(ge=TRACK_HORIZON_RANGE[0], le=TRACK_HORIZON_RANGE[1])] = (
         LEGACY_TRACK_HORIZON_S)  # absent (the first tracks layer): 1.2 s
+    track_motion: Literal["absolute", "relative"] = "absolute"  # absent (every spec before it): absolute
 
     def to_spec(self) -> "ImageSpec":
         return ImageSpec(self.height, self.width, self.view, self.n_waypoints, self.actors, self.tracks,
-                         self.yield_cue, float(self.track_horizon_s))
+                         self.yield_cue, float(self.track_horizon_s), self.track_motion)
 
 
 @dataclass(frozen=True)
@@ -81,6 +89,8 @@ class ImageSpec:
     yield_cue: str = "oracle"
     #: How far ahead the tracks' trail reaches (s), with ``tracks``.
     track_horizon_s: float = TRACK_HORIZON_S
+    #: What the trail shows (TRACK_MOTIONS), with ``tracks``.
+    track_motion: str = "absolute"
 
     def __post_init__(self) -> None:
         for name in ("height", "width", "n_waypoints"):
@@ -109,6 +119,10 @@ class ImageSpec:
                              f"{TRACK_HORIZON_RANGE[1]}, got {h!r}")
         # without the layer the horizon means nothing: one value, so specs read from files compare equal
         object.__setattr__(self, "track_horizon_s", float(h) if self.tracks else TRACK_HORIZON_S)
+        if self.track_motion not in TRACK_MOTIONS:
+            raise ValueError(f"unknown track_motion {self.track_motion!r} (expected one of {', '.join(TRACK_MOTIONS)})")
+        if not self.tracks:
+            object.__setattr__(self, "track_motion", "absolute")
         if not 1 <= self.n_waypoints <= MAX_WAYPOINTS:
             raise ValueError(f"n_waypoints {self.n_waypoints} is outside 1..{MAX_WAYPOINTS}")
         if self.view not in VIEWS:
@@ -127,7 +141,8 @@ class ImageSpec:
     def to_dict(self) -> dict:
         d = asdict(self)
         # written only when not the default, so older specs read exactly as before
-        for k, default in (("actors", False), ("tracks", False), ("yield_cue", "oracle")):
+        for k, default in (("actors", False), ("tracks", False), ("yield_cue", "oracle"),
+                           ("track_motion", "absolute")):
             if d[k] == default:
                 d.pop(k)
         if not self.tracks:

@@ -44,7 +44,7 @@ from edgebc.runtime.actions import ACTIONS, Action
 from edgebc.runtime.cli import ArgumentParser, float_in, int_in, progress, run_cli
 from edgebc.runtime.dataset import OUTPUT as DATASET_OUTPUT
 from edgebc.runtime.dataset import DatasetWriter
-from edgebc.runtime.imagespec import VIEWS, ImageSpec
+from edgebc.runtime.imagespec import TRACK_MOTIONS, VIEWS, ImageSpec
 from edgebc.runtime.limits import MAX_FRAMES, check_count, seed_list
 from edgebc.runtime.options import TRUST
 from edgebc.runtime.outputs import check_output_dir
@@ -274,6 +274,7 @@ def collect(
     draw_actors: bool = False,
     yield_cue: str | None = None,
     tracks: bool | None = None,
+    track_motion: str | None = None,
     perception: str | None = None,
     encounter_s: float | None = None,
     expert_sees: str = "truth",
@@ -332,9 +333,11 @@ def collect(
     actors_present = bool(scenario) or not TrafficDensity.parse(traffic).empty
     cue = yield_cue or ("perceived" if actors_present else "oracle")
     draw_tracks = (cue == "perceived" and not draw_actors) if tracks is None else tracks
+    if track_motion is not None and not draw_tracks:
+        raise SimError("--track-motion is what the perceived-tracks layer's trail shows: the images have no such layer")
     try:
         spec = ImageSpec(size or 64, size or 64, view or "camera", actors=draw_actors, tracks=draw_tracks,
-                         yield_cue=cue)
+                         yield_cue=cue, track_motion=track_motion or "absolute")
     except ValueError as e:
         raise SimError(f"bad image settings: {e}") from None
     if policy is not None:
@@ -614,6 +617,9 @@ def build_parser() -> ArgumentParser:
     g.add_argument("--no-tracks", dest="tracks", action="store_false", default=None,
                    help="with --yield-cue perceived, leave the perceived-tracks layer out of the images (a policy "
                    "blind to actors: the ablation)")
+    g.add_argument("--track-motion", choices=TRACK_MOTIONS, default=None,
+                   help="what the tracks' trail shows: where each goes over the ground (absolute, the default) or "
+                   "relative to the scooter running straight on at its own speed (relative: how fast it closes)")
     return ap
 
 
@@ -654,6 +660,7 @@ def _main(argv=None) -> int:
         draw_actors=args.draw_actors,
         yield_cue=args.yield_cue,
         tracks=args.tracks,
+        track_motion=args.track_motion,
         perception=args.perception,
         encounter_s=getattr(args, "encounter_s", None),
         expert_sees=args.expert_sees,

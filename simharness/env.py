@@ -557,7 +557,7 @@ class DrivingEnv(gym.Env):
         st, r = self.state, self.renderer
         feet = self.traffic.footprints() if self.image_spec.actors and self.traffic is not None else ()
         tracks = self.perception.reported if self.image_spec.tracks and self.perception is not None else ()
-        img = r.render_path(st.x, st.y, st.yaw, st.waypoints, feet, tracks)
+        img = r.render_path(st.x, st.y, st.yaw, st.waypoints, feet, tracks, st.speed)
         st.path_offset_px = r.path_offset(img, self._lookahead_row)
         st.steer_threshold_px = self._steer_thr
         x, y, yaw = st.x, st.y, st.yaw
@@ -565,7 +565,7 @@ class DrivingEnv(gym.Env):
             # The observation comes from the estimated pose; the expert's cue above stays on the true one.
             x, y, yaw = self.est_pose
             s_est, _ = self._est_planner.project(x, y)
-            img = r.render_path(x, y, yaw, self._est_planner.waypoints(s_est), feet, tracks)
+            img = r.render_path(x, y, yaw, self._est_planner.waypoints(s_est), feet, tracks, st.speed)
         shown = st.active_stop if self.yield_cue == "oracle" else st.map_stop
         if shown is not None:
             r.draw_stop(img, x, y, yaw, (shown.x, shown.y))

@@ -7,7 +7,8 @@ the stop point. A spec with ``actors`` also fills moving actors' footprints with
 so the path pixels (and the steering cue read from them) are the same with or without them. A spec with
 ``tracks`` draws the perceived tracks instead: each one's footprint (96) over a fading trail (80 .. 32) of
 where its tracked velocity takes it over the next ``track_horizon_s`` (2.4 s; 1.2 s in specs without the
-field), so one frame shows where an actor is going.
+field), so one frame shows where an actor is going. A ``relative`` spec draws the trail relative to the scooter
+running straight on at its own speed, so one frame also shows how fast the scooter closes on the actor.
 The disc is kept inside the frame (clamped to the bottom edge if the point is
 already under the camera), so an image always shows why its label is ``stop``.
 """
@@ -94,15 +95,18 @@ class PathRenderer:
         return img
 
     def render_path(self, x: float, y: float, yaw: float, waypoints: np.ndarray, footprints=(),
-                    tracks=()) -> np.ndarray:
+                    tracks=(), speed: float = 0.0) -> np.ndarray:
         """The path polyline (no stop disc), over the ``footprints`` (world-frame 4 x 2 corner arrays) and the
-        perceived ``tracks`` (``perception.Track``: footprint and predicted trail) if any."""
+        perceived ``tracks`` (``perception.Track``: footprint and predicted trail) if any. ``speed`` (m/s, the
+        scooter's own) moves a ``relative`` spec's trail back by where the scooter runs straight on in that time."""
         img = np.zeros(self.spec.shape, np.uint8)
         polys, values = list(footprints), [ACTOR_VALUE] * len(footprints)
         trail = self.spec.track_trail_s
+        own = (speed * math.cos(yaw), speed * math.sin(yaw)) if self.spec.track_motion == "relative" else (0.0, 0.0)
         for k in range(len(trail) - 1, -1, -1):  # the far future first: nearer steps paint over it
+            back = np.array([own[0] * trail[k], own[1] * trail[k]])
             for tr in tracks:
-                polys.append(tr.corners(trail[k]))
+                polys.append(tr.corners(trail[k]) - back)
                 values.append(TRACK_TRAIL_VALUES[k])
         for tr in tracks:
             polys.append(tr.corners())

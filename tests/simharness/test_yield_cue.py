@@ -245,3 +245,76 @@ def test_the_trail_reaches_as_far_as_its_spec_says_and_a_spec_without_the_field_
         return int(((img >= TRACK_RANGE[0]) & (img <= TRACK_RANGE[1])).sum())
 
     assert reach(new) > reach(first)  # the longer trail covers more of the road ahead
+
+
+def test_a_relative_trail_shows_the_scooter_closing_on_a_standing_car_and_an_absolute_one_does_not():
+    """One absolute frame draws a car standing 16 m ahead alike whether the scooter stands or closes on it at
+    2.8 m/s; a relative trail reaches from the car towards the scooter by its own run, and not at all standing."""
+    import pytest
+
+    from edgebc.simharness.world.perception import Track
+    from edgebc.simharness.world.render import PathRenderer
+
+    car = Track(0, "vehicle", 16.0, 0.0, yaw=0.0, length=4.0, width=1.8)
+    route = np.array([[0.0, 0.0], [30.0, 0.0]])
+
+    def nearest_track_row(spec, speed):  # the bottom-most image row the tracks layer reaches (nearer: larger)
+        img = PathRenderer(spec).render_path(0.0, 0.0, 0.0, route, tracks=[car], speed=speed)
+        rows = np.nonzero(((img >= TRACK_RANGE[0]) & (img <= TRACK_RANGE[1])).any(axis=1))[0]
+        return int(rows.max())
+
+    absolute = ImageSpec(tracks=True, yield_cue="perceived")
+    relative = ImageSpec(tracks=True, yield_cue="perceived", track_motion="relative")
+    assert nearest_track_row(absolute, 0.0) == nearest_track_row(absolute, 2.8)
+    assert nearest_track_row(relative, 0.0) == nearest_track_row(absolute, 0.0)  # standing: the same frame
+    assert nearest_track_row(relative, 2.8) > nearest_track_row(relative, 0.0) + 3  # closing: reaches nearer
+    # the spec records it; a spec without the field (every bundle before it) is absolute
+    assert ImageSpec.from_dict(relative.to_dict()) == relative and relative.to_dict()["track_motion"] == "relative"
+    assert "track_motion" not in absolute.to_dict()
+    assert ImageSpec.from_dict({"height": 64, "width": 64, "tracks": True}).track_motion == "absolute"
+    assert ImageSpec(track_motion="relative").track_motion == "absolute"  # without the layer it means nothing
+    with pytest.raises(ValueError, match="track_motion"):
+        ImageSpec(tracks=True, track_motion="sideways")
+    with pytest.raises(ValueError, match="track_motion"):
+        ImageSpec.from_dict({"tracks": True, "track_motion": "sideways"})
+
+
+def test_edge_collect_records_a_relative_trail_and_refuses_one_without_the_layer(tmp_path, capsys):
+    from edgebc.simharness.collect import main
+
+    out = tmp_path / "ds"
+    assert main(["--out", str(out), "--frames", "20", "--workers", "1", "--traffic", "light",
+                 "--track-motion", "relative"]) == 0
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["image_spec"]["track_motion"] == "relative" and meta["image_spec"]["tracks"] is True
+    assert main(["--out", str(tmp_path / "no"), "--frames", "20", "--workers", "1", "--traffic", "light",
+                 "--no-tracks", "--track-motion", "relative"]) != 0
+    assert "--track-motion" in capsys.readouterr().err
+    assert not (tmp_path / "no").exists()
+
+
+def test_the_env_draws_a_relative_trail_from_the_scooter_s_own_speed():
+    """The same drive (the expert on the true state) seen through an absolute and a relative spec: the frames
+    agree wherever no track is drawn or the scooter stands, and differ where it moves past a track."""
+    frames = {}
+    for motion in ("absolute", "relative"):
+        spec = ImageSpec(tracks=True, yield_cue="perceived", track_motion=motion)
+        env = DrivingEnv(generate_town(JAYWALK_TOWN), town_seed=JAYWALK_TOWN, scenario="jaywalker",
+                         yield_cue="perceived", image_spec=spec)
+        obs, _ = env.reset(seed=1, options={"route_index": JAYWALK_ROUTE})
+        out = []
+        for _ in range(110):
+            obs, _, term, trunc, _ = env.step(env.expert_action())
+            out.append((obs, env.state.speed, bool(env.perception.reported)))
+            if term or trunc:
+                break
+        frames[motion] = out
+    assert len(frames["absolute"]) == len(frames["relative"])
+    differ = 0
+    for (a, speed, tracked), (r, speed_r, _) in zip(frames["absolute"], frames["relative"]):
+        assert speed == speed_r  # the drive is the same
+        if not tracked or speed < 1e-6:
+            assert np.array_equal(a, r)
+        else:
+            differ += not np.array_equal(a, r)
+    assert differ > 5
