@@ -102,11 +102,14 @@ class PathRenderer:
         img = np.zeros(self.spec.shape, np.uint8)
         polys, values = list(footprints), [ACTOR_VALUE] * len(footprints)
         trail = self.spec.track_trail_s
-        own = (speed * math.cos(yaw), speed * math.sin(yaw)) if self.spec.track_motion == "relative" else (0.0, 0.0)
+        # a relative trail: each step moved back by the scooter's straight run in that time (none for absolute)
+        own = (speed * math.cos(yaw), speed * math.sin(yaw)) if self.spec.track_motion == "relative" else None
         for k in range(len(trail) - 1, -1, -1):  # the far future first: nearer steps paint over it
-            back = np.array([own[0] * trail[k], own[1] * trail[k]])
+            t = trail[k]
+            run = (own[0] * t, own[1] * t) if own else None
             for tr in tracks:
-                polys.append(tr.corners(trail[k]) - back)
+                corners = tr.corners(t)
+                polys.append(corners - run if run else corners)
                 values.append(TRACK_TRAIL_VALUES[k])
         for tr in tracks:
             polys.append(tr.corners())
