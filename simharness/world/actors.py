@@ -364,7 +364,7 @@ class Traffic:
         in_way = ((along > 0.0) & (along < IN_THE_WAY_AHEAD_M) & (lateral < IN_THE_WAY_SIDE_M)).tolist()
         for a, blocked in zip(peds, in_way):
             if a.ready(t):
-                a.choose_speed(dt, movers, blocked)
+                a.choose_speed(dt, movers, blocked, scooter_xy)
 
     def _advance(self, dt: float) -> None:
         """Move every actor along its path by its speed (cars under their acceleration) over ``dt``."""

@@ -5,7 +5,11 @@ back at the junctions like the lanes. A background walker walks a sidewalk to it
 it turns the corner onto the nearest sidewalk of another road, and on the way it crosses at the
 road's crosswalk half the time (at a dead end it crosses to the other side). Before stepping onto a
 crosswalk it waits while a car or the scooter is on it or heading for it within 3 s (gap acceptance).
-A scenario walker follows one fixed path after its trigger and never reacts.
+It waits, too, while the scooter stands right in its way; after ``STEP_ROUND_AFTER_S`` it steps round it,
+as a person would: a scooter that yields to walkers standing in front of it, and walkers who wait for the scooter
+in their way, otherwise wait for each other for good (traced in a busy episode that timed out at 442 s, three
+walkers 1-2 m ahead of the standing scooter). A scenario walker follows one fixed path after its trigger and never
+reacts.
 """
 from __future__ import annotations
 
@@ -23,6 +27,11 @@ PED_HEIGHT = 1.75
 IN_THE_WAY_AHEAD_M = PED_RADIUS + 1.4
 #: ... and this close to either side of its heading.
 IN_THE_WAY_SIDE_M = PED_RADIUS + 0.9
+#: A background walker the scooter has kept waiting this long (s) steps round it ...
+STEP_ROUND_AFTER_S = 3.0
+#: ... passing this far to the side of the scooter's centre (m): half the rider scooter's deck, the walker's radius
+#: and room to spare, and rejoining its path twice as far beyond it.
+STEP_ROUND_CLEAR_M = 1.5
 #: Gap acceptance at a crosswalk: no vehicle on it, none reaching it within this many seconds.
 CROSS_GAP_S = 3.0
 
@@ -133,6 +142,8 @@ class Pedestrian:
         self.active = active  # False: waits where it is until a scenario starts it
         self.start_at: float | None = None  # a triggered walker starts walking at this time
         self.hidden = False
+        self.waited_s = 0.0  # how long the scooter has stood in its way, without a break
+        self.round_until = -math.inf  # stepping round the scooter up to this arc length: it does not wait for it
 
     def _recum(self) -> None:
         d = np.hypot(*np.diff(self.points, axis=0).T)
@@ -166,6 +177,7 @@ class Pedestrian:
             self.points = self.points[keep:]
             self._recum()
             self.s -= shift
+            self.round_until -= shift
             self.cross_s = [c - shift for c in self.cross_s if c - shift > -10]
 
     def ready(self, t: float) -> bool:
@@ -178,18 +190,47 @@ class Pedestrian:
                 self._grow()
         return True
 
-    def choose_speed(self, dt: float, vehicles: np.ndarray, in_the_way: bool) -> None:
+    def choose_speed(self, dt: float, vehicles: np.ndarray, in_the_way: bool, scooter_xy=None) -> None:
         """This step's speed. ``vehicles``: rows (x, y, vx, vy) of the cars and the scooter; ``in_the_way``:
-        the scooter stands right in its way (a background walker then waits)."""
+        the scooter stands right in its way (a background walker then waits, and after ``STEP_ROUND_AFTER_S``
+        steps round it when ``scooter_xy``, the scooter's deck centre, is given)."""
         v = self.speed
-        if in_the_way and self.background:
-            self.v = 0.0
-            return
+        if in_the_way and self.background and self.s >= self.round_until:
+            self.waited_s += dt
+            if self.waited_s + 1e-9 < STEP_ROUND_AFTER_S or scooter_xy is None:
+                self.v = 0.0
+                return
+            self.step_round(scooter_xy)
+        elif not in_the_way:
+            self.waited_s = 0.0
         ahead = [c for c in self.cross_s if self.s - 1e-6 <= c <= self.s + v * dt + 0.3] if self.cross_s else ()
         if ahead and len(vehicles) and not self._gap_ok(ahead[0], vehicles):
             self.v = 0.0  # wait at the kerb
             return
         self.v = v if self.s < self._end else 0.0
+
+    def step_round(self, obstacle) -> None:
+        """Reroute a background walker round ``obstacle`` (x, y) ahead: sideways to ``STEP_ROUND_CLEAR_M`` from it,
+        on the side of its own line away from it, past it, and back onto its path twice that far beyond it."""
+        x, y, yaw = self.pose()
+        c, si = math.cos(yaw), math.sin(yaw)
+        rx, ry = obstacle[0] - x, obstacle[1] - y
+        along, lat = rx * c + ry * si, -rx * si + ry * c
+        off = lat + (-STEP_ROUND_CLEAR_M if lat > 0 else STEP_ROUND_CLEAR_M)  # its line, to the left of its own
+        back = self.s + max(along, 0.0) + 2 * STEP_ROUND_CLEAR_M  # the diagonal back keeps its distance
+        while back > self._end:
+            self._grow()
+        step = min(0.6, max(along - 0.3, 0.1))  # the sidestep is taken before reaching it
+        side = [(x + step * c - off * si, y + step * si + off * c),
+                (x + (along + 0.5) * c - off * si, y + (along + 0.5) * si + off * c)]
+        before, after = _cut(self.points, 0.0, self.s), _cut(self.points, back, self._end)
+        new_len = _length(np.array([before[-1], *side, after[0]]))
+        self.points = np.array(before + side + after)
+        self._recum()
+        shift = new_len - (back - self.s)
+        self.cross_s = [cs if cs <= self.s else cs + shift for cs in self.cross_s if not self.s < cs <= back]
+        self.round_until = self.s + new_len
+        self.waited_s = 0.0
 
     def _gap_ok(self, s_cross: float, vehicles: np.ndarray) -> bool:
         i = min(int(np.searchsorted(self.cum, s_cross)), len(self.cum) - 1)

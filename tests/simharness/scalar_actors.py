@@ -64,7 +64,7 @@ class ScalarTraffic(Traffic):
     def _plan_walkers(self, t, dt, peds, movers, scooter_xy, pose, heading):
         for a, row in zip(peds, pose):
             if a.ready(t):
-                a.choose_speed(dt, movers, in_the_way(tuple(row), scooter_xy))
+                a.choose_speed(dt, movers, in_the_way(tuple(row), scooter_xy), scooter_xy)
 
     def _advance(self, dt):
         for a in self.actors:

@@ -211,3 +211,56 @@ def test_a_walker_running_into_the_back_of_a_moving_scooter_is_not_its_fault():
         hits = [e for i in infos for e in i["events"] if e["kind"] == "collision"]
         assert hits and hits[0]["actor"] == walker.id and hits[0]["speed"] >= 0.1
         assert hits[0]["rear"] and not hits[0]["at_fault"]
+
+
+def _walk_towards_standing_scooter(scooter_xy, steps=150, dt=0.1, **kw):
+    """A background walker (a path long enough never to grow, so no sidewalk network is needed) walking +x along
+    y = 0 at 1.2 m/s towards a scooter standing at ``scooter_xy``: (its speed each step, its position each step)."""
+    from scalar_actors import in_the_way
+
+    from edgebc.simharness.world.walkers import Pedestrian
+
+    walker = Pedestrian(0, [[0.0, 0.0], [60.0, 0.0]], 1.2, sidewalks=object(), **kw)
+    speeds, where = [], []
+    for k in range(steps):
+        assert walker.ready(k * dt)
+        walker.choose_speed(dt, np.zeros((0, 4)), in_the_way(walker.pose(), scooter_xy), scooter_xy)
+        walker.s = min(walker.s + walker.v * dt, walker.end)
+        speeds.append(walker.v)
+        where.append(walker.pose()[:2])
+    return np.array(speeds), np.array(where)
+
+
+@pytest.mark.parametrize("lateral", [0.64, -0.3, 0.0])
+def test_a_walker_kept_waiting_by_the_standing_scooter_steps_round_it_and_walks_on(lateral):
+    """Traced in a busy episode that timed out at 442 s: three walkers 1-2 m ahead of the standing scooter, 0.64 m
+    off its heading, waited for it while it waited for them. A walker waits STEP_ROUND_AFTER_S, then passes it."""
+    from edgebc.simharness.world.walkers import IN_THE_WAY_AHEAD_M, STEP_ROUND_AFTER_S, STEP_ROUND_CLEAR_M
+
+    scooter = (6.0, lateral)
+    speeds, where = _walk_towards_standing_scooter(scooter)
+    stood = np.flatnonzero(speeds == 0.0)
+    assert len(stood) and abs(len(stood) * 0.1 - STEP_ROUND_AFTER_S) < 0.15  # one wait, as long as its patience
+    assert np.all(np.diff(stood) == 1)
+    first = where[stood[0]]
+    assert 0.0 < scooter[0] - first[0] < IN_THE_WAY_AHEAD_M  # it stopped where it stood in the way
+    gaps = np.hypot(*(where[stood[-1]:] - scooter).T)
+    assert gaps.min() >= min(gaps[0], STEP_ROUND_CLEAR_M) - 0.05  # it does not close on the scooter going round
+    on_far_side = np.sign(where[stood[-1]:, 1][np.argmin(np.abs(where[stood[-1]:, 0] - scooter[0]))])
+    assert on_far_side == (-1.0 if lateral > 0 else 1.0)  # round the side of its line away from the scooter
+    assert where[-1][0] > scooter[0] + STEP_ROUND_CLEAR_M and abs(where[-1][1]) < 1e-6  # past it, back on its path
+
+
+def test_a_walker_is_not_held_by_a_scooter_beside_its_way_nor_a_scenario_walker_by_one_in_it():
+    speeds, _ = _walk_towards_standing_scooter((6.0, 1.5), steps=60)
+    assert np.all(speeds == 1.2)
+
+    from scalar_actors import in_the_way
+
+    from edgebc.simharness.world.walkers import Pedestrian
+
+    scripted = Pedestrian(0, [[0.0, 0.0], [60.0, 0.0]], 1.2)  # a scenario's walker never reacts
+    for k in range(60):
+        scripted.choose_speed(0.1, np.zeros((0, 4)), in_the_way(scripted.pose(), (6.0, 0.0)), (6.0, 0.0))
+        assert scripted.v == 1.2
+        scripted.s += scripted.v * 0.1
