@@ -224,11 +224,14 @@ class Pedestrian:
         side = [(x + step * c - off * si, y + step * si + off * c),
                 (x + (along + 0.5) * c - off * si, y + (along + 0.5) * si + off * c)]
         before, after = _cut(self.points, 0.0, self.s), _cut(self.points, back, self._end)
+        before = before if self.s > 1e-9 else before[:1]  # (a cut of no length is two equal points)
         new_len = _length(np.array([before[-1], *side, after[0]]))
         self.points = np.array(before + side + after)
         self._recum()
         shift = new_len - (back - self.s)
-        self.cross_s = [cs if cs <= self.s else cs + shift for cs in self.cross_s if not self.s < cs <= back]
+        # a kerb within the detour keeps its place along it, so the walker still waits for a gap there
+        self.cross_s = [cs if cs <= self.s else cs + shift if cs > back else self.s + (cs - self.s) * new_len /
+                        (back - self.s) for cs in self.cross_s]
         self.round_until = self.s + new_len
         self.waited_s = 0.0
 

@@ -264,3 +264,26 @@ def test_a_walker_is_not_held_by_a_scooter_beside_its_way_nor_a_scenario_walker_
         scripted.choose_speed(0.1, np.zeros((0, 4)), in_the_way(scripted.pose(), (6.0, 0.0)), (6.0, 0.0))
         assert scripted.v == 1.2
         scripted.s += scripted.v * 0.1
+
+
+def test_a_walker_stepping_round_the_scooter_still_waits_for_a_gap_at_a_kerb_on_the_way():
+    from scalar_actors import in_the_way
+
+    from edgebc.simharness.world.walkers import Pedestrian
+
+    def drive(cars):
+        # a kerb at x = 7, a crosswalk across a road 6 m wide (its middle at x = 10), then the far sidewalk
+        walker = Pedestrian(0, [[0.0, 0.0], [7.0, 0.0], [10.0, 0.0], [13.0, 0.0], [60.0, 0.0]], 1.2,
+                            sidewalks=object(), crossings=(1,))
+        xs = []
+        for k in range(200):
+            walker.choose_speed(0.1, cars, in_the_way(walker.pose(), (6.0, 0.0)), (6.0, 0.0))
+            walker.s = min(walker.s + walker.v * 0.1, walker.end)
+            xs.append(walker.pose()[0])
+        return walker, np.array(xs)
+
+    free, xs_free = drive(np.zeros((0, 4)))  # (the scooter is left out of the movers: its gap is not the test)
+    assert free.round_until > 0 and xs_free[-1] > 12.0  # stepped round, on its way
+    car = np.array([[10.0, -3.0, 0.0, 0.0]])  # a car standing on the crosswalk's road: no gap
+    held, xs_held = drive(car)
+    assert held.round_until > 0 and 5.0 < xs_held[-1] < 8.0  # stepped round, then waits at the kerb in the detour
