@@ -274,7 +274,7 @@ class DrivingEnv(gym.Env):
                 self._applied = self._pending.popleft()[1]
                 self._target = None
             if self._target is None:
-                self._target = controls_for(self._applied, speed_now, limit, self.scooter_spec, sc.steer_angle())
+                self._target = controls_for(self._applied, speed_now, limit, self.scooter_spec)
                 sc.set_steer(self._target.steer)
             if k % 2 == 0:  # motor loop at half the physics rate: same dynamics, half the calls
                 tg = self._target

@@ -5,11 +5,7 @@ limit is applied here, below any driver, as a scooter's firmware applies a geofe
 policy's "forward" means "as fast as allowed here", so it needs no image cue for the limit.
 left/right: steer by the largest angle that keeps lateral acceleration under the cap at the current
 speed (full lock when slow), and settle to the turning speed.
-stop: brake to a standstill at the rider's firm stop (``brake_decel``, ramped at ``brake_jerk``), the handlebar held
-where it is (``steer_now``): a rider who brakes in a turn keeps turning. Straightening it instead (the first form)
-sent a scooter that stopped halfway round a junction's left turn straight on while it braked: traced in a camera
-bundle's drive at 100 ms, it came to rest 31 degrees off its route with the path at the edge of its frame, drove
-on straight and left the route.
+stop: straight, brake to a standstill at the rider's firm stop (``brake_decel``, ramped at ``brake_jerk``).
 Every change of speed follows the jerk-limited profile: a stop line is met by braking earlier (the env
 shows the stop from the braking distance on), never harder.
 """
@@ -42,16 +38,14 @@ def steer_angle_for(speed: float, spec: ScooterSpec) -> float:
     return min(spec.max_steer, math.atan(spec.wheelbase * spec.max_lateral_accel / v2))
 
 
-def controls_for(action: int, speed: float, speed_limit: float, spec: ScooterSpec = ScooterSpec(),
-                 steer_now: float = 0.0) -> ControlTarget:
-    """Control targets for ``action`` at the current ``speed`` where ``speed_limit`` (m/s) is in force;
-    ``steer_now``: the steering angle now (rad), which a stop holds."""
+def controls_for(action: int, speed: float, speed_limit: float, spec: ScooterSpec = ScooterSpec()) -> ControlTarget:
+    """Control targets for ``action`` at the current ``speed`` where ``speed_limit`` (m/s) is in force."""
     vmax = min(spec.top_speed, speed_limit * LIMIT_HOLD)
     a = Action(int(action))
     if a is Action.FORWARD:
         return ControlTarget(vmax, 0.0, spec.max_accel, spec.service_decel, spec.service_jerk)
     if a is Action.STOP:
-        return ControlTarget(0.0, float(steer_now), spec.max_accel, spec.brake_decel, spec.brake_jerk)
+        return ControlTarget(0.0, 0.0, spec.max_accel, spec.brake_decel, spec.brake_jerk)
     sign = 1.0 if a is Action.LEFT else -1.0
     return ControlTarget(min(spec.turn_speed, vmax), sign * steer_angle_for(speed, spec), spec.max_accel,
                          spec.service_decel, spec.service_jerk)

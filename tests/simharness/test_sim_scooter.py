@@ -130,19 +130,3 @@ def test_steering_is_limited_in_angle_and_rate(straight_env):
     # at speed, a turn command keeps lateral acceleration under the cap
     t = controls_for(Action.LEFT, SPEC.top_speed, 50.0)
     assert SPEC.top_speed**2 * math.tan(abs(t.steer)) / SPEC.wheelbase <= SPEC.max_lateral_accel + 1e-6
-
-
-def test_a_stop_in_a_turn_brakes_with_the_handlebar_held_so_the_scooter_keeps_turning(straight_env):
-    """A stop said halfway round a left turn used to straighten the steering while the scooter braked 1.5-2 m, so
-    it came to rest pointing off its route (a camera bundle at 100 ms then drove on straight and left the route)."""
-    _drive(straight_env, [Action.FORWARD] * 30 + [Action.LEFT] * 3)
-    sc = straight_env.world.scooter
-    steer, yaw0 = sc.steer_angle(), sc.state()[2]
-    assert steer > math.radians(3)
-    infos = [straight_env.step(Action.STOP)[4] for _ in range(40)]
-    assert infos[-1]["speed"] < 0.05  # at rest
-    assert sc.steer_angle() == pytest.approx(steer, abs=math.radians(0.5))  # held, not straightened
-    turned = math.remainder(sc.state()[2] - yaw0, 2 * math.pi)
-    assert turned > math.radians(10)  # it went on turning while it braked
-    target = controls_for(Action.STOP, 2.0, 50.0, SPEC, steer_now=0.2)
-    assert target.speed == 0.0 and target.steer == 0.2 and target.decel == SPEC.brake_decel
