@@ -32,14 +32,12 @@ field of view, within range, coast that many frames instead: out of view, a miss
 the actor has gone. A tracker knows its own field of view, but its track is no better known than the detector's
 noise, so a track counts as possibly out of view when it is predicted beyond the cone's edge or within
 ``EDGE_SIGMAS`` (2) of that noise, at its range, inside it; deeper inside, where the camera would see it, a missing
-detection stands for a hidden or gone actor and the usual coast stands. The verdict holds for the track's run of
-misses: its prediction coasts on a noisy velocity (a walker's drifts metres a second), and the relative-trail
-bundle met a walker whose remembered track drifted deeper into the view, where it was dropped. It is for the walker
-the scooter passes close by, who leaves a forward camera's view beside it: turning at a crosswalk
-(``pedestrian_crossing-t1001-r00``) the camera bundle slowed for a walker 3.4 m off, who left the 60 degree
-half-angle while her track was predicted 2.1 m beside the scooter, just inside it; the track was dropped after the
-usual 3 frames and the scooter pulled away into her. Memory of the cone alone (the first form of this field, off in
-the presets) did not keep her; the band does, and the same bundle waits for her.
+detection stands for a hidden or gone actor and the usual coast stands. It is for the walker the scooter passes
+close by, who leaves a forward camera's view beside it: turning at a crosswalk (``pedestrian_crossing-t1001-r00``)
+the camera bundle slowed for a walker 3.4 m off, who left the 60 degree half-angle while her track was predicted
+2.1 m beside the scooter, just inside it; the track was dropped after the usual 3 frames and the scooter pulled
+away into her. Memory of the cone alone (the first form of this field, off in the presets) did not keep her; the
+band does, and the same bundle waits for her.
 
 ``tracker = "imm"`` (a file's choice) is an interacting multiple model filter that weighs "standing" against "moving
 at a near-constant velocity" (``world.tracking``: ``accel_sigma`` for walkers, ``car_accel_sigma`` for cars,
@@ -198,9 +196,6 @@ class Track:
     width: float = 0.7
     hits: int = 1
     missed: int = 0
-    #: Whether, in its present run of missed frames, it has been judged possibly out of view (it then keeps
-    #: ``memory_frames`` however its coasting prediction drifts; a detection clears it).
-    left_view: bool = False
     #: The alpha-beta filter's own velocity; ``vx, vy`` are what is reported, for a car the forward part of it.
     fvx: float = 0.0
     fvy: float = 0.0
@@ -336,7 +331,7 @@ class Perception:
                 tr.fvx += s.beta * rx / dt
                 tr.fvy += s.beta * ry / dt
                 tr.hits += 1
-                tr.missed, tr.left_view = 0, False
+                tr.missed = 0
                 tr.yaw = ayaw
                 if tr.kind == "vehicle":  # a car moves along its heading (the detector's box gives it): keep that part
                     c, si = math.cos(ayaw), math.sin(ayaw)
@@ -368,7 +363,7 @@ class Perception:
                 t.imm = (xp[k], Pp[k], mu[k])
                 t.x, t.y, vx, vy = (float(v) for v in est[k])
                 if hit[k]:
-                    t.hits, t.missed, t.left_view, t.yaw = t.hits + 1, 0, False, detected[t.id][0]["yaw"]
+                    t.hits, t.missed, t.yaw = t.hits + 1, 0, detected[t.id][0]["yaw"]
                 t.vx, t.vy = _forward(t, vx, vy)
                 if not hit[k]:
                     t.missed += 1
@@ -382,21 +377,18 @@ class Perception:
 
     def _coast_limit(self, tr: Track) -> int:
         """How many frames ``tr`` may coast: ``memory_frames`` for a confirmed track that may have left the field of
-        view (within range), else ``coast_frames``. It may have left when, on any frame of its present run of misses,
-        its predicted position lay beyond the cone's edge or within ``EDGE_SIGMAS`` of the detector's noise at its
-        range inside it (the track's own position is no better known than that). The verdict holds until the next
-        detection: a coasting track moves on its noisy velocity, and a walker's drifts metres a second, so where
-        the prediction goes after the actor was lost is no evidence of where the actor went."""
+        view (within range) from this step's pose, else ``coast_frames``. It may have left when its predicted
+        position lies beyond the cone's edge or within ``EDGE_SIGMAS`` of the detector's noise at its range inside it
+        (the track's own position is no better known than that)."""
         s = self.spec
         if not s.memory_frames or tr.hits < s.confirm_hits or s.fov_deg >= 360.0:
             return s.coast_frames
-        if not tr.left_view:
-            x, y, yaw = self._pose
-            _, d, dist, in_cone = sensor_view(s, x, y, yaw, np.array([[tr.x, tr.y]]))
-            inside_by = math.radians(s.fov_deg / 2 - float(_bearing_deg(d, math.cos(yaw), math.sin(yaw))[0]))
-            near_edge = dist[0] * math.sin(min(inside_by, math.pi / 2)) < EDGE_SIGMAS * s.sigma_at(dist[0])
-            tr.left_view = bool((not in_cone[0] or near_edge) and dist[0] <= s.range_m)
-        return max(s.memory_frames, s.coast_frames) if tr.left_view else s.coast_frames
+        x, y, yaw = self._pose
+        _, d, dist, in_cone = sensor_view(s, x, y, yaw, np.array([[tr.x, tr.y]]))
+        inside_by = math.radians(s.fov_deg / 2 - float(_bearing_deg(d, math.cos(yaw), math.sin(yaw))[0]))
+        near_edge = dist[0] * math.sin(min(inside_by, math.pi / 2)) < EDGE_SIGMAS * s.sigma_at(dist[0])
+        out_of_view = (not in_cone[0] or near_edge) and dist[0] <= s.range_m
+        return max(s.memory_frames, s.coast_frames) if out_of_view else s.coast_frames
 
     def _variance(self, zx, zy, x: float, y: float):
         """The imm tracker's measurement variance per axis for detections at (zx, zy) from the scooter at (x, y):

@@ -11,14 +11,7 @@ import pytest
 from edgebc.runtime.actions import Action
 from edgebc.simharness.env import DrivingEnv
 from edgebc.simharness.world.actors import TrafficDensity
-from edgebc.simharness.world.perception import (
-    EDGE_SIGMAS,
-    PERCEPTION_PRESETS,
-    SENSOR_AHEAD_M,
-    Perception,
-    Track,
-    sensor_view,
-)
+from edgebc.simharness.world.perception import EDGE_SIGMAS, PERCEPTION_PRESETS, SENSOR_AHEAD_M, Perception, sensor_view
 from edgebc.simharness.world.town import t_junction
 
 HAND = TrafficDensity(walkers_per_km=0.01)  # no background actor, but a Traffic to add actors to by hand
@@ -268,7 +261,7 @@ def _coast_limit_at(spec, distance, inside_by_m, hits=None):
     per = Perception(spec)
     per._pose = (0.0, 0.0, 0.0)
     hits = spec.confirm_hits if hits is None else hits
-    return per._coast_limit(type("T", (), {"x": point[0], "y": point[1], "hits": hits, "left_view": False})())
+    return per._coast_limit(type("T", (), {"x": point[0], "y": point[1], "hits": hits})())
 
 
 def test_the_track_memory_s_edge_is_the_detector_s_narrowed_by_the_track_s_uncertainty():
@@ -297,8 +290,7 @@ def test_noisy_walkers_hidden_near_the_edge_of_the_view_are_kept_more_often_for_
     """The scooter stands 1 s at x = 0, then at x = 2; a standing walker at (5, 4) is hidden from 1.5 s on, her
     bearing 4 degrees inside the 60 degree half angle (0.34 m at 4.8 m, under 2 sigma = 0.99 m). Her noisy track
     coasts on a noisy velocity, so over 40 seeds it sometimes drifts out of the view and sometimes deeper in: with
-    the band, 38 of the 40 are kept the whole memory (18 without it; 31 with the band judged afresh every frame,
-    before the verdict was held until the next detection)."""
+    the band, 31 of the 40 are kept the whole memory (18 without it)."""
     from edgebc.simharness.world import perception
 
     camera = dataclasses.replace(PERCEPTION_PRESETS["camera"], occlusion=False, miss_prob=0.0)
@@ -318,30 +310,4 @@ def test_noisy_walkers_hidden_near_the_edge_of_the_view_are_kept_more_often_for_
     with_band = sum(kept_whole_memory(seed) for seed in range(40))
     monkeypatch.setattr(perception, "EDGE_SIGMAS", 0.0)
     without = sum(kept_whole_memory(seed) for seed in range(40))
-    assert with_band >= 35 and without <= 22
-
-
-def test_a_track_judged_out_of_view_keeps_its_memory_wherever_its_prediction_drifts_until_it_is_detected():
-    """The relative-trail bundle met a walker whose remembered track coasted on its noisy velocity deeper into the
-    view, where it was dropped after 3 frames: the verdict 'may have left' now holds for the run of misses."""
-    camera = PERCEPTION_PRESETS["camera"]
-    per = Perception(camera)
-    per._pose = (0.0, 0.0, 0.0)
-    half = math.radians(camera.fov_deg / 2)
-    edge = (SENSOR_AHEAD_M + 5.0 * math.cos(half), 5.0 * math.sin(half))  # on the left edge, 5 m out
-    tr = Track(0, "pedestrian", *edge, hits=camera.confirm_hits)
-    assert per._coast_limit(tr) == camera.memory_frames and tr.left_view
-    tr.x, tr.y = SENSOR_AHEAD_M + 5.0, 0.0  # the prediction drifted dead ahead
-    assert per._coast_limit(tr) == camera.memory_frames
-    fresh = Track(1, "pedestrian", tr.x, tr.y, hits=camera.confirm_hits)  # lost dead ahead: hidden or gone
-    assert per._coast_limit(fresh) == camera.coast_frames and not fresh.left_view
-
-    for tracker in ("alpha_beta", "imm"):  # a detection clears the verdict in either tracker
-        per = Perception(dataclasses.replace(camera, occlusion=False, miss_prob=0.0, tracker=tracker))
-        per.reset(np.random.default_rng(0))
-        walker = _FakeTraffic([[6.0, 0.0]], (0.0, 0.0))
-        per.update(None, walker, 0.0, 0.0, 0.0, 0.1)
-        per.tracks[0].left_view = True
-        walker.t = 0.1
-        per.update(None, walker, 0.0, 0.0, 0.0, 0.1)
-        assert per.tracks[0].left_view is False
+    assert with_band >= 28 and without <= 22
