@@ -190,14 +190,14 @@ class Pedestrian:
                 self._grow()
         return True
 
-    def choose_speed(self, dt: float, vehicles: np.ndarray, in_the_way: bool, scooter_xy=None) -> None:
+    def choose_speed(self, dt: float, vehicles: np.ndarray, in_the_way: bool, scooter_xy) -> None:
         """This step's speed. ``vehicles``: rows (x, y, vx, vy) of the cars and the scooter; ``in_the_way``:
-        the scooter stands right in its way (a background walker then waits, and after ``STEP_ROUND_AFTER_S``
-        steps round it when ``scooter_xy``, the scooter's deck centre, is given)."""
+        the scooter, its deck centre at ``scooter_xy``, stands right in its way (a background walker then waits,
+        and after ``STEP_ROUND_AFTER_S`` steps round it)."""
         v = self.speed
         if in_the_way and self.background and self.s >= self.round_until:
             self.waited_s += dt
-            if self.waited_s + 1e-9 < STEP_ROUND_AFTER_S or scooter_xy is None:
+            if self.waited_s + 1e-9 < STEP_ROUND_AFTER_S:
                 self.v = 0.0
                 return
             self.step_round(scooter_xy)
@@ -220,19 +220,27 @@ class Pedestrian:
         back = self.s + max(along, 0.0) + 2 * STEP_ROUND_CLEAR_M  # the diagonal back keeps its distance
         while back > self._end:
             self._grow()
-        step = min(0.6, max(along - 0.3, 0.1))  # the sidestep is taken before reaching it
-        side = [(x + step * c - off * si, y + step * si + off * c),
-                (x + (along + 0.5) * c - off * si, y + (along + 0.5) * si + off * c)]
+
+        def beside(a):  # the point ``a`` m along its heading on its new line
+            return x + a * c - off * si, y + a * si + off * c
+
+        side = [beside(min(0.6, max(along - 0.3, 0.1))), beside(along + 0.5)]  # the sidestep taken before it
         before, after = _cut(self.points, 0.0, self.s), _cut(self.points, back, self._end)
         before = before if self.s > 1e-9 else before[:1]  # (a cut of no length is two equal points)
         new_len = _length(np.array([before[-1], *side, after[0]]))
         self.points = np.array(before + side + after)
         self._recum()
-        shift = new_len - (back - self.s)
-        # a kerb within the detour keeps its place along it, so the walker still waits for a gap there
-        self.cross_s = [cs if cs <= self.s else cs + shift if cs > back else self.s + (cs - self.s) * new_len /
-                        (back - self.s) for cs in self.cross_s]
-        self.round_until = self.s + new_len
+        s0, old_len = self.s, back - self.s
+
+        def moved(cs):
+            """A kerb's arc length on the new path: one within the detour keeps its place along it, so the walker
+            still waits for a gap there."""
+            if cs <= s0:
+                return cs
+            return cs + new_len - old_len if cs > back else s0 + (cs - s0) * new_len / old_len
+
+        self.cross_s = [moved(cs) for cs in self.cross_s]
+        self.round_until = s0 + new_len
         self.waited_s = 0.0
 
     def _gap_ok(self, s_cross: float, vehicles: np.ndarray) -> bool:

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from scalar_actors import in_the_way
 
 from edgebc.runtime.actions import Action
 from edgebc.simharness.env import DrivingEnv
@@ -14,6 +15,7 @@ from edgebc.simharness.world.actors import TrafficDensity
 from edgebc.simharness.world.layout import TownLayout
 from edgebc.simharness.world.town import generate_town, t_junction
 from edgebc.simharness.world.vehicles import IDMParams
+from edgebc.simharness.world.walkers import IN_THE_WAY_AHEAD_M, STEP_ROUND_AFTER_S, STEP_ROUND_CLEAR_M, Pedestrian
 
 #: A density that rounds to no background actor but gives the episode a Traffic to add actors to by hand.
 HAND = TrafficDensity(walkers_per_km=0.01)
@@ -213,14 +215,10 @@ def test_a_walker_running_into_the_back_of_a_moving_scooter_is_not_its_fault():
         assert hits[0]["rear"] and not hits[0]["at_fault"]
 
 
-def _walk_towards_standing_scooter(scooter_xy, steps=150, dt=0.1, **kw):
+def _walk_towards_standing_scooter(scooter_xy, steps=150, dt=0.1):
     """A background walker (a path long enough never to grow, so no sidewalk network is needed) walking +x along
     y = 0 at 1.2 m/s towards a scooter standing at ``scooter_xy``: (its speed each step, its position each step)."""
-    from scalar_actors import in_the_way
-
-    from edgebc.simharness.world.walkers import Pedestrian
-
-    walker = Pedestrian(0, [[0.0, 0.0], [60.0, 0.0]], 1.2, sidewalks=object(), **kw)
+    walker = Pedestrian(0, [[0.0, 0.0], [60.0, 0.0]], 1.2, sidewalks=object())
     speeds, where = [], []
     for k in range(steps):
         assert walker.ready(k * dt)
@@ -235,8 +233,6 @@ def _walk_towards_standing_scooter(scooter_xy, steps=150, dt=0.1, **kw):
 def test_a_walker_kept_waiting_by_the_standing_scooter_steps_round_it_and_walks_on(lateral):
     """Traced in a busy episode that timed out at 442 s: three walkers 1-2 m ahead of the standing scooter, 0.64 m
     off its heading, waited for it while it waited for them. A walker waits STEP_ROUND_AFTER_S, then passes it."""
-    from edgebc.simharness.world.walkers import IN_THE_WAY_AHEAD_M, STEP_ROUND_AFTER_S, STEP_ROUND_CLEAR_M
-
     scooter = (6.0, lateral)
     speeds, where = _walk_towards_standing_scooter(scooter)
     stood = np.flatnonzero(speeds == 0.0)
@@ -254,11 +250,6 @@ def test_a_walker_kept_waiting_by_the_standing_scooter_steps_round_it_and_walks_
 def test_a_walker_is_not_held_by_a_scooter_beside_its_way_nor_a_scenario_walker_by_one_in_it():
     speeds, _ = _walk_towards_standing_scooter((6.0, 1.5), steps=60)
     assert np.all(speeds == 1.2)
-
-    from scalar_actors import in_the_way
-
-    from edgebc.simharness.world.walkers import Pedestrian
-
     scripted = Pedestrian(0, [[0.0, 0.0], [60.0, 0.0]], 1.2)  # a scenario's walker never reacts
     for k in range(60):
         scripted.choose_speed(0.1, np.zeros((0, 4)), in_the_way(scripted.pose(), (6.0, 0.0)), (6.0, 0.0))
@@ -267,10 +258,6 @@ def test_a_walker_is_not_held_by_a_scooter_beside_its_way_nor_a_scenario_walker_
 
 
 def test_a_walker_stepping_round_the_scooter_still_waits_for_a_gap_at_a_kerb_on_the_way():
-    from scalar_actors import in_the_way
-
-    from edgebc.simharness.world.walkers import Pedestrian
-
     def drive(cars):
         # a kerb at x = 7, a crosswalk across a road 6 m wide (its middle at x = 10), then the far sidewalk
         walker = Pedestrian(0, [[0.0, 0.0], [7.0, 0.0], [10.0, 0.0], [13.0, 0.0], [60.0, 0.0]], 1.2,
